@@ -1,0 +1,28 @@
+# `make test` builds a fresh virtual environment, installs ualpr with its test extras, runs the tests.
+PYTHON ?= python3
+VENV ?= .venv
+TORCH_VERSION ?= 2.13.0
+BIN := $(VENV)/bin
+
+.PHONY: venv test test-slow lint bench demo clean
+
+venv:
+	rm -rf $(VENV)
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q torch==$(TORCH_VERSION)
+	$(BIN)/pip install -q -e '.[test]'
+
+test: venv
+	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/pytest
+
+# Slow end-to-end checks; `.ci/run` runs them after `make test`, reusing its environment.
+test-slow:
+	$(BIN)/pytest -m slow
+
+lint:
+	$(BIN)/ruff check src tests benchmarks
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,5 @@
+import sys
+
+from ualpr.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Datasets: the real benchmarks' on-disk formats, benchmark sets, and generated worlds."""

@@ -1,0 +1,58 @@
+"""The two contracts between networks, methods and protocols: `Embeddings` in, `Matches` out."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass
+class Embeddings:
+    """Descriptors of N clouds from M members or stochastic passes (M = 1 for a single model).
+
+    `mean` is (M, N, L); `variance`, for probabilistic methods, is (M, N, L) or None.
+    """
+
+    mean: torch.Tensor
+    variance: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.mean.ndim == 2:
+            self.mean = self.mean.unsqueeze(0)
+        if self.variance is not None and self.variance.ndim == 2:
+            self.variance = self.variance.unsqueeze(0)
+        if self.mean.ndim != 3:
+            raise ValueError(f"Embeddings.mean must be (M, N, L), got {tuple(self.mean.shape)}")
+        if self.variance is not None and self.variance.shape != self.mean.shape:
+            raise ValueError(
+                f"variance {tuple(self.variance.shape)} does not match mean {tuple(self.mean.shape)}"
+            )
+
+    @property
+    def num_members(self) -> int:
+        return self.mean.shape[0]
+
+    def __len__(self) -> int:
+        return self.mean.shape[1]
+
+    def select(self, index: torch.Tensor | list[int]) -> Embeddings:
+        """The embeddings of a subset of the N clouds, in the order of `index`."""
+        index = torch.as_tensor(index, dtype=torch.long, device=self.mean.device)
+        var = None if self.variance is None else self.variance.index_select(1, index)
+        return Embeddings(self.mean.index_select(1, index), var)
+
+
+@dataclass
+class Matches:
+    """Top-k retrieval for Nq queries.
+
+    `indices` (Nq, k) into the database, best first; `scores` (Nq, k), higher is more similar;
+    `uncertainty` (Nq,): the method's native uncertainty, higher means less sure;
+    `similarity_uncertainty` (Nq,): minus the (mean) cosine similarity of the top-1, for every method.
+    """
+
+    indices: torch.Tensor
+    scores: torch.Tensor
+    uncertainty: torch.Tensor
+    similarity_uncertainty: torch.Tensor
