@@ -202,3 +202,25 @@ def to_csv(table: Table) -> str:
     for row in table.rows:
         writer.writerow([f"{v:.4f}" if isinstance(v, float) else v for v in row])
     return buf.getvalue()
+
+
+def to_html(table: Table) -> str:
+    import html
+
+    def cell(r: int, c: int, v: object) -> str:
+        text = html.escape(_fmt(v))
+        if (r, c) in table.marked:
+            text += "&dagger;"
+        if (r, c) in table.bold:
+            text = f"<b>{text}</b>"
+        align = ' class="num"' if c >= 2 else ""
+        return f"<td{align}>{text}</td>"
+
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in table.header)
+    body = "\n".join(
+        "<tr>" + "".join(cell(r, c, v) for c, v in enumerate(row)) + "</tr>"
+        for r, row in enumerate(table.rows)
+    )
+    note = f"<p class='note'>{html.escape(table.note)}</p>" if table.note else ""
+    return (f"<h3>{html.escape(table.title)}</h3>\n<table>\n<thead><tr>{head}</tr></thead>\n"
+            f"<tbody>\n{body}\n</tbody></table>\n{note}\n")
