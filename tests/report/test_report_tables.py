@@ -1,0 +1,79 @@
+import math
+
+import numpy as np
+
+from ualpr.report.document import Report, write_report
+from ualpr.report.figures import error_rejection_curves, rejection_map
+from ualpr.report.tables import (
+    CellResult,
+    error_type_table,
+    main_table,
+    runtime_table,
+    to_csv,
+    to_latex,
+    to_markdown,
+)
+
+
+def _cells():
+    rng = np.random.default_rng(0)
+    cells = []
+    for env in ("a", "b"):
+        for method in ("standard", "ensemble"):
+            for ts in ("a", "b", "c_loop"):
+                m = {k: float(rng.uniform(0, 100)) for k in (
+                    "recall@1", "auroc", "auer", "auroc_similarity", "auer_similarity",
+                    "auroc_incorrect_match", "auer_incorrect_match", "auroc_no_match",
+                    "auer_no_match")}
+                cells.append(CellResult(env, method, ts, novel=ts != env, metrics=m))
+    return cells
+
+
+def test_main_table_averages_bold_and_novel_marks():
+    cells = _cells()
+    t = main_table(cells, ["a", "b", "c_loop"])
+    assert len(t.rows) == 4
+    row = t.rows[0]  # trained on a, standard
+    by = {(c.train_env, c.method, c.test_set): c.metrics for c in cells}
+    r1 = [by[("a", "standard", ts)]["recall@1"] for ts in ("a", "b", "c_loop")]
+    assert math.isclose(row[2 + 9], sum(r1) / 3)  # average R@1 column
+    # bold: per column within the training block, higher R@1 / lower AuER is better
+    for col, key, better in ((2, "recall@1", max), (4, "auer", min)):
+        vals = {m: by[("a", m, "a")][key] for m in ("standard", "ensemble")}
+        best = better(vals, key=vals.get)
+        best_row = 0 if best == "standard" else 1
+        assert (best_row, col) in t.bold and (1 - best_row, col) not in t.bold
+    # novel cells: trained on a, tested on b → marked; tested on a → not
+    assert (0, 5) in t.marked and (0, 2) not in t.marked
+    sim = main_table(cells, ["a", "b", "c_loop"], suffix="_similarity")
+    assert sim.rows[0][3] == by[("a", "standard", "a")]["auroc_similarity"]
+    md, tex, csv = to_markdown(t), to_latex(t), to_csv(t)
+    assert "**" in md and "†" in md and r"\textbf" in tex and csv.count("\n") == 5
+
+
+def test_error_type_table_is_relative_to_standard():
+    cells = _cells()
+    t = error_type_table(cells, ["c_loop"])
+    by = {(c.train_env, c.method, c.test_set): c.metrics for c in cells}
+    assert t.rows[0][1] == "standard" and t.rows[1][1] == "Δensemble"
+    want = by[("a", "ensemble", "c_loop")]["auroc_no_match"] - by[("a", "standard", "c_loop")][
+        "auroc_no_match"]
+    assert math.isclose(t.rows[1][4], want)
+
+
+def test_write_report_embeds_figures(tmp_path):
+    cells = _cells()
+    fig = error_rejection_curves({"a": {"standard": (np.linspace(0, 1, 5), np.arange(5.0))}},
+                                 tmp_path / "figures" / "er.png")
+    pos = np.c_[np.linspace(0, 100, 20), np.zeros(20)]
+    is_q = np.arange(20) >= 5
+    m = rejection_map(pos, np.arange(15) % 2 == 0, np.arange(15.0), is_q, tmp_path / "map.png")
+    rep = Report("t", tables=[("table1", main_table(cells, ["a", "b"])),
+                              ("table3", runtime_table([{"method": "standard", "queries_per_s": 5.0,
+                                                         "ms_per_query": 200.0}], "cpu"))],
+                 figures=[("er", fig), ("map", m)], provenance={"seed": 0})
+    out = write_report(rep, tmp_path)
+    html = out["html"].read_text()
+    assert html.count("data:image/png;base64,") == 2
+    assert (tmp_path / "tables" / "table1.tex").exists()
+    assert "figures/er.png" in out["markdown"].read_text()
