@@ -1,0 +1,1 @@
+"""The benchmark as one resumable pipeline: generate → train → evaluate → report."""
