@@ -72,9 +72,8 @@ def write_mulran_npy(path: str | Path, points: np.ndarray) -> None:
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] not in (3, 4):
         raise ValueError(f"{path}: a MulRan-style submap is N x 3 or N x 4, got {points.shape}")
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.save(f, points, allow_pickle=False)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.save(f, points, allow_pickle=False)
 
 
 def load_submap_xyz(path: str | Path) -> np.ndarray:
@@ -124,7 +123,9 @@ def read_locations_csv(path: str | Path) -> Locations:
             ea.append(float(row[cols[2]]))
         except (ValueError, IndexError):
             raise DataFormatError(f"{path}: line {line_no}: cannot parse {row}") from None
-    locations = Locations(np.array(ts, np.int64), np.array(no, np.float64), np.array(ea, np.float64))
+    locations = Locations(
+        np.array(ts, np.int64), np.array(no, np.float64), np.array(ea, np.float64)
+    )
     if not (np.isfinite(locations.northing).all() and np.isfinite(locations.easting).all()):
         raise DataFormatError(f"{path}: NaN or infinite positions")
     return locations
@@ -152,7 +153,8 @@ def read_cross_run_pickles(
     database_path, query_path = Path(database_path), Path(query_path)
     database, queries = safe_load(database_path), safe_load(query_path)
     for path, obj in ((database_path, database), (query_path, queries)):
-        _expect(isinstance(obj, list) and obj, path, "expected a non-empty list with one dict per run")
+        _expect(isinstance(obj, list) and bool(obj), path,
+                "expected a non-empty list with one dict per run")
         for r, run in enumerate(obj):
             _expect(isinstance(run, dict), path, f"run {r} is a {type(run).__name__}, not a dict")
             for i, entry in run.items():

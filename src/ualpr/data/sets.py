@@ -126,7 +126,8 @@ def load_cross_run_set(
         keys = sorted(run)
         queries.append([_submap(run[i]) for i in keys])
         positives.append([
-            {m: np.asarray(run[i][m], np.int64) for m in range(len(raw_db)) if m != n and m in run[i]}
+            {m: np.asarray(run[i][m], np.int64)
+             for m in range(len(raw_db)) if m != n and m in run[i]}
             for i in keys
         ])
     first = database[0][0].path

@@ -1,0 +1,364 @@
+"""The two evaluation protocols (REFERENCE.md, "Evaluation protocols"), producing `QueryTable`s.
+
+Cross-run (Oxford, NUS): every ordered pair (database run m, query run n), m != n; each query of run
+n with a positive in run m is matched against all of run m. In-session (MulRan): one run in time
+order, each query against the scans more than `exclude_s` older. Both go through a matcher
+`matcher(query: Embeddings, database: Embeddings, k) -> Matches` (by default mean member cosine),
+so any method's own ranking and uncertainty are evaluated the same way. `summarize` turns a table
+into the numbers of metrics.json.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from ualpr.data.sets import CrossRunSet, InSessionSet
+from ualpr.embeddings import Embeddings, Matches
+from ualpr.errors import UalprError
+from ualpr.evaluation import metrics
+from ualpr.evaluation.table import QueryTable, error_types
+
+Matcher = Callable[[Embeddings, Embeddings, int], Matches]
+Boundary = Literal["paper", "released"]
+RECALL_KS = tuple(range(1, 26))
+
+
+def _default_matcher() -> Matcher:
+    from ualpr.evaluation.retrieval import mean_cosine_match
+
+    return mean_cosine_match
+
+
+def _k_max(num_database: int, k: int) -> int:
+    """How many entries to retrieve: enough for Recall@k and Recall@1%, at most the database."""
+    return min(max(k, metrics.recall_at_one_percent_k(num_database)), num_database)
+
+
+def _row_index(embeddings: Embeddings, paths: list[str]) -> dict[str, int]:
+    if len(paths) != len(embeddings):
+        raise UalprError(f"{len(paths)} paths but {len(embeddings)} embeddings")
+    index = {p: i for i, p in enumerate(paths)}
+    if len(index) != len(paths):
+        raise UalprError("the embeddings' paths are not unique")
+    return index
+
+
+def _rows_for(index: dict[str, int], wanted: list[str], what: str) -> torch.Tensor:
+    missing = [p for p in wanted if p not in index]
+    if missing:
+        raise UalprError(
+            f"{len(missing)} of {len(wanted)} {what} paths have no embedding, e.g. {missing[0]!r}"
+        )
+    return torch.tensor([index[p] for p in wanted], dtype=torch.long)
+
+
+def _numpy(x: torch.Tensor) -> np.ndarray:
+    return x.detach().cpu().numpy()
+
+
+def _first_true(hit: np.ndarray) -> np.ndarray:
+    """Per row, the index of the first True column, -1 if none."""
+    if hit.shape[1] == 0:
+        return np.full(hit.shape[0], -1, np.int64)
+    first = np.argmax(hit, axis=1)
+    return np.where(hit.any(axis=1), first, -1).astype(np.int64)
+
+
+# --------------------------------------------------------------------------- cross-run
+@dataclass(frozen=True)
+class CrossRunProtocol:
+    """Cross-run evaluation. `positive_m=None` uses the set's own positives (the pickles', 25 m
+    in the benchmarks); a number recomputes them from the positions within that radius."""
+
+    positive_m: float | None = None
+    k: int = 25
+
+    def evaluate(
+        self, s: CrossRunSet, embeddings: Embeddings, paths: list[str],
+        matcher: Matcher | None = None,
+    ) -> QueryTable:
+        if self.positive_m is not None:
+            s = _with_positives(s, self.positive_m)
+        return evaluate_cross_run(s, embeddings, paths, matcher, self.k)
+
+
+def _with_positives(s: CrossRunSet, radius: float) -> CrossRunSet:
+    """The same set with every query's positives recomputed within `radius` metres."""
+    trees = [cKDTree(np.array([[e.northing, e.easting] for e in db])) for db in s.database]
+    positives = []
+    for n, run in enumerate(s.queries):
+        xy = np.array([[e.northing, e.easting] for e in run]).reshape(-1, 2)
+        hits = {m: tree.query_ball_point(xy, r=radius) if len(xy) else []
+                for m, tree in enumerate(trees) if m != n}
+        positives.append([{m: np.sort(np.asarray(h[i], np.int64)) for m, h in hits.items()}
+                          for i in range(len(run))])
+    return CrossRunSet(s.name, s.root, s.database, s.queries, positives)
+
+
+def evaluate_cross_run(
+    s: CrossRunSet,
+    embeddings: Embeddings,
+    paths: list[str],
+    matcher: Matcher | None = None,
+    k: int = 25,
+) -> QueryTable:
+    """The cross-run protocol: one table row per (query, database run) with a true match.
+
+    `embeddings` hold one row per entry of `paths` (normally `s.paths()`). The top-1 is correct
+    when it is among the query's positives; `first_correct_rank` is read from the top
+    max(k, Recall@1% K) list.
+    """
+    matcher = matcher or _default_matcher()
+    index = _row_index(embeddings, paths)
+    runs = range(s.num_runs)
+    db_emb = [embeddings.select(_rows_for(index, [e.path for e in s.database[m]], "database"))
+              for m in runs]
+    q_rows = [_rows_for(index, [e.path for e in s.queries[n]], "query") for n in runs]
+    db_xy = [np.array([[e.northing, e.easting] for e in run]).reshape(-1, 2) for run in s.database]
+    db_paths = [np.array([e.path for e in run], dtype=str) for run in s.database]
+    cols: dict[str, list[np.ndarray]] = {}
+
+    def add(**values: np.ndarray) -> None:
+        for key, value in values.items():
+            cols.setdefault(key, []).append(value)
+
+    for n in runs:
+        queries = s.queries[n]
+        if not queries:
+            continue
+        q_xy = np.array([[e.northing, e.easting] for e in queries])
+        q_paths = np.array([e.path for e in queries], dtype=str)
+        for m in runs:
+            if m == n:
+                continue
+            lists = [s.positives[n][i].get(m, np.zeros(0, np.int64)) for i in range(len(queries))]
+            counts = np.array([len(p) for p in lists], np.int64)
+            evaluated = np.flatnonzero(counts > 0)
+            if evaluated.size == 0:
+                continue
+            num_db = len(s.database[m])
+            k_max = _k_max(num_db, k)
+            q_emb = embeddings.select(q_rows[n][torch.from_numpy(evaluated)])
+            found = matcher(q_emb, db_emb[m], k_max)
+            top = _numpy(found.indices).astype(np.int64)
+            # positives of the evaluated queries as sorted keys row * num_db + index
+            pos_keys = np.concatenate([
+                r * num_db + lists[i] for r, i in enumerate(evaluated)
+            ])
+            pos_keys.sort()
+            top_keys = np.arange(len(evaluated))[:, None] * num_db + top
+            where = np.searchsorted(pos_keys, top_keys).clip(max=len(pos_keys) - 1)
+            hit = pos_keys[where] == top_keys
+            top1 = top[:, 0]
+            rows = len(evaluated)
+            correct = hit[:, 0]
+            add(
+                db_run=np.full(rows, m), query_run=np.full(rows, n), query_index=evaluated,
+                query_path=q_paths[evaluated], num_database=np.full(rows, num_db),
+                top1_index=top1, top1_path=db_paths[m][top1],
+                top1_distance_m=np.hypot(*(db_xy[m][top1] - q_xy[evaluated]).T),
+                correct=correct, has_true_match=np.ones(rows, bool),
+                first_correct_rank=_first_true(hit),
+                uncertainty=_numpy(found.uncertainty).astype(np.float64),
+                uncertainty_similarity=_numpy(found.similarity_uncertainty).astype(np.float64),
+            )
+    return _table(s.name, "cross_run", cols)
+
+
+def _table(name: str, protocol: str, cols: dict[str, list[np.ndarray]]) -> QueryTable:
+    if not cols:
+        return QueryTable.empty()
+    data = {key: np.concatenate(parts) for key, parts in cols.items()}
+    rows = len(data["correct"])
+    data["set_name"] = np.full(rows, name)
+    data["protocol"] = np.full(rows, protocol)
+    data["error_type"] = error_types(data["correct"], data["has_true_match"])
+    return QueryTable(**data)
+
+
+# --------------------------------------------------------------------------- in-session
+@dataclass(frozen=True)
+class InSessionProtocol:
+    """In-session evaluation (MulRan): thresholds and which database boundary to use."""
+
+    exclude_s: float = 90.0
+    revisit_m: float = 10.0
+    boundary: Boundary = "paper"
+    k: int = 25
+
+    def evaluate(
+        self, s: InSessionSet, embeddings: Embeddings, paths: list[str],
+        matcher: Matcher | None = None,
+    ) -> QueryTable:
+        return evaluate_insession(s, embeddings, paths, matcher, self.exclude_s, self.revisit_m,
+                                  self.boundary, self.k)
+
+
+def insession_database_sizes(
+    timestamps: np.ndarray, exclude_s: float = 90.0, boundary: Boundary = "paper"
+) -> np.ndarray:
+    """Per scan (time-sorted), how many of the earliest scans form its database; 0 = not a query.
+
+    paper: the scans more than `exclude_s` older; released: those plus one boundary scan (the
+    released code's `range(tt)`). A scan is a query when some scan is more than `exclude_s` older.
+    """
+    if boundary not in ("paper", "released"):
+        raise ValueError(f"unknown boundary {boundary!r}: use 'paper' or 'released'")
+    timestamps = np.asarray(timestamps, np.float64)
+    older = np.searchsorted(timestamps, timestamps - exclude_s, side="left").astype(np.int64)
+    if boundary == "released":
+        older = np.where(older > 0, older + 1, 0)
+    return older
+
+
+def evaluate_insession(
+    s: InSessionSet,
+    embeddings: Embeddings,
+    paths: list[str],
+    matcher: Matcher | None = None,
+    exclude_s: float = 90.0,
+    revisit_m: float = 10.0,
+    boundary: Boundary = "paper",
+    k: int = 25,
+    block: int = 32,
+) -> QueryTable:
+    """The in-session protocol: one row per query scan, in time order.
+
+    The database of a query is a prefix of the time-sorted run, so queries are matched in blocks
+    of up to `block` consecutive queries against the longest prefix of the block, retrieving
+    enough extra entries to drop the too-recent ones exactly. Where a block's top-1 was such a
+    too-recent scan, the query is matched again against its exact database, so the method's
+    uncertainty always refers to the true top-1 (assuming it depends on the query and its top-1).
+    """
+    matcher = matcher or _default_matcher()
+    index = _row_index(embeddings, paths)
+    times = s.timestamps
+    if not np.isfinite(times).all():
+        raise UalprError(f"set {s.name!r}: every scan needs a timestamp for in-session evaluation")
+    order = np.argsort(times, kind="stable")
+    times, xy = times[order], s.positions[order]
+    scan_paths = np.array(s.paths(), dtype=str)[order]
+    emb = embeddings.select(_rows_for(index, scan_paths.tolist(), "scan"))
+    sizes = insession_database_sizes(times, exclude_s, boundary)
+    queries = np.flatnonzero(sizes > 0)
+    nq = len(queries)
+    if nq == 0:
+        return QueryTable.empty()
+    c = sizes[queries]
+    k_max = np.array([_k_max(int(n), k) for n in c], np.int64)
+    width = int(k_max.max())
+    top = np.full((nq, width), -1, np.int64)
+    unc = np.zeros(nq)
+    unc_sim = np.zeros(nq)
+    redo = []
+    start = 0
+    while start < nq:
+        end = min(start + block, nq)
+        c_lo, c_hi = int(c[start]), int(c[end - 1])  # c is non-decreasing with time
+        kk = min(c_hi, int(k_max[start:end].max()) + c_hi - c_lo)
+        found = matcher(emb.select(torch.from_numpy(queries[start:end])),
+                        emb.select(torch.arange(c_hi)), kk)
+        got = _numpy(found.indices).astype(np.int64)
+        valid = got < c[start:end, None]
+        # first valid entries per row, in rank order
+        pick = np.argsort(~valid, axis=1, kind="stable")
+        kept = np.take_along_axis(got, pick, axis=1)
+        kept_valid = np.take_along_axis(valid, pick, axis=1)
+        kept = np.where(kept_valid, kept, -1)[:, :width]
+        top[start:end, : kept.shape[1]] = kept
+        unc[start:end] = _numpy(found.uncertainty)
+        unc_sim[start:end] = _numpy(found.similarity_uncertainty)
+        redo.extend(start + np.flatnonzero(~valid[:, 0]))
+        start = end
+    redo_arr = np.array(redo, np.int64)
+    for size in np.unique(c[redo_arr]) if len(redo_arr) else []:
+        group = redo_arr[c[redo_arr] == size]
+        found = matcher(emb.select(torch.from_numpy(queries[group])),
+                        emb.select(torch.arange(int(size))), int(k_max[group].max()))
+        got = _numpy(found.indices).astype(np.int64)
+        top[group] = -1
+        top[group, : got.shape[1]] = got[:, :width]
+        unc[group] = _numpy(found.uncertainty)
+        unc_sim[group] = _numpy(found.similarity_uncertainty)
+    # keep exactly k_max entries per query
+    top[np.arange(width)[None, :] >= k_max[:, None]] = -1
+
+    q_xy = xy[queries]
+    delta = xy[top.clip(min=0)] - q_xy[:, None, :]
+    dist = np.where(top >= 0, np.hypot(delta[..., 0], delta[..., 1]), np.inf)
+    hit = dist <= revisit_m
+    revisit = _has_neighbour_before(xy, queries, c, revisit_m)
+    top1 = top[:, 0]
+    correct = hit[:, 0]
+    cols = {
+        "db_run": [np.zeros(nq, np.int64)], "query_run": [np.full(nq, -1)],
+        "query_index": [order[queries]], "query_path": [scan_paths[queries]],
+        "num_database": [c], "top1_index": [order[top1]], "top1_path": [scan_paths[top1]],
+        "top1_distance_m": [dist[:, 0]], "correct": [correct], "has_true_match": [revisit],
+        "first_correct_rank": [_first_true(hit)], "uncertainty": [unc],
+        "uncertainty_similarity": [unc_sim],
+    }
+    return _table(s.name, "insession", cols)
+
+
+def _has_neighbour_before(
+    xy: np.ndarray, queries: np.ndarray, sizes: np.ndarray, radius: float
+) -> np.ndarray:
+    """For each query, whether some scan among the first `sizes` lies within `radius`."""
+    hits = cKDTree(xy).query_ball_point(xy[queries], r=radius)
+    return np.array([bool(h) and min(h) < n for h, n in zip(hits, sizes, strict=True)], bool)
+
+
+# --------------------------------------------------------------------------- summaries
+def summarize(table: QueryTable, ks: tuple[int, ...] = RECALL_KS) -> dict[str, float | int]:
+    """The numbers of metrics.json from a per-query table alone.
+
+    Recall@K: per (database run, query run) pair over the queries with a true match, then
+    averaged over pairs with equal weight (in-session: one pair, so correct revisits / revisits).
+    Recall@1% uses each row's max(round(num_database / 100), 1). Uncertainty metrics pool every
+    row; they are given for the native uncertainty (plain keys) and the similarity one
+    (`_similarity` suffix).
+    """
+    out: dict[str, float | int] = {
+        "num_queries": len(table),
+        "num_pairs": int(len(np.unique(table.pair_ids()))),
+    }
+    matched = table.has_true_match
+    pair = table.pair_ids()[matched]
+    rank = table.first_correct_rank[matched]
+    num_pairs_matched = len(np.unique(pair))
+    nan = float("nan")
+
+    def pair_mean(hit: np.ndarray) -> float:
+        if num_pairs_matched == 0:
+            return nan
+        _, inv = np.unique(pair, return_inverse=True)
+        per_pair = np.bincount(inv, weights=hit.astype(np.float64)) / np.bincount(inv)
+        return float(100.0 * per_pair.mean())
+
+    for k in ks:
+        out[f"recall@{k}"] = pair_mean((rank >= 0) & (rank < k))
+    k1 = np.array([metrics.recall_at_one_percent_k(int(n)) for n in table.num_database[matched]],
+                  np.int64)
+    out["recall@1%"] = pair_mean((rank >= 0) & (rank < k1))
+    for suffix, u in (("", table.uncertainty), ("_similarity", table.uncertainty_similarity)):
+        if len(table) == 0:
+            values = dict.fromkeys(("auroc", "auer", "auer_released", "aupr", "fpr@95tpr"), nan)
+        else:
+            values = metrics.uncertainty_metrics(table.correct, u)
+            values["fpr@95tpr"] = values.pop("fpr_at_95tpr")
+        for key, value in values.items():
+            out[f"{key}{suffix}"] = value
+        split = metrics.error_type_split(table.correct, table.has_true_match, u)
+        for key, value in split.items():
+            if key.startswith("num_"):
+                out[key] = value
+            else:
+                out[f"{key}{suffix}"] = value
+    return out
