@@ -1,0 +1,38 @@
+"""`ualpr train`: train a network on a benchmark folder's training tuples.
+
+Single process: `ualpr train --config configs/train/minkloc3d_smoke.yaml --data DIR --out RUN`.
+Several processes (DDP): `torchrun --nproc-per-node 2 -m ualpr train ...` (same arguments).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train", help="train a place-recognition network",
+        description="Train a network (config: configs/train/*.yaml) on DIR's training tuples. "
+                    "Writes RUN_DIR/config.yaml, checkpoints/epoch_NNN.pt, metrics.csv, model.pt.",
+    )
+    p.add_argument("--config", required=True, help="training config (YAML)")
+    p.add_argument("--data", required=True, metavar="DIR",
+                   help="benchmark folder holding training_queries_<name>.pickle")
+    p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder to write")
+    p.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None,
+                   help="override the config's device (auto: CUDA when available)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in RUN_DIR from its last checkpoint")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ualpr.training.trainer import train_from_files
+
+    final = train_from_files(args.config, args.data, args.out, seed=args.seed,
+                             device=args.device, resume=args.resume,
+                             progress=not args.no_progress)
+    print(f"trained weights: {final}")
+    return 0

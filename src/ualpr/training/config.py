@@ -1,0 +1,120 @@
+"""The training configuration: a YAML file validated by pydantic, errors on one line.
+
+Unknown keys are refused (`extra='forbid'`), so a typo never silently falls back to a default.
+The resolved configuration (CLI overrides applied) is saved as `RUN_DIR/config.yaml`; it is itself
+a valid `--config`, and `load_trained_model` rebuilds the network from it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from ualpr.errors import ConfigError
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class DataConfig(_Strict):
+    """Which training set of the benchmark folder to train on."""
+
+    training_set: str = Field(
+        description="name -> DIR/training_queries_<name>.pickle, or a .pickle path relative to DIR"
+    )
+    root: str | None = Field(None, description="folder the tuples' paths start from (rel. to DIR)")
+    cache: bool = True
+    num_workers: int = Field(0, ge=0)
+
+
+class ModelConfig(_Strict):
+    name: str
+    kwargs: dict[str, Any] = Field(default_factory=dict)
+
+
+class OptimConfig(_Strict):
+    epochs: int = Field(ge=1)
+    batch_size: int = Field(16, ge=4)
+    batch_size_limit: int | None = Field(None, ge=4, description="None: no batch expansion")
+    batch_expansion_rate: float = Field(1.4, gt=1.0)
+    batch_expansion_threshold: float = Field(0.7, ge=0.0, le=1.0)
+    lr: float = Field(gt=0.0)
+    weight_decay: float = Field(0.0, ge=0.0)
+    milestones: list[int] = Field(default_factory=list)
+    gamma: float = Field(0.1, gt=0.0)
+
+    @model_validator(mode="after")
+    def _check(self) -> OptimConfig:
+        if self.batch_size_limit is not None and self.batch_size_limit < self.batch_size:
+            raise ValueError("batch_size_limit must be >= batch_size")
+        return self
+
+
+class LossConfig(_Strict):
+    name: Literal["batch_hard_triplet"] = "batch_hard_triplet"
+    margin: float = Field(0.2, gt=0.0)
+    swap: bool = True
+
+
+class AugmentationConfig(_Strict):
+    enabled: bool = True
+    jitter_sigma: float = Field(0.001, ge=0.0)
+    jitter_clip: float = Field(0.002, ge=0.0)
+    remove_points_max: float = Field(0.1, ge=0.0, lt=1.0)
+    translation_sigma: float = Field(0.01, ge=0.0)
+    block_removal_p: float = Field(0.4, ge=0.0, le=1.0)
+    rotation_deg: float = Field(5.0, ge=0.0, le=180.0)
+    flip_p: float = Field(0.25, ge=0.0, le=0.5)
+
+
+class TrainConfig(_Strict):
+    seed: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    data: DataConfig
+    model: ModelConfig
+    train: OptimConfig
+    loss: LossConfig = Field(default_factory=LossConfig)
+    augmentation: AugmentationConfig = Field(default_factory=AugmentationConfig)
+    keep_checkpoints: int | None = Field(
+        3, ge=1, description="keep the last N epoch checkpoints; None keeps all"
+    )
+    tensorboard: bool = Field(True, description="also log to TensorBoard if it is installed")
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+def _first_error(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    where = ".".join(str(p) for p in err["loc"]) or "(top level)"
+    if err["type"] == "extra_forbidden":
+        return f"unknown key {where!r}"
+    if err["type"] == "missing":
+        return f"missing key {where!r}"
+    return f"key {where!r}: {err['msg']}"
+
+
+def parse_config(data: Any, source: str = "<config>") -> TrainConfig:
+    """Validate a mapping; a problem becomes one ConfigError naming `source` and the key."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping at the top level")
+    try:
+        return TrainConfig.model_validate(data)
+    except ValidationError as exc:
+        more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
+        raise ConfigError(f"{source}: {_first_error(exc)}{more}") from None
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {str(exc).splitlines()[0]}") from None
+    return parse_config(data, str(path))
