@@ -1,0 +1,258 @@
+"""Sparse convolutions and pooling as functions of `SparseTensor`s.
+
+Two kernels compute a convolution from a `KernelMap`:
+
+* ``pairs``: gather the input rows of all (input, output, offset) pairs with one
+  ``index_select``, multiply each offset's block by its weight (one ``mm`` per offset, written
+  into one buffer), scatter-add into the output with one ``index_add_``. Work is proportional to
+  the number of real neighbours, the right choice for sparse surfaces and wide channels.
+* ``im2col``: gather a dense (n_out, K * C_in) matrix (missing neighbours read a zero row) and
+  do one matmul. It wastes work on empty offsets but is fastest when K * C_in is small, e.g. the
+  first convolution (C_in = 1, K = 125).
+
+Both are autograd Functions with hand-written backward passes: autograd's backward of a
+gather is a scatter that PyTorch would run per call; ours reuses the gathered gradient for the
+weight and input gradients and never materialises index_put.
+
+Weights are (K, C_in, C_out), K the kernel volume, in the offset order of `kernel_map`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import torch
+from torch import Tensor
+from torch.autograd import Function
+
+from ualpr.sparse.kernel_map import (
+    KernelMap,
+    Size3,
+    as_size3,
+    downsample_coords,
+    downsample_map,
+    lookup_map,
+    submanifold_map,
+)
+from ualpr.sparse.tensor import CoordinateSet, SparseTensor
+
+Algorithm = Literal["auto", "pairs", "im2col"]
+
+#: `auto` uses im2col when K * C_in is at most this (the first layer of MinkLoc3D: 125 x 1).
+IM2COL_MAX_COLUMNS = 160
+
+
+class _PairConv(Function):
+    @staticmethod
+    def forward(ctx: Any, feats: Tensor, weight: Tensor, km: KernelMap, transpose: bool) -> Tensor:
+        in_rows, out_rows, bounds = km.pairs(transpose)
+        n_out = km.n_in if transpose else km.n_out
+        c_out = weight.shape[2]
+        feats = feats.contiguous()
+        ident = km.identity
+        out = feats @ weight[ident] if ident >= 0 else feats.new_zeros(n_out, c_out)
+        xg = None
+        if bounds:
+            xg = feats.index_select(0, in_rows)
+            yg = feats.new_empty(xg.shape[0], c_out)
+            for k, s, e in bounds:
+                torch.mm(xg[s:e], weight[k], out=yg[s:e])
+            out.index_add_(0, out_rows, yg)
+        ctx.km, ctx.transpose, ctx.xg = km, transpose, xg
+        ctx.save_for_backward(feats, weight)
+        return out
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, None, None]:
+        feats, weight = ctx.saved_tensors
+        km, xg = ctx.km, ctx.xg
+        in_rows, out_rows, bounds = km.pairs(ctx.transpose)
+        grad = grad.contiguous()
+        need_x = ctx.needs_input_grad[0]
+        g_w = torch.zeros_like(weight)
+        g_x = None
+        if km.identity >= 0:
+            torch.mm(feats.t(), grad, out=g_w[km.identity])
+            if need_x:
+                g_x = grad @ weight[km.identity].t()
+        elif need_x:
+            g_x = feats.new_zeros(feats.shape)
+        if bounds:
+            gg = grad.index_select(0, out_rows)
+            for k, s, e in bounds:
+                torch.mm(xg[s:e].t(), gg[s:e], out=g_w[k])
+            if need_x:
+                buf = feats.new_empty(gg.shape[0], feats.shape[1])
+                for k, s, e in bounds:
+                    torch.mm(gg[s:e], weight[k].t(), out=buf[s:e])
+                g_x.index_add_(0, in_rows, buf)
+        ctx.xg = None
+        return g_x, g_w, None, None
+
+
+class _Im2colConv(Function):
+    @staticmethod
+    def forward(ctx: Any, feats: Tensor, weight: Tensor, table: Tensor) -> Tensor:
+        n_in, c_in = feats.shape
+        k, _, c_out = weight.shape
+        padded = torch.cat([feats, feats.new_zeros(1, c_in)])
+        col = padded.index_select(0, table.reshape(-1)).view(table.shape[0], k * c_in)
+        out = col @ weight.reshape(k * c_in, c_out)
+        ctx.n_in = n_in
+        ctx.save_for_backward(col, weight, table)
+        return out
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, None]:
+        col, weight, table = ctx.saved_tensors
+        k, c_in, c_out = weight.shape
+        grad = grad.contiguous()
+        g_w = (col.t() @ grad).view(k, c_in, c_out)
+        g_x = None
+        if ctx.needs_input_grad[0]:
+            g_col = (grad @ weight.reshape(k * c_in, c_out).t()).view(-1, c_in)
+            g_pad = grad.new_zeros(ctx.n_in + 1, c_in)
+            g_pad.index_add_(0, table.reshape(-1), g_col)
+            g_x = g_pad[: ctx.n_in]
+        return g_x, g_w, None
+
+
+def apply_kernel_map(
+    feats: Tensor,
+    weight: Tensor,
+    km: KernelMap,
+    transpose: bool = False,
+    algorithm: Algorithm = "auto",
+) -> Tensor:
+    """out[o] = sum over pairs (i, o, k) of feats[i] @ weight[k]; with `transpose`, i and o swap."""
+    if algorithm == "auto":
+        algorithm = "im2col" if weight.shape[0] * weight.shape[1] <= IM2COL_MAX_COLUMNS else "pairs"
+    if algorithm == "im2col":
+        return _Im2colConv.apply(feats, weight, km.im2col_table(transpose))
+    if algorithm != "pairs":
+        raise ValueError(f"unknown algorithm {algorithm!r}")
+    return _PairConv.apply(feats, weight, km, transpose)
+
+
+def _check_weight(x: SparseTensor, weight: Tensor, kvol: int) -> None:
+    if weight.ndim != 3 or weight.shape[0] != kvol or weight.shape[1] != x.feats.shape[1]:
+        raise ValueError(
+            f"weight must be (K={kvol}, C_in={x.feats.shape[1]}, C_out), got {tuple(weight.shape)}"
+        )
+
+
+def strided_coords(x: SparseTensor, stride: int | tuple[int, ...]) -> CoordinateSet:
+    """The (cached) coordinate set of `x` downsampled by `stride` (floor(c / s) * s)."""
+    st = as_size3(stride)
+    return x.cache.derived(("down", x.cset.uid, st), lambda: downsample_coords(x.cset, st))
+
+
+def conv_map(x: SparseTensor, kernel_size: Size3, stride: Size3) -> tuple[KernelMap, CoordinateSet]:
+    """The (cached) kernel map and output coordinates of a convolution of `x`."""
+    cs = x.cset
+    if stride == (1, 1, 1):
+        km = x.cache.kernel_map(("sub", cs.uid, kernel_size),
+                                lambda: submanifold_map(cs, kernel_size))
+        return km, cs
+    out = strided_coords(x, stride)
+    km = x.cache.kernel_map(("down", cs.uid, kernel_size, stride),
+                            lambda: downsample_map(cs, out, kernel_size, stride))
+    return km, out
+
+
+def conv3d(
+    x: SparseTensor,
+    weight: Tensor,
+    kernel_size: int | tuple[int, ...],
+    stride: int | tuple[int, ...] = 1,
+    bias: Tensor | None = None,
+    algorithm: Algorithm = "auto",
+) -> SparseTensor:
+    """Sparse convolution. Stride 1: submanifold (outputs on the input voxels). Stride s: outputs
+    on floor(c / (s * x.stride)) * (s * x.stride), MinkowskiEngine's strided coordinates."""
+    ks, st = as_size3(kernel_size), as_size3(stride)
+    kvol = ks[0] * ks[1] * ks[2]
+    _check_weight(x, weight, kvol)
+    if kvol == 1 and st == (1, 1, 1):
+        out = x.feats @ weight[0]
+        cs = x.cset
+    else:
+        km, cs = conv_map(x, ks, st)
+        out = apply_kernel_map(x.feats, weight, km, False, algorithm)
+    if bias is not None:
+        out = out + bias
+    return SparseTensor(out, cs, x.cache)
+
+
+def transpose_map(x: SparseTensor, target: CoordinateSet, kernel_size: Size3,
+                  stride: Size3) -> KernelMap:
+    """The (cached) map of a strided convolution from `target` onto `x`'s voxels."""
+    cache = x.cache
+    derived = cache.derived(("down", target.uid, stride), lambda: downsample_coords(target, stride))
+    if derived is x.cset:  # x lives on the strided coordinates of target: reuse the forward map
+        return cache.kernel_map(("down", target.uid, kernel_size, stride),
+                                lambda: downsample_map(target, x.cset, kernel_size, stride))
+    return cache.kernel_map(("pair", x.cset.uid, target.uid, kernel_size),
+                            lambda: lookup_map(x.cset, target, kernel_size, target.stride))
+
+
+def conv_transpose3d(
+    x: SparseTensor,
+    weight: Tensor,
+    kernel_size: int | tuple[int, ...],
+    stride: int | tuple[int, ...],
+    target: SparseTensor | CoordinateSet | None = None,
+    bias: Tensor | None = None,
+    algorithm: Algorithm = "auto",
+) -> SparseTensor:
+    """Transposed convolution onto finer coordinates: out[p] += x[q] @ weight[k] for every pair
+    (p, q, k) of the strided convolution from the fine voxels p onto the coarse voxels q.
+
+    `target` defaults to the first coordinate set of stride x.stride / stride in the cache (the
+    tensor that was downsampled), as MinkowskiEngine does.
+    """
+    ks, st = as_size3(kernel_size), as_size3(stride)
+    if len(set(st)) != 1 or x.stride % st[0]:
+        raise ValueError(f"cannot upsample a stride-{x.stride} tensor by {stride}")
+    if target is None:
+        tcs = x.cache.at_stride(x.stride // st[0])
+    else:
+        tcs = target.cset if isinstance(target, SparseTensor) else target
+        if tcs.stride * st[0] != x.stride:
+            raise ValueError(f"target stride {tcs.stride} x {st[0]} != input stride {x.stride}")
+    _check_weight(x, weight, ks[0] * ks[1] * ks[2])
+    km = transpose_map(x, tcs, ks, st)
+    out = apply_kernel_map(x.feats, weight, km, True, algorithm)
+    if bias is not None:
+        out = out + bias
+    return SparseTensor(out, tcs, x.cache)
+
+
+def global_sum_pool(x: SparseTensor) -> Tensor:
+    """(B, C) sum of features per cloud (index_add_ over the batch index)."""
+    out = x.feats.new_zeros(x.batch_size, x.feats.shape[1])
+    return out.index_add(0, x.batch_index(), x.feats)
+
+
+def voxel_counts(x: SparseTensor) -> Tensor:
+    """(B,) number of voxels per cloud."""
+    return torch.bincount(x.batch_index(), minlength=x.batch_size)
+
+
+def global_avg_pool(x: SparseTensor) -> Tensor:
+    """(B, C) mean of features per cloud; a cloud without voxels gives zeros."""
+    n = voxel_counts(x).clamp(min=1).to(x.feats.dtype)
+    return global_sum_pool(x) / n[:, None]
+
+
+def global_max_pool(x: SparseTensor) -> Tensor:
+    """(B, C) maximum of features per cloud."""
+    idx = x.batch_index()[:, None].expand_as(x.feats)
+    out = x.feats.new_full((x.batch_size, x.feats.shape[1]), float("-inf"))
+    return out.scatter_reduce(0, idx, x.feats, reduce="amax", include_self=True)
+
+
+def gem_pool(x: SparseTensor, p: Tensor, eps: float = 1e-6) -> Tensor:
+    """Generalised-mean pooling per cloud: (mean of clamp(f, eps) ** p) ** (1 / p)."""
+    powered = x.replace(x.feats.clamp(min=eps).pow(p))
+    return global_avg_pool(powered).pow(1.0 / p)
