@@ -1,0 +1,184 @@
+"""The one interface every uncertainty method implements, and the registry that finds them.
+
+A method turns clouds into `Embeddings` (`embed`) and embeddings into `Matches` (`match`), where
+`Matches.uncertainty` is the method's own score (MLS, STUN variance, member variance, ...) and
+`Matches.similarity_uncertainty` is -(mean) cosine similarity of the predicted match, so both can
+be compared on the same queries. A subclass that sets `name` registers itself; `ualpr.methods`
+imports every module of this package on first lookup, so adding a method is one file plus one
+config under `configs/methods/`, with no list to edit and no `if method == ...` anywhere.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from ualpr.embeddings import Embeddings, Matches
+from ualpr.errors import ConfigError
+
+_REGISTRY: dict[str, type[Method]] = {}
+
+
+def parse_options(cls: type, values: Mapping[str, Any] | None, where: str) -> Any:
+    """Build dataclass `cls` from a config mapping; unknown keys are an error that names them.
+
+    Typos in a config must not silently fall back to a default (a dropout rate of 0.5 that was
+    meant to be 0.1 would still 'work').
+    """
+    values = dict(values or {})
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown option(s) {', '.join(unknown)} (known: {', '.join(sorted(known))})"
+        )
+    try:
+        return cls(**values)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+@dataclass
+class TrainRequest:
+    """What `ualpr train --method NAME` passes to a method's `train_runs`.
+
+    `config` is the base-network training config (engineer E's format) or None for the
+    method's defaults; `method_train` is the `train:` section of the method config; `teacher` is
+    a trained standard run for methods that start from one (PPE, STUN); `member` restricts an
+    ensemble to one member so a cluster can train members as separate jobs.
+    """
+
+    data: Path
+    out: Path
+    config: Path | None = None
+    method_train: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    teacher: Path | None = None
+    member: int | None = None
+    seed: int | None = None  # None: the training config's seed (PPE / STUN: 0)
+    resume: bool = False
+    device: str | None = None  # None: the config's (auto = CUDA when available)
+    progress: bool = True
+
+
+class Method(ABC):
+    """A set of member networks (M >= 1) run for `passes` forward passes each, plus a matcher.
+
+    Every member is an `nn.Module` following the model contract (`forward(clouds (B, P, 3))`);
+    probabilistic members return `(mean, variance)` instead of one tensor. Members that expose
+    `prepare(clouds)` / `forward_prepared(x)` share one quantisation and its kernel maps per batch
+    (see `ualpr.methods.embedding`).
+    """
+
+    name: ClassVar[str] = ""
+    Options: ClassVar[type] = type(None)  # the dataclass of test-time options (config `options:`)
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.name:
+            if cls.name in _REGISTRY and _REGISTRY[cls.name] is not cls:
+                raise RuntimeError(f"method name {cls.name!r} registered twice")
+            _REGISTRY[cls.name] = cls
+
+    def __init__(
+        self,
+        members: Sequence[nn.Module],
+        *,
+        passes: int = 1,
+        seed: int = 0,
+        batch_size: int = 16,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        if not members:
+            raise ConfigError(f"method {self.name!r} needs at least one network")
+        if passes < 1:
+            raise ConfigError(f"method {self.name!r}: passes must be >= 1, got {passes}")
+        self.device = torch.device(device)
+        self.members = [m.to(self.device).eval() for m in members]
+        self.passes = passes
+        self.seed = seed
+        self.batch_size = batch_size
+
+    # ------------------------------------------------------------------ the interface
+    @property
+    def stochastic(self) -> bool:
+        """Whether embedding runs dropout at test time (only MC Dropout)."""
+        return False
+
+    def embed(self, clouds: torch.Tensor) -> Embeddings:
+        """Descriptors (members x passes, N, L) of clouds (N, P, 3), in batches of `batch_size`."""
+        from ualpr.methods.embedding import embed_clouds
+
+        return embed_clouds(
+            self.members, clouds, passes=self.passes, stochastic=self.stochastic,
+            seed=self.seed, batch_size=self.batch_size, device=self.device,
+        )
+
+    def embed_paths(
+        self, root: str | Path, paths: Sequence[str], cache_dir: str | Path | None = None,
+    ) -> Embeddings:
+        """Descriptors of the submaps `paths` under `root`, cached per member under `cache_dir`."""
+        from ualpr.methods.embedding import embed_paths
+
+        return embed_paths(
+            self.members, root, paths, passes=self.passes, stochastic=self.stochastic,
+            seed=self.seed, batch_size=self.batch_size, device=self.device, cache_dir=cache_dir,
+        )
+
+    @abstractmethod
+    def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
+        """Top-k database entries for every query, with native and similarity-based uncertainty."""
+
+    # ------------------------------------------------------------------ building and training
+    @classmethod
+    @abstractmethod
+    def from_runs(
+        cls, runs: Sequence[Path], options: Mapping[str, Any] | None = None,
+        device: str | torch.device = "cpu",
+    ) -> Method:
+        """The method ready to evaluate, from the run folder(s) `ualpr train --method` wrote."""
+
+    @classmethod
+    @abstractmethod
+    def train_runs(cls, request: TrainRequest) -> list[Path]:
+        """Train what the method needs; return the run folder(s) `from_runs` takes."""
+
+
+def method_class(name: str) -> type[Method]:
+    """The registered method called `name`."""
+    _discover()
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ConfigError(
+            f"unknown method {name!r} (known: {', '.join(sorted(_REGISTRY))})"
+        ) from None
+
+
+def method_names() -> list[str]:
+    _discover()
+    return sorted(_REGISTRY)
+
+
+_DISCOVERED = False
+
+
+def _discover() -> None:
+    """Import every module of `ualpr.methods` once, so each method file registers its class."""
+    global _DISCOVERED
+    if _DISCOVERED:
+        return
+    import importlib
+    import pkgutil
+
+    import ualpr.methods as pkg
+
+    for info in pkgutil.iter_modules(pkg.__path__):
+        importlib.import_module(f"{pkg.__name__}.{info.name}")
+    _DISCOVERED = True

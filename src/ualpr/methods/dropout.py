@@ -1,0 +1,93 @@
+"""MC Dropout: a network trained with dropout, run M times at test time with dropout on.
+
+Only the dropout modules are stochastic during the passes; batch norm stays in eval mode with
+its running statistics (`embedding.mc_dropout`). The M passes share one quantisation and kernel
+maps per batch. Ranking is by the mean over passes of the cosine similarity; U is -(mean top-1
+similarity) (the paper's) or the variance over passes of that similarity.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from torch import nn
+
+from ualpr.embeddings import Embeddings, Matches
+from ualpr.errors import ConfigError
+from ualpr.evaluation.retrieval import mean_cosine_match
+from ualpr.methods.base import Method, TrainRequest, parse_options
+from ualpr.methods.embedding import _DROPOUT_TYPES
+from ualpr.methods.runs import load_network, single_run, train_network
+
+
+@dataclass
+class DropoutOptions:
+    passes: int = 5
+    uncertainty: Literal["similarity", "variance"] = "similarity"
+    seed: int = 0
+    batch_size: int = 16
+
+    def __post_init__(self) -> None:
+        if self.uncertainty not in ("similarity", "variance"):
+            raise ValueError(f"uncertainty must be 'similarity' or 'variance', "
+                             f"got {self.uncertainty!r}")
+        if self.passes < 1:
+            raise ValueError(f"passes must be >= 1, got {self.passes}")
+
+
+@dataclass
+class DropoutTrainOptions:
+    p: float = 0.5  # the paper's rate, after the stride-8 lateral 1x1 convolution
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.p < 1.0:
+            raise ValueError(f"dropout p must be in (0, 1), got {self.p}")
+
+
+def dropout_modules(net: nn.Module) -> list[nn.Module]:
+    """The dropout modules of a network that actually drop something (p > 0)."""
+    return [m for m in net.modules() if isinstance(m, _DROPOUT_TYPES) and m.p > 0]
+
+
+class MCDropout(Method):
+    """M stochastic passes of one dropout network."""
+
+    name = "dropout"
+    Options = DropoutOptions
+
+    def __init__(self, members: Sequence[nn.Module], *, uncertainty: str = "similarity",
+                 **kwargs: Any) -> None:
+        super().__init__(members, **kwargs)
+        for net in self.members:
+            if not dropout_modules(net):
+                raise ConfigError("MC Dropout needs a network trained with dropout (p > 0); "
+                                  "train one with `ualpr train --method dropout`")
+        self.uncertainty = uncertainty
+
+    @property
+    def stochastic(self) -> bool:
+        return True
+
+    def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
+        return mean_cosine_match(query, database, k, uncertainty=self.uncertainty)
+
+    @classmethod
+    def from_runs(
+        cls, runs: Sequence[Path], options: Mapping[str, Any] | None = None,
+        device: str | torch.device = "cpu",
+    ) -> MCDropout:
+        opts = parse_options(DropoutOptions, options, f"method {cls.name!r} options")
+        return cls([load_network(single_run(cls.name, runs))], passes=opts.passes,
+                   seed=opts.seed, batch_size=opts.batch_size, uncertainty=opts.uncertainty,
+                   device=device)
+
+    @classmethod
+    def train_runs(cls, request: TrainRequest) -> list[Path]:
+        opts = parse_options(DropoutTrainOptions, request.method_train,
+                             f"method {cls.name!r} train")
+        return [train_network(request, request.out,
+                              model_overrides={"dropout": opts.p})]

@@ -1,0 +1,98 @@
+"""Deep Ensembles: M independently trained networks, mean cosine ranking.
+
+Members differ in their seed, hence in initial weights and in the order the training data is
+drawn. Each member is its own run folder (`<out>/member_<i>`), trained and resumed on its own
+(`ualpr train --method ensemble --member i`), so a cluster can train them as separate jobs. At
+test time the members share one quantisation and kernel maps per batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from torch import nn
+
+from ualpr.embeddings import Embeddings, Matches
+from ualpr.errors import ConfigError, UalprError
+from ualpr.evaluation.retrieval import mean_cosine_match
+from ualpr.methods.base import Method, TrainRequest, parse_options
+from ualpr.methods.runs import load_network, train_network
+
+SEED_STRIDE = 1000  # member i trains with seed + 1000 i: far apart, and readable in logs
+
+
+@dataclass
+class EnsembleOptions:
+    uncertainty: Literal["similarity", "variance"] = "similarity"
+    batch_size: int = 16
+
+    def __post_init__(self) -> None:
+        if self.uncertainty not in ("similarity", "variance"):
+            raise ValueError(f"uncertainty must be 'similarity' or 'variance', "
+                             f"got {self.uncertainty!r}")
+
+
+@dataclass
+class EnsembleTrainOptions:
+    members: int = 5
+
+    def __post_init__(self) -> None:
+        if self.members < 1:
+            raise ValueError(f"members must be >= 1, got {self.members}")
+
+
+def member_dir(out: Path, index: int) -> Path:
+    return Path(out) / f"member_{index}"
+
+
+def member_runs(runs: Sequence[Path]) -> list[Path]:
+    """Run folders as given, where a folder holding `member_<i>` folders stands for all of them."""
+    found: list[Path] = []
+    for run in map(Path, runs):
+        members = sorted(run.glob("member_*"), key=lambda p: (len(p.name), p.name))
+        members = [m for m in members if m.is_dir()]
+        found.extend(members or [run])
+    return found
+
+
+class Ensemble(Method):
+    """M networks, one pass each."""
+
+    name = "ensemble"
+    Options = EnsembleOptions
+
+    def __init__(self, members: Sequence[nn.Module], *, uncertainty: str = "similarity",
+                 **kwargs: Any) -> None:
+        super().__init__(members, **kwargs)
+        if uncertainty == "variance" and len(self.members) < 2:
+            raise ConfigError("ensemble uncertainty 'variance' needs at least 2 members")
+        self.uncertainty = uncertainty
+
+    def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
+        return mean_cosine_match(query, database, k, uncertainty=self.uncertainty)
+
+    @classmethod
+    def from_runs(
+        cls, runs: Sequence[Path], options: Mapping[str, Any] | None = None,
+        device: str | torch.device = "cpu",
+    ) -> Ensemble:
+        opts = parse_options(EnsembleOptions, options, f"method {cls.name!r} options")
+        paths = member_runs(runs)
+        if not paths:
+            raise UalprError("ensemble: no member run folders given")
+        return cls([load_network(p) for p in paths], uncertainty=opts.uncertainty,
+                   batch_size=opts.batch_size, device=device)
+
+    @classmethod
+    def train_runs(cls, request: TrainRequest) -> list[Path]:
+        opts = parse_options(EnsembleTrainOptions, request.method_train,
+                             f"method {cls.name!r} train")
+        if request.member is not None and not 0 <= request.member < opts.members:
+            raise ConfigError(f"--member {request.member} is outside 0..{opts.members - 1}")
+        todo = range(opts.members) if request.member is None else [request.member]
+        return [train_network(request, member_dir(request.out, i), seed_offset=SEED_STRIDE * i)
+                for i in todo]

@@ -1,0 +1,115 @@
+"""Run folders as methods see them: load a trained network, train one, record what a run is.
+
+A standard, dropout or ensemble-member run is engineer E's training run folder (config,
+checkpoints, `load_trained_model`). PPE and STUN runs add a `method.json` naming the method and
+the teacher run they were trained from, next to their own weights.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from torch import nn
+
+from ualpr.errors import ConfigError, UalprError
+from ualpr.fileio import write_text_atomic
+
+METHOD_JSON = "method.json"
+
+
+@dataclass
+class NoTrainOptions:
+    """The `train:` section of a method that trains a plain network (no options of its own)."""
+
+
+def single_run(name: str, runs: Sequence[Path]) -> Path:
+    if len(runs) != 1:
+        raise ConfigError(f"method {name!r} takes exactly one run folder, got {len(runs)}")
+    return Path(runs[0])
+
+
+def load_network(run: str | Path) -> nn.Module:
+    """The trained network of a standard training run, in eval mode, on the CPU."""
+    from ualpr.training import load_trained_model
+
+    run = Path(run)
+    if not run.is_dir():
+        raise UalprError(f"{run}: run folder not found")
+    return load_trained_model(run, device="cpu").eval()
+
+
+def train_network(
+    request: Any, out: Path, seed_offset: int = 0,
+    model_overrides: Mapping[str, Any] | None = None,
+) -> Path:
+    """Train one base network with the standard trainer into `out`; return `out`.
+
+    The base config is `request.config` with the seed (`request.seed`, else the config's, plus
+    `seed_offset`) and the device replaced, and
+    `model_overrides` merged into `model.kwargs` (a dropout rate). With `request.resume`, a run
+    that has begun continues and one that has not starts, so `--resume` can be given to every
+    ensemble member job alike.
+    """
+    from ualpr.training import load_config, train
+    from ualpr.training.checkpoints import CONFIG_NAME
+
+    if request.config is None:
+        raise ConfigError("this method trains a network: pass --config (a training config)")
+    cfg = load_config(request.config)
+    kwargs = {**cfg.model.kwargs, **dict(model_overrides or {})}
+    seed = (cfg.seed if request.seed is None else request.seed) + seed_offset
+    update: dict[str, Any] = {"seed": seed,
+                              "model": cfg.model.model_copy(update={"kwargs": kwargs})}
+    if request.device is not None:
+        update["device"] = request.device
+    cfg = cfg.model_copy(update=update)
+    out = Path(out)
+    resume = bool(request.resume) and (out / CONFIG_NAME).is_file()
+    train(cfg, request.data, out, resume=resume, progress=request.progress)
+    return out
+
+
+def write_method_json(run: Path, record: Mapping[str, Any]) -> None:
+    write_text_atomic(run / METHOD_JSON, json.dumps(dict(record), indent=2, sort_keys=True) + "\n")
+
+
+def read_method_json(run: Path, expected: str) -> dict[str, Any]:
+    """The record of a PPE / STUN run; an error that says what the folder is when it is not one."""
+    path = Path(run) / METHOD_JSON
+    if not path.is_file():
+        raise UalprError(f"{run}: not a {expected!r} run (no {METHOD_JSON}); train one with "
+                         f"`ualpr train --method {expected} --teacher RUN ...`")
+    record = json.loads(path.read_text())
+    if record.get("method") != expected:
+        raise UalprError(f"{run}: a {record.get('method')!r} run, not a {expected!r} run")
+    return record
+
+
+def find_training_set(data: str | Path) -> Any:
+    """The training tuples of a benchmark folder (`training_queries_<name>.pickle`)."""
+    from ualpr.data.sets import load_training_set
+
+    data = Path(data)
+    if data.is_file():
+        return load_training_set(data)
+    found = sorted(data.glob("training_queries_*.pickle"))
+    if not found:
+        raise UalprError(f"{data}: no training_queries_*.pickle (the training tuples) found")
+    if len(found) > 1:
+        raise UalprError(f"{data}: several training pickles ({', '.join(p.name for p in found)});"
+                         " pass the one to use")
+    return load_training_set(found[0])
+
+
+def refuse_to_overwrite(out: Path, resume: bool) -> None:
+    """A method run folder that holds results is continued only with --resume."""
+    if resume or not Path(out).is_dir():
+        return
+    held = [p.name for p in Path(out).iterdir() if p.name != "descriptor_cache"]
+    if held:
+        raise ConfigError(f"--out {out}: already holds a run ({', '.join(sorted(held)[:3])}); "
+                          "pass --resume to continue it or choose another folder")

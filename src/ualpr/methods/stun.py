@@ -1,0 +1,207 @@
+"""STUN (self-teaching uncertainty): a student learns the teacher's descriptor and a variance.
+
+The student is the standard network plus a head sigmoid(Linear(L, L)) on its pooled descriptor,
+initialised from a trained teacher that stays frozen. The loss per cloud is
+sum_d [ (t_d - s_d)^2 / (2 var_d + 1e-6) + 1/2 log var_d ], averaged over the batch: the student
+is allowed a large variance exactly where it cannot follow the teacher. Ranking is by cosine
+similarity of the student's descriptor; U = the mean variance of the query. Paper settings: Adam,
+lr 1e-5, 60 epochs.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ualpr.embeddings import Embeddings, Matches
+from ualpr.errors import ConfigError, UalprError
+from ualpr.evaluation.retrieval import cosine_topk
+from ualpr.methods.base import Method, TrainRequest, parse_options
+from ualpr.methods.embedding import module_fingerprint, prepare_signature
+from ualpr.methods.runs import (
+    find_training_set,
+    load_network,
+    read_method_json,
+    refuse_to_overwrite,
+    single_run,
+    write_method_json,
+)
+
+
+class STUNStudent(nn.Module):
+    """The network plus a sigmoid variance head: `forward(clouds) -> (descriptor, variance)`."""
+
+    def __init__(self, net: nn.Module, dim: int = 256) -> None:
+        super().__init__()
+        self.net = net
+        self.head = nn.Linear(dim, dim)
+
+    def from_descriptor(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return d, torch.sigmoid(self.head(d))
+
+    def forward(self, clouds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.from_descriptor(self.net(clouds))
+
+    def prepare(self, clouds: torch.Tensor) -> Any:
+        return self.net.prepare(clouds)
+
+    def forward_prepared(self, x: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.from_descriptor(self.net.forward_prepared(x))
+
+    def prepare_signature(self) -> Any:
+        """The network's: None (plain forward) when it cannot prepare."""
+        return prepare_signature(self.net)
+
+
+def stun_loss(teacher: torch.Tensor, student: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
+    """sum_d (t - s)^2 / (2 var + 1e-6) + 0.5 log var, averaged over the batch."""
+    per_dim = (teacher - student) ** 2 / (2 * var + 1e-6) + 0.5 * torch.log(var)
+    return per_dim.sum(-1).mean()
+
+
+@dataclass
+class STUNOptions:
+    batch_size: int = 16
+
+
+@dataclass
+class STUNTrainOptions:
+    lr: float = 1e-5
+    epochs: int = 60
+    batch_size: int = 32
+    weight_decay: float = 0.0
+    augment: bool = True  # the teacher run's augmentation, the same clouds to teacher and student
+
+
+class STUN(Method):
+    """Cosine ranking of the student's descriptor; U = mean query variance."""
+
+    name = "stun"
+    Options = STUNOptions
+
+    def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
+        if query.variance is None:
+            raise ValueError("STUN matching needs query embeddings with a variance")
+        indices, scores = cosine_topk(query.mean, database.mean, k)
+        return Matches(indices=indices, scores=scores,
+                       uncertainty=query.variance.mean(dim=(0, 2)),
+                       similarity_uncertainty=-scores[:, 0])
+
+    @classmethod
+    def from_runs(
+        cls, runs: Sequence[Path], options: Mapping[str, Any] | None = None,
+        device: str | torch.device = "cpu",
+    ) -> STUN:
+        opts = parse_options(STUNOptions, options, f"method {cls.name!r} options")
+        return cls([load_student(single_run(cls.name, runs))], batch_size=opts.batch_size,
+                   device=device)
+
+    @classmethod
+    def train_runs(cls, request: TrainRequest) -> list[Path]:
+        opts = parse_options(STUNTrainOptions, request.method_train,
+                             f"method {cls.name!r} train")
+        if request.teacher is None:
+            raise ConfigError("STUN starts its student from a trained standard network: "
+                              "pass --teacher RUN")
+        train_stun(request, opts)
+        return [request.out]
+
+
+def load_student(run: Path) -> STUNStudent:
+    from safetensors.torch import load_file
+
+    record = read_method_json(run, "stun")
+    if not record.get("complete"):
+        raise UalprError(f"{run}: STUN training has not finished; re-run it with --resume")
+    net = load_network(record["teacher"])  # the architecture; weights come from the student
+    student = STUNStudent(net, record["dim"])
+    student.load_state_dict(load_file(str(Path(run) / "student.safetensors")))
+    return student.eval()
+
+
+def _descriptor_dim(net: nn.Module, clouds: torch.Tensor) -> int:
+    with torch.no_grad():
+        return int(net.eval()(clouds[:1]).shape[-1])
+
+
+def train_stun(request: TrainRequest, opts: STUNTrainOptions) -> None:
+    """Distil the frozen teacher into a student with a variance head; resumable per epoch."""
+    from safetensors.torch import save_file
+
+    from ualpr.data.clouds import CloudDataset
+    from ualpr.fileio import atomic_path
+    from ualpr.training import load_config
+    from ualpr.training.augmentation import TrainAugmentation
+    from ualpr.training.checkpoints import CONFIG_NAME
+    from ualpr.training.distributed import resolve_device
+
+    out = Path(request.out)
+    refuse_to_overwrite(out, request.resume)
+    out.mkdir(parents=True, exist_ok=True)
+    teacher_run = Path(request.teacher).resolve()
+    device = resolve_device(request.device or "auto")
+    seed = request.seed or 0
+    teacher = load_network(teacher_run).to(device).eval()
+    augment = TrainAugmentation(load_config(teacher_run / CONFIG_NAME).augmentation, seed)
+    if not opts.augment:
+        augment.cfg = augment.cfg.model_copy(update={"enabled": False})
+    for p in teacher.parameters():
+        p.requires_grad_(False)
+    training = find_training_set(request.data)
+    dataset = CloudDataset(training, cache=True)
+    torch.manual_seed(seed)
+    dim = _descriptor_dim(teacher, dataset[0][0][None].to(device))
+    student = STUNStudent(copy.deepcopy(teacher), dim).to(device)
+    for p in student.parameters():
+        p.requires_grad_(True)
+    optim = torch.optim.Adam(student.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
+    state_path = out / "stun_state.pt"
+    start, log = 0, []
+    if request.resume and state_path.is_file():
+        state = torch.load(state_path, weights_only=True, map_location=device)
+        student.load_state_dict(state["student"])
+        optim.load_state_dict(state["optim"])
+        start, log = int(state["epoch"]), list(_unpack_log(state["log"]))
+    record = {"method": "stun", "teacher": str(teacher_run),
+              "teacher_fingerprint": module_fingerprint(teacher), "dim": dim,
+              "train": asdict(opts), "seed": seed, "complete": False}
+    write_method_json(out, record)
+    for epoch in range(start, opts.epochs):
+        rng = np.random.default_rng([seed, epoch])
+        order = rng.permutation(len(dataset))
+        student.train()
+        losses = []
+        for step, s in enumerate(range(0, len(order), opts.batch_size)):
+            idx = order[s:s + opts.batch_size]
+            if len(idx) < 2:  # batch norm cannot train on a single cloud
+                continue
+            clouds = torch.stack([dataset[int(i)][0] for i in idx])
+            clouds = augment(clouds, epoch, step).to(device)
+            with torch.no_grad():
+                t = teacher(clouds)
+            mu, var = student(clouds)
+            loss = stun_loss(t, mu, var)
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
+            losses.append(float(loss))
+        log.append(float(np.mean(losses)) if losses else float("nan"))
+        with atomic_path(state_path) as tmp:
+            torch.save({"student": student.state_dict(), "optim": optim.state_dict(),
+                        "epoch": epoch + 1, "log": torch.tensor(log)}, tmp)
+    with atomic_path(out / "student.safetensors") as tmp:
+        save_file({k: v.detach().cpu().contiguous() for k, v in student.state_dict().items()},
+                  str(tmp))
+    record.update(complete=True, log=[{"epoch": i + 1, "loss": v} for i, v in enumerate(log)])
+    write_method_json(out, record)
+
+
+def _unpack_log(log: torch.Tensor) -> list[float]:
+    return [float(v) for v in log.reshape(-1)]
