@@ -1,0 +1,214 @@
+"""Raw lidar scans to benchmark submaps, as the PointNetVLAD and MulRan pipelines make them.
+
+Shared by `ualpr generate` (simulated scans) and `ualpr prepare` (real recordings): range limits,
+ground removal, crop, voxel downsampling to at most 4096 points, padding to exactly 4096 by
+resampling, then the PointNetVLAD ([-1, 1]) or the MulRan (centred, metres / 1000) scale.
+Each step is a small pure function of its inputs (randomness only through a passed generator).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+POINTS = 4096
+
+
+def range_mask(points: np.ndarray, min_m: float, max_m: float) -> np.ndarray:
+    """Points whose distance from the sensor lies in (min_m, max_m]."""
+    r = np.linalg.norm(points[:, :3], axis=1)
+    return (r > min_m) & (r <= max_m)
+
+
+def fit_ground_ransac(
+    points: np.ndarray, rng: np.random.Generator, threshold_m: float = 0.2,
+    iterations: int = 64, sample: int = 2048, max_tilt_deg: float = 10.0,
+    sensor_height_m: float | None = None,
+) -> np.ndarray | None:
+    """The ground plane (a, b, c, d) with unit normal pointing up, or None when none is found.
+
+    Planes are proposed from random point triples of a subsample and must be near-horizontal (a
+    wall holds as many points as the ground in a street canyon); the best one is refined by least
+    squares on its inliers. With `sensor_height_m` only points below the sensor are proposed.
+    """
+    xyz = points[:, :3]
+    cand = xyz if sensor_height_m is None else xyz[xyz[:, 2] < -0.5 * sensor_height_m]
+    if len(cand) < 3:
+        return None
+    sub = cand[rng.choice(len(cand), size=min(sample, len(cand)), replace=False)]
+    tri = sub[rng.integers(0, len(sub), (iterations, 3))]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(normal, axis=1)
+    ok = norm > 1e-9
+    normal[ok] /= norm[ok, None]
+    normal[normal[:, 2] < 0] *= -1
+    ok &= normal[:, 2] >= np.cos(np.deg2rad(max_tilt_deg))
+    if not ok.any():
+        return None
+    normal = normal[ok]
+    d = -(normal * tri[ok, 0]).sum(axis=1)
+    inliers = np.abs(sub @ normal.T + d[None]) < threshold_m
+    best = int(np.argmax(inliers.sum(axis=0)))
+    pts = sub[inliers[:, best]]
+    if len(pts) < 3:
+        return np.append(normal[best], d[best])
+    # least squares z = a x + b y + c on the inliers
+    a_mat = np.column_stack([pts[:, 0], pts[:, 1], np.ones(len(pts))])
+    coef, *_ = np.linalg.lstsq(a_mat, pts[:, 2], rcond=None)
+    n = np.array([-coef[0], -coef[1], 1.0])
+    scale = np.linalg.norm(n)
+    return np.append(n / scale, -coef[2] / scale)
+
+
+def remove_ground_ransac(
+    points: np.ndarray, rng: np.random.Generator, threshold_m: float = 0.2,
+    sensor_height_m: float | None = None,
+) -> np.ndarray:
+    """Mask of points kept: those more than `threshold_m` above the RANSAC ground plane."""
+    plane = fit_ground_ransac(points, rng, threshold_m, sensor_height_m=sensor_height_m)
+    if plane is None:
+        return np.ones(len(points), bool)
+    return points[:, :3] @ plane[:3] + plane[3] > threshold_m
+
+
+def remove_ground_height(
+    points: np.ndarray, cell_m: float = 3.0, threshold_m: float = 0.25,
+) -> np.ndarray:
+    """Mask of points kept: those more than `threshold_m` above their cell's lowest point.
+
+    A robust alternative to a single plane on sloped or uneven ground (no randomness).
+    """
+    xyz = points[:, :3]
+    if len(xyz) == 0:
+        return np.zeros(0, bool)
+    ij = np.floor(xyz[:, :2] / cell_m).astype(np.int64)
+    _, cell = np.unique(ij, axis=0, return_inverse=True)
+    cell = cell.ravel()
+    low = np.full(cell.max() + 1, np.inf)
+    np.minimum.at(low, cell, xyz[:, 2])
+    return xyz[:, 2] > low[cell] + threshold_m
+
+
+def voxel_keys(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """An int64 key per point naming its voxel on a grid anchored at the points' minimum."""
+    q = ((points[:, :3] - points[:, :3].min(axis=0)) / voxel_m).astype(np.int64)
+    dims = q.max(axis=0) + 1
+    return (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+
+
+def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Centroid of every occupied voxel (all columns averaged, features included), sorted by key."""
+    if len(points) == 0:
+        return points.copy()
+    _, inverse, counts = np.unique(voxel_keys(points, voxel_m), return_inverse=True,
+                                   return_counts=True)
+    inverse = inverse.ravel()
+    out = np.empty((len(counts), points.shape[1]))
+    for j in range(points.shape[1]):
+        out[:, j] = np.bincount(inverse, weights=points[:, j], minlength=len(counts)) / counts
+    return out
+
+
+def _occupied(points: np.ndarray, voxel_m: float) -> int:
+    return len(np.unique(voxel_keys(points, voxel_m)))
+
+
+def smallest_voxel(
+    points: np.ndarray, n: int = POINTS, start_voxel_m: float = 0.1, steps: int = 3,
+) -> float:
+    """About the smallest voxel size that leaves at most `n` occupied voxels.
+
+    Occupancy of surfaces falls roughly with the voxel size squared, so a few secant steps in
+    log-log space get close, and bisection between the last too-small and fitting sizes refines.
+    """
+    shifted = points[:, :3]
+    voxel, count = start_voxel_m, _occupied(shifted, start_voxel_m)
+    if count <= n:
+        return voxel
+    lo, hi = voxel, None
+    slope = 2.0
+    while hi is None:
+        guess = voxel * (count / n) ** (1.0 / slope) * 1.02
+        c2 = _occupied(shifted, guess)
+        if c2 < count:
+            slope = float(np.clip(np.log(count / c2) / np.log(guess / voxel), 1.0, 3.0))
+        voxel, count = guess, c2
+        if count > n:
+            lo = voxel
+        else:
+            hi = voxel
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        if _occupied(shifted, mid) > n:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+def downsample_to(
+    points: np.ndarray, rng: np.random.Generator, n: int = POINTS, start_voxel_m: float = 0.1,
+) -> np.ndarray:
+    """Exactly `n` points: voxel-downsample (centroids) with about the smallest voxel that leaves
+    at most `n`, then pad by resampling points at random (the MulRan recipe)."""
+    if len(points) == 0:
+        raise ValueError("cannot make a submap from an empty scan")
+    out = voxel_downsample(points, smallest_voxel(points, n, start_voxel_m))
+    if len(out) < n:
+        extra = rng.choice(len(out), size=n - len(out), replace=True)
+        out = np.concatenate([out, out[extra]])
+    return out
+
+
+def normalise_pointnetvlad(points: np.ndarray) -> np.ndarray:
+    """Zero mean, scaled by the largest absolute coordinate into [-1, 1] (PointNetVLAD)."""
+    xyz = points[:, :3] - points[:, :3].mean(axis=0)
+    scale = np.abs(xyz).max()
+    return xyz / scale if scale > 0 else xyz
+
+
+def normalise_mulran(points: np.ndarray) -> np.ndarray:
+    """Centred on the mean and in kilometres (metres / 1000), features kept (MulRan style)."""
+    out = np.array(points, np.float64, copy=True)
+    out[:, :3] -= out[:, :3].mean(axis=0)
+    out[:, :3] /= 1000.0
+    return out
+
+
+@dataclass(frozen=True)
+class SubmapConfig:
+    """The submap recipe: range limits, ground removal, crop, and points per submap."""
+
+    min_range_m: float = 0.1
+    max_range_m: float = 80.0
+    crop_m: float = 25.0
+    ground: Literal["ransac", "height"] = "ransac"
+    ground_threshold_m: float = 0.2
+    sensor_height_m: float | None = 1.9
+    points: int = POINTS
+    min_points: int = 64  # fewer above the ground than this: keep the ground rather than nothing
+
+
+def make_submap(
+    points: np.ndarray, rng: np.random.Generator, config: SubmapConfig = SubmapConfig(),
+) -> np.ndarray:
+    """A scan (N, 3 + features) in the sensor frame to `config.points` points, in metres.
+
+    The MulRan recipe: keep range limits, crop, remove ground, downsample, pad. Cropping before
+    the ground fit only changes which points propose planes, and keeps the fit local.
+    Normalise afterwards with `normalise_pointnetvlad` or `normalise_mulran`.
+    """
+    # range limits and crop together (a point-wise test, so the order does not matter)
+    pts = points[range_mask(points, config.min_range_m, min(config.max_range_m, config.crop_m))]
+    if config.ground == "ransac":
+        keep = remove_ground_ransac(pts, rng, config.ground_threshold_m, config.sensor_height_m)
+    else:
+        keep = remove_ground_height(pts, threshold_m=config.ground_threshold_m)
+    if keep.sum() >= config.min_points:
+        pts = pts[keep]
+    # else: an open field or empty car park; the ground is all there is, keep it
+    if len(pts) == 0:
+        raise ValueError("no points within the crop")
+    return downsample_to(pts, rng, config.points)

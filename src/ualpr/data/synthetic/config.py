@@ -1,0 +1,155 @@
+"""The worlds configuration (`configs/worlds/*.yaml`), validated with one-line errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from ualpr.errors import ConfigError
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SensorSpec(_Strict):
+    """The simulated lidar (see `lidar.LidarConfig`); defaults resemble a 64-beam Ouster."""
+
+    beams: int = Field(64, ge=1)
+    vfov_deg: tuple[float, float] = (-16.6, 16.6)
+    columns: int = Field(1024, ge=8)
+    max_range_m: float = Field(120.0, gt=0)
+    min_range_m: float = Field(0.3, ge=0)
+    mount_height_m: float = Field(1.9, gt=0)
+    range_noise_m: float = Field(0.015, ge=0)
+    dropout: float = Field(0.02, ge=0, le=1)
+    dropout_far: float = Field(0.25, ge=0, le=1)
+
+
+class SubmapSpec(_Strict):
+    """How scans become submaps (see `preprocess.SubmapConfig`)."""
+
+    crop_m: float = Field(25.0, gt=0)
+    min_range_m: float = Field(0.1, ge=0)
+    max_range_m: float = Field(80.0, gt=0)
+    ground: Literal["ransac", "height"] = "ransac"
+    ground_threshold_m: float = Field(0.2, gt=0)
+
+
+class VariationSpec(_Strict):
+    """How repeated drives of one place differ."""
+
+    lane_offset_sd_m: float = Field(0.8, ge=0)
+    lateral_noise_m: float = Field(0.3, ge=0)
+    heading_noise_deg: float = Field(2.0, ge=0)
+    tilt_deg: float = Field(0.6, ge=0, le=2.5)
+    foliage_scale: tuple[float, float] = (0.55, 1.1)
+    construction_per_km: float = Field(0.4, ge=0)
+    weather: dict[Literal["clear", "rain", "fog"], float] = {"clear": 0.6, "rain": 0.25,
+                                                             "fog": 0.15}
+    speed_mps: tuple[float, float] = (6.0, 10.0)
+
+
+class CrossRunSpec(_Strict):
+    """Oxford-style repeated runs of one route; test regions held out from training."""
+
+    runs: int = Field(5, ge=2)
+    reverse_runs: int = Field(1, ge=0)
+    route_m: float = Field(1200.0, gt=0)
+    test_regions: int = Field(2, ge=1)
+    test_region_m: float = Field(150.0, gt=0)
+    buffer_m: float = Field(25.0, ge=0)
+    train_spacing_m: float = Field(5.0, gt=0)
+    test_spacing_m: float = Field(10.0, gt=0)
+    positive_m: float = Field(25.0, gt=0)
+    train_positive_m: float = Field(10.0, gt=0)
+    train_non_negative_m: float = Field(50.0, gt=0)
+
+    @field_validator("reverse_runs")
+    @classmethod
+    def _fewer_reversed(cls, v: int, info) -> int:  # noqa: ANN001
+        runs = info.data.get("runs", 2)
+        if v >= runs:
+            raise ValueError(f"must be smaller than runs ({runs})")
+        return v
+
+
+class InSessionSpec(_Strict):
+    """MulRan-style sequences that revisit earlier stretches after a time gap."""
+
+    train_sequences: int = Field(2, ge=0)
+    test_sequences: int = Field(1, ge=1)
+    pattern: list[Literal["new", "revisit"]] = ["new", "new", "revisit", "new", "revisit"]
+    segment_m: float = Field(600.0, gt=0)
+    spacing_m: float = Field(4.0, gt=0)
+    train_positive_m: float = Field(10.0, gt=0)
+    train_non_negative_m: float = Field(20.0, gt=0)
+    exclude_s: float = Field(90.0, ge=0)
+    revisit_m: float = Field(10.0, gt=0)
+
+    @field_validator("pattern")
+    @classmethod
+    def _starts_new(cls, v: list[str]) -> list[str]:
+        if not v or v[0] != "new":
+            raise ValueError("must start with 'new' (there is nothing to revisit yet)")
+        return v
+
+
+class EnvironmentSpec(_Strict):
+    name: str = Field(pattern=r"^[A-Za-z][A-Za-z0-9_-]*$")
+    style: Literal["oldtown", "suburb", "campus", "riverside"]
+    size_m: tuple[float, float] = (800.0, 800.0)
+    cross_run: CrossRunSpec | None = CrossRunSpec()
+    insession: InSessionSpec | None = None
+
+
+class WorldsConfig(_Strict):
+    seed: int = Field(0, ge=0)
+    sensor: SensorSpec = SensorSpec()
+    submap: SubmapSpec = SubmapSpec()
+    variation: VariationSpec = VariationSpec()
+    environments: list[EnvironmentSpec] = Field(min_length=1)
+
+    @field_validator("environments")
+    @classmethod
+    def _unique_names(cls, v: list[EnvironmentSpec]) -> list[EnvironmentSpec]:
+        names = [e.name for e in v]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"environment names must be unique, repeated: {', '.join(dup)}")
+        return v
+
+
+def _one_line(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    loc = ".".join(str(p) for p in err["loc"])
+    if err["type"] == "extra_forbidden":
+        where = ".".join(str(p) for p in err["loc"][:-1]) or "top level"
+        return f"unknown key {err['loc'][-1]!r} in {where}"
+    if err["type"] == "missing":
+        return f"missing key {loc!r}"
+    return f"{loc}: {err['msg']}"
+
+
+def parse_config(data: object, source: str = "<config>") -> WorldsConfig:
+    """Validate a loaded YAML object; errors name the source and the offending key."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping at the top level")
+    try:
+        return WorldsConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(f"{source}: {_one_line(exc)}") from None
+
+
+def load_config(path: str | Path) -> WorldsConfig:
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {str(exc).splitlines()[0]}") from None
+    return parse_config(data, str(path))
