@@ -18,3 +18,41 @@ def fixtures_dir() -> Path:
     if not (FIXTURES / "pointnetvlad_tiny").is_dir():
         pytest.skip(f"format fixtures not found at {FIXTURES}")
     return FIXTURES.resolve()
+
+
+def make_pointnetvlad_dataset(root: Path, num_runs: int = 3, per_run: int = 6,
+                              seed: int = 0) -> list[str]:
+    """A tiny PointNetVLAD-layout dataset in code: `oxford/<run>/pointcloud_20m/<ts>.bin` plus
+    `pointcloud_locations_20m.csv` per run, submaps every ~12 m along one road. Returns the runs."""
+    import numpy as np
+
+    from ualpr.data.formats import Locations, write_locations_csv, write_pointnetvlad_bin
+
+    rng = np.random.default_rng(seed)
+    runs = []
+    for r in range(num_runs):
+        run = f"oxford/2015-0{r + 1}-01-00-00-00"
+        ts = 1400000000000000 + r * 10**10 + np.arange(per_run) * 2_000_000
+        north = 5735700.0 + 12.0 * np.arange(per_run) + rng.normal(0, 3, per_run)
+        east = 619900.0 + rng.normal(0, 3, per_run)
+        for t in ts:
+            write_pointnetvlad_bin(root / run / "pointcloud_20m" / f"{t}.bin",
+                                   rng.uniform(-1, 1, (4096, 3)))
+        write_locations_csv(root / run / "pointcloud_locations_20m.csv",
+                            Locations(ts.astype(np.int64), north, east))
+        runs.append(run)
+    return runs
+
+
+@pytest.fixture
+def pnv_dataset(tmp_path: Path):
+    """An in-code cross-run benchmark folder: submaps, CSVs and the two evaluation pickles."""
+    from types import SimpleNamespace
+
+    from ualpr.data.build import build_cross_run_set, read_run_folder, write_cross_run_set
+
+    root = tmp_path / "data"
+    runs = make_pointnetvlad_dataset(root)
+    s = build_cross_run_set("toy", root, [read_run_folder(root, r) for r in runs])
+    db, q = write_cross_run_set(s, root)
+    return SimpleNamespace(root=root, runs=runs, set=s, database_pickle=db, query_pickle=q)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import make_pointnetvlad_dataset
 
 from ualpr.data.build import (
     build_cross_run_set,
@@ -22,7 +23,6 @@ from ualpr.data.formats import (
     Locations,
     read_training_pickle,
     write_locations_csv,
-    write_pointnetvlad_bin,
     write_training_pickle,
 )
 from ualpr.data.safe_pickle import safe_load
@@ -30,26 +30,8 @@ from ualpr.data.sets import Submap, load_cross_run_set, load_insession_set
 from ualpr.errors import DataFormatError
 
 
-def make_dataset(root: Path, num_runs: int = 3, per_run: int = 6, seed: int = 0) -> list[str]:
-    """PointNetVLAD-style runs along one road: submaps every ~12 m with a few metres of noise."""
-    rng = np.random.default_rng(seed)
-    runs = []
-    for r in range(num_runs):
-        run = f"oxford/2015-0{r + 1}-01-00-00-00"
-        ts = 1400000000000000 + r * 10**10 + np.arange(per_run) * 2_000_000
-        north = 5735700.0 + 12.0 * np.arange(per_run) + rng.normal(0, 3, per_run)
-        east = 619900.0 + rng.normal(0, 3, per_run)
-        for t in ts:
-            write_pointnetvlad_bin(root / run / "pointcloud_20m" / f"{t}.bin",
-                                   rng.uniform(-1, 1, (4096, 3)))
-        write_locations_csv(root / run / "pointcloud_locations_20m.csv",
-                            Locations(ts.astype(np.int64), north, east))
-        runs.append(run)
-    return runs
-
-
 def test_read_run_folder_paths_and_times(tmp_path):
-    runs = make_dataset(tmp_path, num_runs=1, per_run=3)
+    runs = make_pointnetvlad_dataset(tmp_path, num_runs=1, per_run=3)
     submaps = read_run_folder(tmp_path, runs[0])
     assert [s.path for s in submaps] == [
         f"{runs[0]}/pointcloud_20m/{1400000000000000 + k * 2_000_000}.bin" for k in range(3)
@@ -59,7 +41,7 @@ def test_read_run_folder_paths_and_times(tmp_path):
 
 
 def test_read_run_folder_missing_submap_names_it(tmp_path):
-    runs = make_dataset(tmp_path, num_runs=1, per_run=3)
+    runs = make_pointnetvlad_dataset(tmp_path, num_runs=1, per_run=3)
     victim = read_run_folder(tmp_path, runs[0])[1].path
     (tmp_path / victim).unlink()
     with pytest.raises(DataFormatError, match=Path(victim).name):
@@ -82,7 +64,7 @@ def brute_positives(a: list[Submap], b: list[Submap], radius: float) -> list[lis
 
 
 def test_cross_run_positives_match_brute_force(tmp_path):
-    names = make_dataset(tmp_path, num_runs=4, per_run=10, seed=3)
+    names = make_pointnetvlad_dataset(tmp_path, num_runs=4, per_run=10, seed=3)
     runs = [read_run_folder(tmp_path, r) for r in names]
     s = build_cross_run_set("t", tmp_path, runs, positive_m=15.0)
     assert s.num_runs == 4
@@ -96,7 +78,7 @@ def test_cross_run_positives_match_brute_force(tmp_path):
 
 
 def test_cross_run_filters_and_empty_positives(tmp_path):
-    names = make_dataset(tmp_path, num_runs=2, per_run=8, seed=1)
+    names = make_pointnetvlad_dataset(tmp_path, num_runs=2, per_run=8, seed=1)
     runs = [read_run_folder(tmp_path, r) for r in names]
     north0 = runs[0][0].northing
     # queries only at the far end; database only at the near end: no positives anywhere
@@ -114,7 +96,7 @@ def test_cross_run_filters_and_empty_positives(tmp_path):
 
 
 def test_cross_run_round_trip(tmp_path):
-    names = make_dataset(tmp_path, num_runs=3, per_run=5)
+    names = make_pointnetvlad_dataset(tmp_path, num_runs=3, per_run=5)
     runs = [read_run_folder(tmp_path, r) for r in names]
     s = build_cross_run_set("rt", tmp_path, runs)
     db_path, q_path = write_cross_run_set(s, tmp_path / "out")
@@ -133,7 +115,7 @@ def test_cross_run_round_trip(tmp_path):
 
 
 def test_training_tuples_match_brute_force(tmp_path):
-    names = make_dataset(tmp_path, num_runs=3, per_run=8, seed=5)
+    names = make_pointnetvlad_dataset(tmp_path, num_runs=3, per_run=8, seed=5)
     submaps = [s for r in names for s in read_run_folder(tmp_path, r)]
     tuples = build_training_tuples(submaps, positive_m=10.0, non_negative_m=30.0)
     near = brute_positives(submaps, submaps, 10.0)

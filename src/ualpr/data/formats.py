@@ -19,7 +19,7 @@ from ualpr.errors import DataFormatError
 from ualpr.fileio import atomic_path, write_text_atomic
 
 POINTS_PER_SUBMAP = 4096
-_BIN_BYTES = POINTS_PER_SUBMAP * 3 * 8
+BIN_BYTES = POINTS_PER_SUBMAP * 3 * 8
 
 
 # --------------------------------------------------------------------------- submaps
@@ -32,9 +32,9 @@ def read_pointnetvlad_bin(path: str | Path) -> np.ndarray:
         raise DataFormatError(f"{path}: submap file not found") from None
     except OSError as exc:
         raise DataFormatError(f"{path}: cannot read submap: {exc.strerror}") from None
-    if len(data) != _BIN_BYTES:
+    if len(data) != BIN_BYTES:
         raise DataFormatError(
-            f"{path}: expected {_BIN_BYTES} bytes (4096 x 3 float64), found {len(data)}"
+            f"{path}: expected {BIN_BYTES} bytes (4096 x 3 float64), found {len(data)}"
         )
     points = np.frombuffer(data, dtype="<f8").reshape(POINTS_PER_SUBMAP, 3)
     if not np.isfinite(points).all():
@@ -146,6 +146,10 @@ def _expect(cond: bool, path: Path, what: str) -> None:
         raise DataFormatError(f"{path}: {what}")
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+
+
 def read_cross_run_pickles(
     database_path: str | Path, query_path: str | Path
 ) -> tuple[list[dict[int, dict]], list[dict[int, dict]]]:
@@ -162,6 +166,14 @@ def read_cross_run_pickles(
                     isinstance(entry, dict) and {"query", "northing", "easting"} <= set(entry),
                     path, f"run {r} entry {i} lacks 'query', 'northing' or 'easting'",
                 )
+                _expect(
+                    isinstance(entry["query"], str) and _is_number(entry["northing"])
+                    and _is_number(entry["easting"]),
+                    path, f"run {r} entry {i}: 'query' must be a path and 'northing', "
+                          "'easting' numbers",
+                )
+    for r, run in enumerate(database):
+        _expect(bool(run), database_path, f"run {r} is empty")
     _expect(len(database) == len(queries), query_path,
             f"{len(queries)} runs, but the database pickle has {len(database)}")
     for n, run in enumerate(queries):
@@ -170,6 +182,9 @@ def read_cross_run_pickles(
                 if m == n or m not in entry:
                     continue
                 positives = entry[m]
+                _expect(isinstance(positives, (list, tuple, np.ndarray)), query_path,
+                        f"run {n} query {i}: positives in run {m} are a "
+                        f"{type(positives).__name__}, not a list")
                 _expect(
                     all(isinstance(p, (int, np.integer)) and 0 <= p < len(database[m])
                         for p in positives),

@@ -16,6 +16,7 @@ from typing import Literal
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from ualpr.data.sets import CrossRunSet, InSessionSet
@@ -101,6 +102,75 @@ def _with_positives(s: CrossRunSet, radius: float) -> CrossRunSet:
     return CrossRunSet(s.name, s.root, s.database, s.queries, positives)
 
 
+def _stable_topk(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Top-k per row, best first, equal scores in order of their column (the retrieval contract).
+
+    `torch.topk` alone is not stable on ties: keep every entry above the k-th value and the
+    lowest-indexed entries equal to it, read them out in column order, then stable-sort by score.
+    """
+    kth = torch.topk(scores, k, dim=1).values[:, -1:]
+    above = scores > kth
+    tied = scores == kth
+    keep = above | (tied & (torch.cumsum(tied, dim=1) <= k - above.sum(dim=1, keepdim=True)))
+    index = keep.nonzero()[:, 1].reshape(scores.shape[0], k)
+    values, order = torch.sort(scores.gather(1, index), dim=1, descending=True, stable=True)
+    return index.gather(1, order), values
+
+
+def _is_default(matcher: Matcher | None) -> bool:
+    if matcher is None:
+        return True
+    from ualpr.evaluation.retrieval import mean_cosine_match
+
+    return matcher is mean_cosine_match
+
+
+class _AllRunsCosine:
+    """Mean-cosine top-k of a query run against every database run with one matrix product.
+
+    The default matcher, called per pair, would normalise and transpose each database run once
+    per query run (22 times on Oxford). Here the unit member descriptors are laid out once as a
+    padded (runs x longest run) database, so a query run costs one product and one stable top-k
+    per (query, run) row, with exactly the scores and tie order of `mean_cosine_match`.
+    """
+
+    def __init__(self, embeddings: Embeddings, db_rows: list[torch.Tensor], k: int,
+                 max_block: int = 1 << 24) -> None:
+        mean = embeddings.mean
+        if not torch.is_floating_point(mean):
+            mean = mean.float()
+        if not torch.isfinite(mean).all():
+            raise ValueError("descriptors contain NaN or inf")
+        members, n, length = mean.shape
+        self.members = members
+        # unit members side by side: a row product is the sum of member cosines
+        self.unit = F.normalize(mean, dim=-1).permute(1, 0, 2).reshape(n, members * length)
+        self.num_runs = len(db_rows)
+        self.width = max(len(r) for r in db_rows)
+        self.k = min(k, self.width)
+        pad = torch.zeros(self.num_runs, self.width, self.unit.shape[1], dtype=self.unit.dtype)
+        self.padding = torch.ones(self.num_runs, self.width, dtype=torch.bool)
+        for m, rows in enumerate(db_rows):
+            pad[m, : len(rows)] = self.unit[rows]
+            self.padding[m, : len(rows)] = False
+        self.db_t = pad.reshape(-1, self.unit.shape[1]).T.contiguous()
+        self.chunk = max(1, max_block // (self.num_runs * self.width))
+
+    def topk(self, query_rows: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """Indices and scores (Nq, runs, k) into each database run, best first."""
+        q = self.unit[query_rows]
+        idx, val = [], []
+        for begin in range(0, len(q), self.chunk):
+            block = (q[begin : begin + self.chunk] @ self.db_t).view(-1, self.num_runs, self.width)
+            if self.members > 1:
+                block /= self.members
+            block.masked_fill_(self.padding, float("-inf"))
+            i, v = _stable_topk(block.view(-1, self.width), self.k)
+            idx.append(i.view(-1, self.num_runs, self.k))
+            val.append(v.view(-1, self.num_runs, self.k))
+        return _numpy(torch.cat(idx)).astype(np.int64), _numpy(torch.cat(val))
+
+
 def evaluate_cross_run(
     s: CrossRunSet,
     embeddings: Embeddings,
@@ -114,14 +184,19 @@ def evaluate_cross_run(
     when it is among the query's positives; `first_correct_rank` is read from the top
     max(k, Recall@1% K) list.
     """
+    fast = _is_default(matcher)
     matcher = matcher or _default_matcher()
     index = _row_index(embeddings, paths)
     runs = range(s.num_runs)
-    db_emb = [embeddings.select(_rows_for(index, [e.path for e in s.database[m]], "database"))
-              for m in runs]
+    db_rows = [_rows_for(index, [e.path for e in s.database[m]], "database") for m in runs]
     q_rows = [_rows_for(index, [e.path for e in s.queries[n]], "query") for n in runs]
     db_xy = [np.array([[e.northing, e.easting] for e in run]).reshape(-1, 2) for run in s.database]
     db_paths = [np.array([e.path for e in run], dtype=str) for run in s.database]
+    k_max = [_k_max(len(run), k) for run in s.database]
+    if fast:
+        all_runs = _AllRunsCosine(embeddings, db_rows, max(k_max))
+    else:
+        db_emb = [embeddings.select(rows) for rows in db_rows]
     cols: dict[str, list[np.ndarray]] = {}
 
     def add(**values: np.ndarray) -> None:
@@ -134,39 +209,43 @@ def evaluate_cross_run(
             continue
         q_xy = np.array([[e.northing, e.easting] for e in queries])
         q_paths = np.array([e.path for e in queries], dtype=str)
-        for m in runs:
-            if m == n:
-                continue
-            lists = [s.positives[n][i].get(m, np.zeros(0, np.int64)) for i in range(len(queries))]
-            counts = np.array([len(p) for p in lists], np.int64)
+        empty = np.zeros(0, np.int64)
+        lists = {m: [s.positives[n][i].get(m, empty) for i in range(len(queries))]
+                 for m in runs if m != n}
+        if fast:
+            top_all, score_all = all_runs.topk(q_rows[n])  # (Nq, R, K)
+        for m, pos_lists in lists.items():
+            counts = np.fromiter((len(p) for p in pos_lists), np.int64, len(pos_lists))
             evaluated = np.flatnonzero(counts > 0)
             if evaluated.size == 0:
                 continue
             num_db = len(s.database[m])
-            k_max = _k_max(num_db, k)
-            q_emb = embeddings.select(q_rows[n][torch.from_numpy(evaluated)])
-            found = matcher(q_emb, db_emb[m], k_max)
-            top = _numpy(found.indices).astype(np.int64)
+            if fast:
+                top = top_all[evaluated, m, : k_max[m]]
+                unc = -score_all[evaluated, m, 0].astype(np.float64)
+                unc_sim = unc.copy()
+            else:
+                found = matcher(embeddings.select(q_rows[n][torch.from_numpy(evaluated)]),
+                                db_emb[m], k_max[m])
+                top = _numpy(found.indices).astype(np.int64)
+                unc = _numpy(found.uncertainty).astype(np.float64)
+                unc_sim = _numpy(found.similarity_uncertainty).astype(np.float64)
             # positives of the evaluated queries as sorted keys row * num_db + index
-            pos_keys = np.concatenate([
-                r * num_db + lists[i] for r, i in enumerate(evaluated)
-            ])
+            pos_keys = np.concatenate([r * num_db + pos_lists[i] for r, i in enumerate(evaluated)])
             pos_keys.sort()
             top_keys = np.arange(len(evaluated))[:, None] * num_db + top
             where = np.searchsorted(pos_keys, top_keys).clip(max=len(pos_keys) - 1)
             hit = pos_keys[where] == top_keys
             top1 = top[:, 0]
             rows = len(evaluated)
-            correct = hit[:, 0]
             add(
                 db_run=np.full(rows, m), query_run=np.full(rows, n), query_index=evaluated,
                 query_path=q_paths[evaluated], num_database=np.full(rows, num_db),
                 top1_index=top1, top1_path=db_paths[m][top1],
                 top1_distance_m=np.hypot(*(db_xy[m][top1] - q_xy[evaluated]).T),
-                correct=correct, has_true_match=np.ones(rows, bool),
-                first_correct_rank=_first_true(hit),
-                uncertainty=_numpy(found.uncertainty).astype(np.float64),
-                uncertainty_similarity=_numpy(found.similarity_uncertainty).astype(np.float64),
+                correct=hit[:, 0], has_true_match=np.ones(rows, bool),
+                first_correct_rank=_first_true(hit), uncertainty=unc,
+                uncertainty_similarity=unc_sim,
             )
     return _table(s.name, "cross_run", cols)
 
@@ -344,8 +423,9 @@ def summarize(table: QueryTable, ks: tuple[int, ...] = RECALL_KS) -> dict[str, f
 
     for k in ks:
         out[f"recall@{k}"] = pair_mean((rank >= 0) & (rank < k))
-    k1 = np.array([metrics.recall_at_one_percent_k(int(n)) for n in table.num_database[matched]],
-                  np.int64)
+    sizes, size_of_row = np.unique(table.num_database[matched], return_inverse=True)
+    k1 = np.array([metrics.recall_at_one_percent_k(int(n)) for n in sizes], np.int64)
+    k1 = k1[size_of_row.reshape(-1)]
     out["recall@1%"] = pair_mean((rank >= 0) & (rank < k1))
     for suffix, u in (("", table.uncertainty), ("_similarity", table.uncertainty_similarity)):
         if len(table) == 0:
