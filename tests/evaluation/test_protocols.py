@@ -279,3 +279,37 @@ def test_insession_without_queries_is_empty():
     s, paths, emb = make_insession(n=20, dt=1.0)  # 20 s long: nothing is 90 s old
     table = evaluate_insession(s, emb, paths, numpy_matcher)
     assert len(table) == 0
+
+
+def test_fast_all_runs_path_equals_per_pair_matcher():
+    from ualpr.evaluation.retrieval import mean_cosine_match
+
+    s, paths, emb = make_cross_run(seed=6)
+    base = evaluate_cross_run(s, emb, paths, mean_cosine_match)
+    r = int(np.flatnonzero((base.db_run == 2) & (base.top1_index > 0))[0])
+    j = int(base.top1_index[r])
+    # an exact tie: the entry before this top-1 gets the same descriptors
+    row = {p: i for i, p in enumerate(paths)}
+    mean = emb.mean.clone()
+    mean[:, row[s.database[2][j - 1].path]] = mean[:, row[s.database[2][j].path]]
+    emb = Embeddings(mean)
+    fast = evaluate_cross_run(s, emb, paths, mean_cosine_match)
+    slow = evaluate_cross_run(s, emb, paths, lambda q, d, k: mean_cosine_match(q, d, k))
+    for name in ("db_run", "query_run", "query_index", "top1_index", "correct",
+                 "first_correct_rank"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name), err_msg=name)
+    np.testing.assert_allclose(fast.uncertainty, slow.uncertainty, atol=1e-6)
+    assert fast.top1_index[r] == j - 1  # ties go to the lower index
+
+
+def test_fast_path_chunking_is_invisible():
+    from ualpr.evaluation.protocols import _AllRunsCosine
+
+    s, paths, emb = make_cross_run(seed=7)
+    row = {p: i for i, p in enumerate(paths)}
+    db_rows = [torch.tensor([row[e.path] for e in run]) for run in s.database]
+    q_rows = torch.tensor([row[e.path] for e in s.queries[1]])
+    whole = _AllRunsCosine(emb, db_rows, 25).topk(q_rows)
+    tiny = _AllRunsCosine(emb, db_rows, 25, max_block=1).topk(q_rows)
+    np.testing.assert_array_equal(whole[0], tiny[0])
+    np.testing.assert_allclose(whole[1], tiny[1], atol=1e-6)
