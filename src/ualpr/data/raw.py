@@ -95,8 +95,9 @@ def _checked(name: str, root: Path, fmt: str, times: np.ndarray, paths: list[Pat
     if len(bad):
         i = int(bad[0])
         raise DataFormatError(
-            f"{time_source}: timestamps out of order: {paths[i + 1].name} at {times[i + 1]!r} s "
-            f"does not come after {paths[i].name} at {times[i]!r} s"
+            f"{time_source}: timestamps out of order: {paths[i + 1].name} at "
+            f"{float(times[i + 1])!r} s does not come after {paths[i].name} at "
+            f"{float(times[i])!r} s"
         )
     return Recording(name, root, fmt, times, paths, poses, skipped, load_scan)
 

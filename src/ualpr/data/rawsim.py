@@ -137,7 +137,7 @@ def write_kitti(root: Path, sequence: str,
     for k, (t, pose, pts) in enumerate(drive):
         write_bin(seq / "velodyne" / f"{k:06d}.bin", pts)
         first = np.linalg.inv(pose) if first is None else first
-        times.append(f"{t:.6e}")
+        times.append(repr(float(t)))
         rows.append(_row12(tr @ first @ pose @ tr_inv))
     eye = " ".join(f"{v:.6e}" for v in np.eye(4)[:3].ravel())
     (seq / "calib.txt").write_text("".join(f"P{i}: {eye}\n" for i in range(4))
