@@ -276,7 +276,7 @@ def clean_scan(
     """A raw scan in its sensor frame, minus non-finite points, outside the range limits, and
     the ground; also returns how many non-finite points were dropped."""
     finite = np.isfinite(points[:, :3]).all(axis=1)
-    pts = points[finite]
+    pts = points if finite.all() else points[finite]
     reach = min(options.max_range_m, options.crop_m + options.accumulate_m / 2)
     pts = pts[pp.range_mask(pts, options.min_range_m, reach)]
     if len(pts) and options.ground == "ransac":
@@ -306,6 +306,17 @@ def _cleaned(
     return pts, 1, nonfinite
 
 
+def _moved(points: np.ndarray, rel: np.ndarray) -> np.ndarray:
+    """`points` (x, y, z, features) under the rigid transform `rel`, elementwise (no BLAS
+    threads competing with the worker processes)."""
+    out = np.empty_like(points)
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    for i in range(3):
+        out[:, i] = rel[i, 0] * x + rel[i, 1] * y + rel[i, 2] * z + rel[i, 3]
+    out[:, 3:] = points[:, 3:]
+    return out
+
+
 def _process(task: _Task) -> _Result:
     options = _OPTIONS
     assert options is not None, "worker not initialised"
@@ -325,10 +336,12 @@ def _process(task: _Task) -> _Result:
             continue
         loaded += read_now
         nonfinite += dropped
-        xyz = pts[:, :3].astype(np.float64) @ rel[:3, :3].T + rel[:3, 3]
-        parts.append(np.column_stack([xyz, pts[:, 3:]]))
-    pts = np.concatenate(parts)
-    pts = pts[np.linalg.norm(pts[:, :3], axis=1) <= options.crop_m]
+        parts.append(pts if index == task.keyframe else _moved(pts, rel))
+    if len(parts) == 1:
+        pts = parts[0]  # already within crop_m: clean_scan's reach is crop_m without a window
+    else:
+        pts = np.concatenate(parts)
+        pts = pts[np.einsum("ij,ij->i", pts[:, :3], pts[:, :3]) <= options.crop_m ** 2]
     if len(pts) < options.min_points:
         return _Result(task.run, task.keyframe, "too_few_points", loaded, nonfinite, tuple(bad))
     rng = np.random.default_rng([options.seed, task.run, task.keyframe, 1])
