@@ -111,6 +111,7 @@ def test_cross_run_matches_brute_force(default_matcher):
     np.testing.assert_array_equal(table.uncertainty, table.uncertainty_similarity)
     summary = summarize(table)
     assert summary["num_pairs"] == 12 and summary["num_queries"] == len(rows)
+    assert summary["num_distinct_queries"] == len({(r[1], r[2]) for r in rows})
     for kk in range(1, 26):
         assert summary[f"recall@{kk}"] == pytest.approx(recall[kk - 1])
     assert summary["recall@1%"] == pytest.approx(r1p)

@@ -406,6 +406,8 @@ def summarize(table: QueryTable, ks: tuple[int, ...] = RECALL_KS) -> dict[str, f
     """
     out: dict[str, float | int] = {
         "num_queries": len(table),
+        "num_distinct_queries": int(len(np.unique(
+            np.stack([table.query_run, table.query_index], axis=1), axis=0))) if len(table) else 0,
         "num_pairs": int(len(np.unique(table.pair_ids()))),
     }
     matched = table.has_true_match
