@@ -6,8 +6,8 @@ Two kernels compute a convolution from a `KernelMap`:
   ``index_select``, multiply each offset's block by its weight (one ``mm`` per offset, written
   into one buffer), scatter-add into the output with one ``index_add_``. Work is proportional to
   the number of real neighbours, the right choice for sparse surfaces and wide channels.
-* ``im2col``: gather a dense (n_out, K * C_in) matrix (missing neighbours read a zero row) and
-  do one matmul. It wastes work on empty offsets but is fastest when K * C_in is small, e.g. the
+* ``im2col``: scatter the pairs' input rows into a zero (n_out, K * C_in) matrix and do one
+  matmul. It wastes work on empty offsets but is fastest when K * C_in is small, e.g. the
   first convolution (C_in = 1, K = 125).
 
 Both are autograd Functions with hand-written backward passes: autograd's backward of a
@@ -92,29 +92,41 @@ class _PairConv(Function):
 
 class _Im2colConv(Function):
     @staticmethod
-    def forward(ctx: Any, feats: Tensor, weight: Tensor, table: Tensor) -> Tensor:
-        n_in, c_in = feats.shape
-        k, _, c_out = weight.shape
-        padded = torch.cat([feats, feats.new_zeros(1, c_in)])
-        col = padded.index_select(0, table.reshape(-1)).view(table.shape[0], k * c_in)
+    def forward(ctx: Any, feats: Tensor, weight: Tensor, km: KernelMap, transpose: bool) -> Tensor:
+        k, c_in, c_out = weight.shape
+        in_rows, _, _ = km.pairs(transpose)
+        slots = km.slots(transpose)
+        n_out = km.n_in if transpose else km.n_out
+        # the im2col matrix is built by scattering the real pairs into zeros: cheap when sparse
+        col = feats.new_zeros(n_out * k, c_in)
+        col.index_copy_(0, slots, feats.index_select(0, in_rows))
+        col = col.view(n_out, k * c_in)
+        if km.identity >= 0:
+            col[:, km.identity * c_in : (km.identity + 1) * c_in] = feats
         out = col @ weight.reshape(k * c_in, c_out)
-        ctx.n_in = n_in
-        ctx.save_for_backward(col, weight, table)
+        ctx.km, ctx.transpose = km, transpose
+        ctx.save_for_backward(col, weight)
         return out
 
     @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, None]:
-        col, weight, table = ctx.saved_tensors
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, None, None]:
+        col, weight = ctx.saved_tensors
+        km = ctx.km
         k, c_in, c_out = weight.shape
         grad = grad.contiguous()
         g_w = (col.t() @ grad).view(k, c_in, c_out)
         g_x = None
         if ctx.needs_input_grad[0]:
-            g_col = (grad @ weight.reshape(k * c_in, c_out).t()).view(-1, c_in)
-            g_pad = grad.new_zeros(ctx.n_in + 1, c_in)
-            g_pad.index_add_(0, table.reshape(-1), g_col)
-            g_x = g_pad[: ctx.n_in]
-        return g_x, g_w, None
+            in_rows, _, _ = km.pairs(ctx.transpose)
+            g_col = grad @ weight.reshape(k * c_in, c_out).t()  # (n_out, K * C_in)
+            n_in = km.n_out if ctx.transpose else km.n_in
+            if km.identity >= 0:
+                g_x = g_col[:, km.identity * c_in : (km.identity + 1) * c_in].contiguous()
+            else:
+                g_x = grad.new_zeros(n_in, c_in)
+            picked = g_col.view(-1, c_in).index_select(0, km.slots(ctx.transpose))
+            g_x.index_add_(0, in_rows, picked)
+        return g_x, g_w, None, None
 
 
 def apply_kernel_map(
@@ -128,7 +140,7 @@ def apply_kernel_map(
     if algorithm == "auto":
         algorithm = "im2col" if weight.shape[0] * weight.shape[1] <= IM2COL_MAX_COLUMNS else "pairs"
     if algorithm == "im2col":
-        return _Im2colConv.apply(feats, weight, km.im2col_table(transpose))
+        return _Im2colConv.apply(feats, weight, km, transpose)
     if algorithm != "pairs":
         raise ValueError(f"unknown algorithm {algorithm!r}")
     return _PairConv.apply(feats, weight, km, transpose)

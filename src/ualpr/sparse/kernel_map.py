@@ -8,8 +8,8 @@ convention: a kernel-2 stride-2 convolution at output q reads q and q + s), with
 tensor stride. MinkowskiEngine numbers the same offsets with x fastest; see
 `ualpr.sparse.minkowski`.
 
-A map is stored as a table (n_out, K) of input rows (-1 where no voxel) and, derived on first
-use, as pairs grouped by offset, which is what the gather - matmul - scatter kernels consume.
+A map is stored as (input row, output row, offset) pairs grouped by offset, which is what the
+gather - matmul - scatter kernels consume.
 """
 
 from __future__ import annotations
@@ -54,74 +54,64 @@ def kernel_offsets(kernel_size: int | tuple[int, ...]) -> Tensor:
 class KernelMap:
     """Input/output voxel correspondences of one convolution between two coordinate sets.
 
-    ``table[o, k]`` is the input row read by output row ``o`` through offset ``k`` (-1: none).
-    ``identity`` is the offset that maps every row to itself (the centre of a submanifold
-    convolution), or -1; kernels handle it with one dense matmul instead of a gather.
+    Stored as pairs (in_rows[i], out_rows[i]) through offset ``k``, grouped by offset and, within
+    an offset, sorted by output row. ``identity`` is the offset that maps every row to itself
+    (the centre of a submanifold convolution), or -1; its pairs are not stored, kernels handle
+    it with one dense matmul instead of a gather and a scatter.
     """
 
-    def __init__(self, table: Tensor, n_in: int, identity: int = -1) -> None:
-        self.table = table
-        self.n_out, self.kernel_volume = table.shape
-        self.n_in = n_in
-        self.identity = identity
-        self._pairs: dict[bool, tuple[Tensor, Tensor, list[tuple[int, int, int]]]] = {}
-        self._im2col: dict[bool, Tensor] = {}
+    def __init__(self, in_rows: Tensor, out_rows: Tensor, offsets: Tensor, n_in: int,
+                 n_out: int, kernel_volume: int, identity: int = -1) -> None:
+        self.n_in, self.n_out = n_in, n_out
+        self.kernel_volume, self.identity = kernel_volume, identity
+        if identity >= 0:
+            keep = offsets != identity
+            in_rows, out_rows, offsets = in_rows[keep], out_rows[keep], offsets[keep]
+        order = torch.argsort(offsets * max(n_out, 1) + out_rows)
+        self.in_rows = in_rows[order]
+        self.out_rows = out_rows[order]
+        self.offsets = offsets[order]
+        counts = torch.bincount(self.offsets, minlength=kernel_volume).tolist()
+        self.bounds: list[tuple[int, int, int]] = []
+        s = 0
+        for k, c in enumerate(counts):
+            if c:
+                self.bounds.append((k, s, s + c))
+            s += c
+        self._slots: dict[bool, Tensor] = {}
 
     def pairs(self, transpose: bool = False) -> tuple[Tensor, Tensor, list[tuple[int, int, int]]]:
         """(in_rows, out_rows, [(offset, start, end)]): pairs grouped by offset, identity left out.
 
         With ``transpose`` the roles of input and output swap (a transposed convolution).
         """
-        got = self._pairs.get(transpose)
-        if got is not None:
-            return got
-        if False in self._pairs:
-            in_rows, out_rows, bounds = self._pairs[False]
-            got = (out_rows, in_rows, bounds)
-        else:
-            t = self.table.t()
-            if self.identity >= 0:
-                t = t.clone()
-                t[self.identity] = -1
-            mask = t >= 0
-            k_idx, out_rows = mask.nonzero(as_tuple=True)
-            in_rows = t[mask]
-            counts = mask.sum(1).tolist()
-            bounds, s = [], 0
-            for k, c in enumerate(counts):
-                if c:
-                    bounds.append((k, s, s + c))
-                s += c
-            got = (in_rows, out_rows, bounds) if not transpose else (out_rows, in_rows, bounds)
-            self._pairs[False] = (in_rows, out_rows, bounds)
-        self._pairs[transpose] = got
+        if transpose:
+            return self.out_rows, self.in_rows, self.bounds
+        return self.in_rows, self.out_rows, self.bounds
+
+    def slots(self, transpose: bool = False) -> Tensor:
+        """Row of every pair in an (n_out * K)-row im2col matrix: out_row * K + offset."""
+        got = self._slots.get(transpose)
+        if got is None:
+            out_rows = self.in_rows if transpose else self.out_rows
+            got = out_rows * self.kernel_volume + self.offsets
+            self._slots[transpose] = got
         return got
 
-    def im2col_table(self, transpose: bool = False) -> Tensor:
-        """(n_out, K) input rows with the sentinel row n_in for missing neighbours."""
-        got = self._im2col.get(transpose)
-        if got is None:
-            if not transpose:
-                got = torch.where(self.table >= 0, self.table, self.n_in)
-            else:
-                in_rows, out_rows, bounds = self.pairs(False)
-                k = torch.empty_like(in_rows)
-                for o, s, e in bounds:
-                    k[s:e] = o
-                kv = self.kernel_volume
-                flat = torch.full((self.n_in * kv,), self.n_out, dtype=torch.int64,
-                                  device=self.table.device)
-                flat[in_rows * kv + k] = out_rows
-                if self.identity >= 0:
-                    r = torch.arange(self.n_in, device=flat.device)
-                    flat[r * kv + self.identity] = r
-                got = flat.view(self.n_in, kv)
-            self._im2col[transpose] = got
-        return got
+    @property
+    def table(self) -> Tensor:
+        """(n_out, K) input row read by each output row through each offset (-1: none)."""
+        kv = self.kernel_volume
+        flat = torch.full((self.n_out * kv,), -1, dtype=torch.int64, device=self.in_rows.device)
+        flat[self.slots()] = self.in_rows
+        if self.identity >= 0:
+            r = torch.arange(self.n_out, device=flat.device)
+            flat[r * kv + self.identity] = r
+        return flat.view(self.n_out, kv)
 
     def num_pairs(self) -> int:
         """Number of (input, output, offset) correspondences, the identity included."""
-        return int((self.table >= 0).sum())
+        return self.in_rows.numel() + (self.n_out if self.identity >= 0 else 0)
 
 
 def lookup_map(
@@ -134,15 +124,15 @@ def lookup_map(
     """Kernel map from `table` voxels (inputs) to `queries` voxels (outputs).
 
     One ``searchsorted`` per (dx, dy) column finds the first key at or above the lowest z of
-    the column's window; the window's voxels are then the next kz keys (unique keys on a
-    lattice of spacing `step`), so no per-offset search and no bounds checks (sentinel keys).
+    the column's window; the window's voxels are then among the next kz keys (unique keys on a
+    lattice of spacing `step`), so no per-offset search, and sentinel keys spare bounds checks.
+    Empty windows (most of them on surfaces) are dropped before the kz candidates are expanded.
     """
     kx, ky, kz = kernel_size
     sx, sy, sz = offset_starts(kernel_size)
     dev = queries.keys.device
     qk = queries.keys
     m = qk.numel()
-    kvol = kx * ky * kz
     col_off = torch.tensor(
         [offset_key((sx + ix) * step, (sy + iy) * step, sz * step)
          for ix in range(kx) for iy in range(ky)],
@@ -150,23 +140,24 @@ def lookup_map(
     )
     skeys = table.sorted_keys
     padded = torch.cat([skeys, torch.full((kz,), SENTINEL_KEY, dtype=torch.int64, device=dev)])
+    span = (kz - 1) * step
     base = col_off[:, None] + qk[None, :]  # (ncol, m): each column's queries stay sorted
     pos = torch.searchsorted(skeys, base)
-    pos = pos[..., None] + torch.arange(kz, device=dev)  # (ncol, m, kz) candidate positions
-    diff = padded[pos] - base[..., None]
-    span = (kz - 1) * step
+    nonempty = padded[pos] - base <= span
+    col, row = nonempty.nonzero(as_tuple=True)  # windows holding at least one voxel
+    cand = pos[col, row][:, None] + torch.arange(kz, device=dev)  # (W, kz)
+    diff = padded[cand] - base[col, row][:, None]
     valid = diff <= span
     if step > 1:
         valid &= diff % step == 0
-    cols = torch.arange(kx * ky, device=dev)[:, None, None] * kz
-    rows = torch.arange(m, device=dev)[None, :, None] * kvol
-    dz = torch.div(torch.where(valid, diff, 0), step, rounding_mode="floor")
-    dest = torch.where(valid, rows + cols + dz, m * kvol)
-    src = pos if table.perm is None else table.perm[pos.clamp(max=len(table) - 1)]
-    flat = torch.full((m * kvol + 1,), -1, dtype=torch.int64, device=dev)
-    flat.scatter_(0, dest.reshape(-1), src.reshape(-1))
-    flat[-1] = -1
-    return KernelMap(flat[:-1].view(m, kvol), len(table), identity)
+    w, j = valid.nonzero(as_tuple=True)
+    dz = diff[w, j]
+    if step > 1:
+        dz = torch.div(dz, step, rounding_mode="floor")
+    in_pos = cand[w, j]
+    in_rows = in_pos if table.perm is None else table.perm[in_pos]
+    out_rows = row[w]  # queries are taken in row order
+    return KernelMap(in_rows, out_rows, col[w] * kz + dz, len(table), m, kx * ky * kz, identity)
 
 
 def submanifold_map(cs: CoordinateSet, kernel_size: Size3) -> KernelMap:
@@ -209,9 +200,7 @@ def downsample_map(cs_in: CoordinateSet, cs_out: CoordinateSet, kernel_size: Siz
     d = torch.div(c[:, 1:] - parent[:, 1:], cs_in.stride, rounding_mode="floor")
     k = (d[:, 0] * kernel_size[1] + d[:, 1]) * kernel_size[2] + d[:, 2]
     kvol = kernel_size[0] * kernel_size[1] * kernel_size[2]
-    m = len(cs_out)
-    dest = torch.where(found, out_rows * kvol + k, m * kvol)
-    flat = torch.full((m * kvol + 1,), -1, dtype=torch.int64, device=c.device)
-    flat.scatter_(0, dest, torch.arange(len(cs_in), device=c.device))
-    flat[-1] = -1
-    return KernelMap(flat[:-1].view(m, kvol), len(cs_in))
+    rows = torch.arange(len(cs_in), device=c.device)
+    if not bool(found.all()):
+        rows, out_rows, k = rows[found], out_rows[found], k[found]
+    return KernelMap(rows, out_rows, k, len(cs_in), len(cs_out), kvol)

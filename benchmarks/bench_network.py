@@ -1,0 +1,150 @@
+"""MinkLoc3D speed on our sparse backend: a training step at batch 16 and inference at batch 1.
+
+Clouds are 4096 points on the surfaces of random boxes (walls and roofs of a ground-removed
+street scene), normalised to [-1, 1] as PointNetVLAD submaps, about 3,700 voxels at 0.01.
+In the same run the script times a baseline: spconv if installed, else a naive variant of our
+backend (kernel maps rebuilt in every layer, no fused top-down convolution). Timings are the
+best of several repetitions (shared machines are noisy). The last line is JSON.
+
+    python benchmarks/bench_network.py [--repeats 5] [--profile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+import resource
+import sys
+import time
+from collections.abc import Callable
+
+import torch
+
+from ualpr.models.minkloc3d import MinkLoc3D
+
+
+def box_clouds(batch: int, points: int = 4096, seed: int = 0) -> torch.Tensor:
+    """(batch, points, 3) float32 clouds sampled on the faces (sides, top) of random boxes."""
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for _ in range(batch):
+        n_boxes = int(torch.randint(6, 14, (1,), generator=g))
+        per = points // n_boxes + 1
+        parts = []
+        for _ in range(n_boxes):
+            centre = (torch.rand(3, generator=g) * 2 - 1) * torch.tensor([10.0, 10.0, 0.0])
+            size = torch.rand(3, generator=g) * torch.tensor([6.0, 6.0, 4.0]) + torch.tensor(
+                [0.5, 0.5, 1.0])
+            p = (torch.rand(per, 3, generator=g) - 0.5) * size
+            face = torch.randint(0, 5, (per,), generator=g)  # 4 sides and the roof
+            axis = torch.where(face < 2, 0, torch.where(face < 4, 1, 2))
+            side = torch.where((face % 2 == 0) | (face == 4), 0.5, -0.5)
+            p[torch.arange(per), axis] = side * size[axis]
+            a = float(torch.rand(1, generator=g)) * math.pi
+            rot = torch.tensor([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0],
+                                [0.0, 0.0, 1.0]])
+            parts.append(p @ rot.T + centre + torch.tensor([0.0, 0.0, float(size[2]) / 2]))
+        cloud = torch.cat(parts)[:points]
+        cloud = cloud - cloud.mean(0)
+        out.append(cloud / cloud.abs().max())
+    return torch.stack(out).float()
+
+
+def best_of(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+    for _ in range(warmup):
+        fn()
+    best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def peak_rss_gb() -> float:
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return kb / (1024**3 if sys.platform == "darwin" else 1024**2)
+
+
+def train_step_fn(model: torch.nn.Module, clouds: torch.Tensor) -> Callable[[], float]:
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3, weight_decay=1e-3)
+    model.train()
+
+    def step() -> float:
+        opt.zero_grad(set_to_none=True)
+        d = model(clouds)
+        # a batch-hard-like loss on the descriptors: enough to exercise backward fully
+        loss = torch.cdist(d, d).mean() + d.pow(2).mean()
+        loss.backward()
+        opt.step()
+        return float(loss)
+
+    return step
+
+
+def infer_fn(model: torch.nn.Module, clouds: torch.Tensor) -> Callable[[], None]:
+    model.eval()
+
+    def run() -> None:
+        with torch.inference_mode():
+            for i in range(clouds.shape[0]):
+                model(clouds[i : i + 1])
+
+    return run
+
+
+def measure(model: torch.nn.Module, train_clouds: torch.Tensor, infer_clouds: torch.Tensor,
+            repeats: int) -> tuple[float, float, float]:
+    train = best_of(train_step_fn(model, train_clouds), repeats)
+    rss = peak_rss_gb()
+    infer = best_of(infer_fn(model, infer_clouds), repeats) / infer_clouds.shape[0]
+    return train, infer * 1e3, rss
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--infer-clouds", type=int, default=10)
+    ap.add_argument("--profile", action="store_true", help="print a torch.profiler table")
+    args = ap.parse_args()
+    torch.manual_seed(0)
+    train_clouds = box_clouds(16, seed=1)
+    infer_clouds = box_clouds(args.infer_clouds, seed=2)
+    model = MinkLoc3D()
+    voxels = len(model.prepare(train_clouds)) / 16
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
+          f"{voxels:.0f} voxels per cloud at 0.01")
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        step = train_step_fn(model, train_clouds)
+        step()
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            step()
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
+    train, infer, rss = measure(model, train_clouds, infer_clouds, args.repeats)
+    print(f"ours:     train step b16 {train:.3f} s, inference b1 {infer:.1f} ms/cloud, "
+          f"peak RSS {rss:.2f} GB")
+    # spconv is the intended external baseline when installed, but a MinkLoc3D on spconv is not
+    # written here (its CPU build fails in backward, see DESIGN.md), so say so and use ours-naive.
+    if importlib.util.find_spec("spconv") is not None:
+        print("note: spconv is installed but this script has no spconv MinkLoc3D; using ours-naive")
+    baseline = "ours-naive (kernel maps rebuilt per layer, unfused top-down)"
+    torch.manual_seed(0)
+    naive = MinkLoc3D(cache_kernel_maps=False, fuse_top_down=False)
+    b_train, b_infer, _ = measure(naive, train_clouds, infer_clouds, args.repeats)
+    print(f"baseline: {baseline}: train step b16 {b_train:.3f} s, inference b1 {b_infer:.1f} ms")
+    print(json.dumps({
+        "train_step_b16_s": round(train, 4),
+        "infer_b1_ms": round(infer, 2),
+        "peak_rss_gb": round(rss, 3),
+        "baseline": baseline,
+        "baseline_train_step_b16_s": round(b_train, 4),
+        "baseline_infer_b1_ms": round(b_infer, 2),
+    }))
+
+
+if __name__ == "__main__":
+    main()
