@@ -42,20 +42,29 @@ def _world_points(rng: np.random.Generator, length: float, per_blob: int = 400) 
 
 def make_tiny_world(
     folder: Path, *, length: float = 300.0, spacing: float = 5.0, points: int = 256,
-    fmt: str = "npy", runs: int = 2, seed: int = 0, radius: float = 25.0, name: str = "tiny",
+    fmt: str = "npy", runs: int = 2, train_runs: int | None = None, seed: int = 0,
+    radius: float = 25.0, name: str = "tiny",
 ) -> TinyWorld:
-    """Write submaps and `training_queries_<name>.pickle` under `folder`."""
+    """Write submaps and `training_queries_<name>.pickle` (from the first `train_runs` runs)."""
     rng = np.random.default_rng(seed)
     world = _world_points(rng, length)
     submaps, run_of = [], []
     for r in range(runs):
+        # Each run sees a changed world (a fifth of the blobs gone) from shifted, turned poses,
+        # over a ground plane that carries no place information: nuisances to learn away.
+        present = world[rng.random(len(world) // 400).repeat(400)[: len(world)] > 0.2]
         xs = np.arange(0.0, length, spacing) + rng.uniform(0, spacing)
         for k, x in enumerate(xs):
-            pose = np.array([x, rng.normal(0, 1.5), 0.0])
-            near = np.abs(world[:, :2] - pose[:2]).max(axis=1) < radius
-            pts = world[near]
-            pts = pts[rng.choice(len(pts), points, replace=len(pts) < points)]
-            pts = (pts - pose + rng.normal(0, 0.05, pts.shape)) / radius
+            pose = np.array([x, rng.normal(0, 2.0), 0.0])
+            near = np.abs(present[:, :2] - pose[:2]).max(axis=1) < radius
+            pts = present[near]
+            pts = pts[rng.choice(len(pts), points - points // 3, replace=len(pts) < points)]
+            ground = np.c_[rng.uniform(-radius, radius, (points // 3, 2)) + pose[:2],
+                           rng.normal(0, 0.1, points // 3)]
+            pts = np.concatenate([pts, ground]) - pose + rng.normal(0, 0.05, (points, 3))
+            yaw = np.radians(rng.normal(0, 5.0))
+            c, s_ = np.cos(yaw), np.sin(yaw)
+            pts = pts @ np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]]).T / radius
             stamp = 1_000_000 * (r + 1) + k
             rel = f"run{r}/{stamp}.{fmt}"
             if fmt == "bin":
@@ -64,8 +73,9 @@ def make_tiny_world(
                 write_mulran_npy(folder / rel, pts * radius)  # metres, like MulRan
             submaps.append(Submap(rel, float(x), float(pose[1]), float(stamp)))
             run_of.append(r)
+    n_train = sum(1 for r in run_of if r < (runs if train_runs is None else train_runs))
     write_training_pickle(folder / f"training_queries_{name}.pickle",
-                          build_training_tuples(submaps, 10.0, 50.0))
+                          build_training_tuples(submaps[:n_train], 10.0, 50.0))
     return TinyWorld(folder, name, submaps, np.array(run_of))
 
 

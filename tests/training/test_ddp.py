@@ -1,0 +1,89 @@
+"""DDP on two CPU processes (gloo): gathered-batch mining gives the single-process gradients."""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+
+from ualpr.data.sets import load_training_set
+from ualpr.training.distributed import DistContext, init_distributed
+from ualpr.training.losses import BatchHardTripletLoss
+from ualpr.training.mining import GeographicMasks
+from ualpr.training.sampler import PairBatchSampler
+from ualpr.training.trainer import compute_loss
+
+WORLD = 2
+
+
+class _TinyNet(nn.Module):
+    """Per-point MLP + max pool; no batch norm, so per-process batch statistics cannot differ."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(3, 16), nn.ReLU(), nn.Linear(16, 8))
+
+    def forward(self, clouds: torch.Tensor) -> torch.Tensor:
+        return self.mlp(clouds).amax(dim=1)
+
+
+def _batch(pickle_path: Path) -> tuple[GeographicMasks, torch.Tensor, torch.Tensor]:
+    ts = load_training_set(pickle_path)
+    masks = GeographicMasks(ts)
+    sampler = PairBatchSampler(masks, len(ts), batch_size=16, seed=0)
+    sampler.set_epoch(1)
+    labels = torch.tensor(sampler.global_batches()[0])
+    clouds = torch.rand(len(labels), 64, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    return masks, labels, clouds
+
+
+def _worker(rank: int, port: int, pickle_path: str, out_dir: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
+                      WORLD_SIZE=str(WORLD), LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    ctx = init_distributed("cpu")
+    try:
+        masks, labels, clouds = _batch(Path(pickle_path))
+        share = len(labels) // WORLD
+        part = slice(rank * share, (rank + 1) * share)
+        torch.manual_seed(0)
+        net = DistributedDataParallel(_TinyNet())
+        loss, stats = compute_loss(net, clouds[part], labels[part], masks,
+                                   BatchHardTripletLoss(margin=0.2), ctx)
+        loss.backward()
+        grads = {n: p.grad for n, p in net.module.named_parameters()}
+        torch.save({"grads": grads, "stats": stats}, Path(out_dir) / f"rank{rank}.pt")
+    finally:
+        dist.destroy_process_group()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_process_gradients_match_one_process_on_the_whole_batch(tiny_world, tmp_path) -> None:
+    pickle_path = tiny_world.root / "training_queries_tiny.pickle"
+    mp.spawn(_worker, args=(_free_port(), str(pickle_path), str(tmp_path)), nprocs=WORLD,
+             join=True)
+
+    masks, labels, clouds = _batch(pickle_path)
+    assert len(labels) % (2 * WORLD) == 0
+    torch.manual_seed(0)
+    model = _TinyNet()
+    loss, stats = compute_loss(model, clouds, labels, masks, BatchHardTripletLoss(margin=0.2),
+                               DistContext())
+    loss.backward()
+    assert stats["num_triplets"] > 0 and float(loss.detach()) > 0
+    for rank in range(WORLD):
+        got = torch.load(tmp_path / f"rank{rank}.pt", weights_only=True)
+        assert got["stats"] == stats  # every process mined the same global batch
+        for name, p in model.named_parameters():
+            torch.testing.assert_close(got["grads"][name], p.grad, rtol=1e-5, atol=1e-7)

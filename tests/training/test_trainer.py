@@ -1,0 +1,149 @@
+"""The training loop: determinism, resume equality, run-folder outputs, loading, the CLI."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+import yaml
+
+from ualpr.cli import main
+from ualpr.errors import ConfigError, DataFormatError
+from ualpr.training import load_trained_model, parse_config, train
+from ualpr.training.checkpoints import list_checkpoints, load_checkpoint
+
+TINY = {"seed": 7, "device": "cpu", "data": {"training_set": "tiny"},
+        "model": {"name": "pointnetvlad", "kwargs": {
+            "feature_size": 16, "clusters": 4, "output_dim": 8,
+            "input_transform": False, "feature_transform": False, "dropout": 0.1}},
+        "train": {"epochs": 2, "batch_size": 8, "batch_size_limit": 16, "lr": 1e-3,
+                  "weight_decay": 1e-4, "milestones": [1], "gamma": 0.5},
+        "keep_checkpoints": None, "tensorboard": False}
+
+
+class _Killed(Exception):
+    pass
+
+
+def _weights(path) -> dict[str, torch.Tensor]:
+    return torch.load(path, weights_only=True)
+
+
+def _assert_same(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_same_seed_same_weights_other_seed_differs(tiny_world, tmp_path) -> None:
+    cfg = parse_config(TINY)
+    a = train(cfg, tiny_world.root, tmp_path / "a", progress=False)
+    b = train(cfg, tiny_world.root, tmp_path / "b", progress=False)
+    _assert_same(_weights(a), _weights(b))
+    c = train(cfg.model_copy(update={"seed": 8}), tiny_world.root, tmp_path / "c", progress=False)
+    assert not torch.equal(_weights(a)["netvlad.hidden1_weights"],
+                           _weights(c)["netvlad.hidden1_weights"])
+
+
+def test_resume_after_a_kill_reaches_the_same_weights(tiny_world, tmp_path) -> None:
+    cfg = parse_config(TINY)
+    full = train(cfg, tiny_world.root, tmp_path / "full", progress=False)
+
+    def kill_after_first(epoch: int, stats: dict) -> None:
+        if epoch == 1:
+            raise _Killed
+
+    with pytest.raises(_Killed):
+        train(cfg, tiny_world.root, tmp_path / "cut", progress=False, on_epoch_end=kill_after_first)
+    assert [e for e, _ in list_checkpoints(tmp_path / "cut")] == [1]
+    assert not (tmp_path / "cut" / "model.pt").exists()
+    with pytest.raises(ConfigError, match="--resume"):
+        train(cfg, tiny_world.root, tmp_path / "cut", progress=False)
+    resumed = train(cfg, tiny_world.root, tmp_path / "cut", resume=True, progress=False)
+    _assert_same(_weights(full), _weights(resumed))
+    s_full = load_checkpoint(tmp_path / "full" / "checkpoints" / "epoch_002.pt")
+    s_cut = load_checkpoint(tmp_path / "cut" / "checkpoints" / "epoch_002.pt")
+    assert s_full["sampler"] == s_cut["sampler"]
+    for a, b in zip(s_full["optimizer"]["state"].values(), s_cut["optimizer"]["state"].values()):
+        assert torch.equal(a["exp_avg"], b["exp_avg"])
+    with open(tmp_path / "cut" / "metrics.csv") as f:
+        assert [int(r["epoch"]) for r in csv.DictReader(f)] == [1, 2]
+
+
+def test_resume_refuses_a_changed_config(tiny_world, tmp_path) -> None:
+    cfg = parse_config(TINY)
+    train(cfg.model_copy(update={"train": cfg.train.model_copy(update={"epochs": 1})}),
+          tiny_world.root, tmp_path / "run", progress=False)
+    with pytest.raises(ConfigError, match="differs.*train"):
+        train(cfg, tiny_world.root, tmp_path / "run", resume=True, progress=False)
+
+
+def test_run_folder_outputs_and_load_trained_model(tiny_world, tmp_path) -> None:
+    cfg = parse_config({**TINY, "keep_checkpoints": 1})
+    train(cfg, tiny_world.root, tmp_path / "run", progress=False)
+    run = tmp_path / "run"
+    assert [e for e, _ in list_checkpoints(run)] == [2]  # older epochs pruned
+    saved = yaml.safe_load((run / "config.yaml").read_text())
+    assert saved["seed"] == 7 and saved["model"]["name"] == "pointnetvlad"
+    with open(run / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["epoch"]) for r in rows] == [1, 2]
+    assert {"loss", "non_zero_rate", "mean_pos_dist", "mean_neg_dist", "batch_size", "lr"} <= set(
+        rows[0])
+    assert float(rows[1]["lr"]) == pytest.approx(0.5e-3)  # MultiStep milestone at epoch 1
+    model = load_trained_model(run)
+    assert not model.training
+    clouds = torch.rand(3, 128, 3)
+    assert model(clouds).shape == (3, 8)
+    _assert_same(model.state_dict(), _weights(run / "model.pt"))
+    from_ckpt = load_trained_model(run, checkpoint=run / "checkpoints" / "epoch_002.pt")
+    _assert_same(from_ckpt.state_dict(), model.state_dict())
+
+
+def test_checkpoints_refuse_pickled_objects(tmp_path) -> None:
+    import fractions
+
+    bad = tmp_path / "bad.pt"
+    torch.save({"model": fractions.Fraction(1, 3)}, bad)  # any non-tensor object
+    with pytest.raises(DataFormatError, match="weights-only"):
+        load_checkpoint(bad)
+
+
+def test_batch_expansion_is_recorded(tiny_world, tmp_path) -> None:
+    # Threshold 1.0: every epoch is "below threshold", so the batch grows 8 -> 11 -> 15 (limit 16).
+    cfg = parse_config({**TINY, "train": {**TINY["train"], "batch_expansion_threshold": 1.0}})
+    train(cfg, tiny_world.root, tmp_path / "run", progress=False)
+    with open(tmp_path / "run" / "metrics.csv") as f:
+        sizes = [int(r["batch_size"]) for r in csv.DictReader(f)]
+    assert sizes == [8, 11]  # the size each epoch trained with
+
+
+def test_cli_trains_and_reports_bad_config_on_one_line(tiny_world, tmp_path, capsys) -> None:
+    cfg_path = tmp_path / "cfg.yaml"
+    cfg_path.write_text(yaml.safe_dump({**TINY, "train": {**TINY["train"], "epochs": 1}}))
+    rc = main(["train", "--config", str(cfg_path), "--data", str(tiny_world.root),
+               "--out", str(tmp_path / "run"), "--seed", "3", "--no-progress"])
+    assert rc == 0 and (tmp_path / "run" / "model.pt").is_file()
+    assert yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())["seed"] == 3
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({**TINY, "train": {**TINY["train"], "lrr": 1}}))
+    capsys.readouterr()
+    rc = main(["train", "--config", str(bad), "--data", str(tiny_world.root),
+               "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert "train.lrr" in err and str(bad) in err
+    rc = main(["train", "--config", str(cfg_path), "--data", str(tmp_path / "nowhere"),
+               "--out", str(tmp_path / "y")])
+    assert rc == 2
+
+
+def test_minkloc3d_trains_through_the_same_loop(tiny_world, tmp_path) -> None:
+    cfg = parse_config({**TINY, "train": {**TINY["train"], "epochs": 1},
+                        "model": {"name": "minkloc3d", "kwargs": {
+                            "quantization_step": 0.05, "planes": [8, 16, 16],
+                            "output_dim": 16, "dropout": 0.1}}})
+    train(cfg, tiny_world.root, tmp_path / "run", progress=False)
+    model = load_trained_model(tmp_path / "run")
+    assert model(torch.rand(2, 128, 3) * 2 - 1).shape == (2, 16)
