@@ -18,8 +18,9 @@ POINTS = 4096
 
 def range_mask(points: np.ndarray, min_m: float, max_m: float) -> np.ndarray:
     """Points whose distance from the sensor lies in (min_m, max_m]."""
-    r = np.linalg.norm(points[:, :3], axis=1)
-    return (r > min_m) & (r <= max_m)
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    r2 = x * x + y * y + z * z
+    return (r2 > min_m * min_m) & (r2 <= max_m * max_m)
 
 
 def fit_ground_ransac(
@@ -92,60 +93,78 @@ def remove_ground_height(
 
 
 def voxel_keys(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """An int64 key per point naming its voxel on a grid anchored at the points' minimum."""
-    q = ((points[:, :3] - points[:, :3].min(axis=0)) / voxel_m).astype(np.int64)
-    dims = q.max(axis=0) + 1
-    return (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    """An integer key per point naming its voxel on a grid anchored at the points' minimum
+    (the same grid `smallest_voxel` counts on)."""
+    return _Occupancy(points).keys(voxel_m)
 
 
 def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """Centroid of every occupied voxel (all columns averaged, features included), sorted by key."""
+    """Centroid of every occupied voxel (all columns averaged, features included), by key."""
     if len(points) == 0:
         return points.copy()
-    _, inverse, counts = np.unique(voxel_keys(points, voxel_m), return_inverse=True,
-                                   return_counts=True)
-    inverse = inverse.ravel()
-    out = np.empty((len(counts), points.shape[1]))
-    for j in range(points.shape[1]):
-        out[:, j] = np.bincount(inverse, weights=points[:, j], minlength=len(counts)) / counts
-    return out
+    keys = voxel_keys(points, voxel_m)
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    starts = np.flatnonzero(np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]]))
+    counts = np.diff(np.append(starts, len(keys)))
+    return np.add.reduceat(points[order], starts, axis=0) / counts[:, None]
 
 
-def _occupied(points: np.ndarray, voxel_m: float) -> int:
-    return len(np.unique(voxel_keys(points, voxel_m)))
+class _Occupancy:
+    """Counts occupied voxels of one cloud for many voxel sizes (shift and extent computed once)."""
+
+    def __init__(self, points: np.ndarray) -> None:
+        self.shifted = (points[:, :3] - points[:, :3].min(axis=0)).astype(np.float32)
+        self.extent = self.shifted.max(axis=0).astype(np.float64)
+
+    def keys(self, voxel_m: float) -> np.ndarray:
+        dims = (self.extent / voxel_m).astype(np.int64) + 1
+        q = (self.shifted * np.float32(1.0 / voxel_m)).astype(np.int64)
+        np.minimum(q, dims - 1, out=q)  # float32 rounding at the far edge
+        keys = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+        return keys.astype(np.int32) if dims.prod() < 2**31 else keys
+
+    def __call__(self, voxel_m: float) -> int:
+        """Occupied voxels (sorting beats `np.unique`'s hashing here by ten times)."""
+        keys = np.sort(self.keys(voxel_m))
+        return int(np.count_nonzero(keys[1:] != keys[:-1])) + 1 if len(keys) else 0
 
 
-def smallest_voxel(
-    points: np.ndarray, n: int = POINTS, start_voxel_m: float = 0.1, steps: int = 3,
-) -> float:
-    """About the smallest voxel size that leaves at most `n` occupied voxels.
+def smallest_voxel(points: np.ndarray, n: int = POINTS, start_voxel_m: float = 0.1) -> float:
+    """About the smallest voxel size (>= `start_voxel_m`) that leaves at most `n` voxels.
 
-    Occupancy of surfaces falls roughly with the voxel size squared, so a few secant steps in
-    log-log space get close, and bisection between the last too-small and fitting sizes refines.
+    Occupancy falls roughly as a power of the voxel size, so secant steps in log-log space land
+    within a few percent below `n` in three or four counts; one bisection step refines a
+    landing far below. (Counting is the cost: each count sorts the cloud's voxel keys.)
     """
-    shifted = points[:, :3]
-    voxel, count = start_voxel_m, _occupied(shifted, start_voxel_m)
+    occupied = _Occupancy(points)
+    voxel, count = start_voxel_m, occupied(start_voxel_m)
     if count <= n:
         return voxel
-    lo, hi = voxel, None
-    slope = 2.0
-    while hi is None:
-        guess = voxel * (count / n) ** (1.0 / slope) * 1.02
-        c2 = _occupied(shifted, guess)
+    lo, slope = voxel, 2.0
+    for _ in range(12):
+        guess = voxel * (count / (0.98 * n)) ** (1.0 / slope)
+        c2 = occupied(guess)
         if c2 < count:
-            slope = float(np.clip(np.log(count / c2) / np.log(guess / voxel), 1.0, 3.0))
+            slope = float(np.clip(np.log(count / c2) / np.log(guess / voxel), 0.7, 3.0))
         voxel, count = guess, c2
-        if count > n:
-            lo = voxel
+        if count <= n:
+            break
+        lo = voxel
+    else:
+        while count > n:  # pathological clouds: grow until it fits
+            voxel *= 1.5
+            count = occupied(voxel)
+    for _ in range(8):  # bisect while the landing is far below n (e.g. step-like occupancy)
+        if count >= 0.9 * n:
+            break
+        mid = 0.5 * (lo + voxel)
+        c_mid = occupied(mid)
+        if c_mid <= n:
+            voxel, count = mid, c_mid
         else:
-            hi = voxel
-    for _ in range(steps):
-        mid = 0.5 * (lo + hi)
-        if _occupied(shifted, mid) > n:
             lo = mid
-        else:
-            hi = mid
-    return hi
+    return voxel
 
 
 def downsample_to(

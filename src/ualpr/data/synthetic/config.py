@@ -19,7 +19,7 @@ class SensorSpec(_Strict):
     """The simulated lidar (see `lidar.LidarConfig`); defaults resemble a 64-beam Ouster."""
 
     beams: int = Field(64, ge=1)
-    vfov_deg: tuple[float, float] = (-16.6, 16.6)
+    vfov_deg: tuple[float, float] = (-22.5, 22.5)
     columns: int = Field(1024, ge=8)
     max_range_m: float = Field(120.0, gt=0)
     min_range_m: float = Field(0.3, ge=0)

@@ -50,6 +50,7 @@ from ualpr.data.synthetic.config import EnvironmentSpec, WorldsConfig
 from ualpr.data.synthetic.lidar import Lidar, LidarConfig, Pose, Scene, Weather
 from ualpr.data.synthetic.styles import build_world
 from ualpr.data.synthetic.world import World
+from ualpr.errors import ConfigError
 from ualpr.fileio import write_text_atomic
 
 WEATHER = {
@@ -209,6 +210,11 @@ def _plan_cross_run(config: WorldsConfig, plan: EnvPlan, ek: int) -> None:
             times = t0_us + np.round(st / cond["speed_mps"] * 1e6).astype(np.int64)
             rp.timestamps = [int(t) for t, k in zip(times, keep) if k]
             rp.poses = [p for p, k in zip(poses, keep) if k]
+            if not rp.poses and r == 0:
+                where = "inside" if kind == "test" else "outside (by buffer_m)"
+                raise ConfigError(
+                    f"environment {plan.spec.name!r}: no {kind} submaps {where} the test "
+                    "regions; change route_m, test_region_m, test_regions or buffer_m")
             (plan.train_runs if kind == "train" else plan.test_runs).append(rp)
 
 

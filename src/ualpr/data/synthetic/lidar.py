@@ -19,10 +19,10 @@ BOX, CYLINDER, ELLIPSOID = 0, 1, 2
 
 @dataclass(frozen=True)
 class LidarConfig:
-    """Sensor model; defaults resemble a 64-beam Ouster OS1-64 (the MulRan sensor)."""
+    """Sensor model; defaults resemble a 64-beam Ouster OS1-64 (45 degree vertical FOV)."""
 
     beams: int = 64
-    vfov_deg: tuple[float, float] = (-16.6, 16.6)
+    vfov_deg: tuple[float, float] = (-22.5, 22.5)
     columns: int = 1024
     max_range_m: float = 120.0
     min_range_m: float = 0.3
@@ -145,6 +145,7 @@ class Lidar:
     """Casts scans of a `Scene` with a fixed sensor model; reuse one instance for many scans."""
 
     _MAX_TILT = np.deg2rad(3.0)
+    prune = True  # azimuth / elevation binning; False tests every primitive against every ray
 
     def __init__(self, config: LidarConfig | None = None) -> None:
         self.config = config or LidarConfig()
@@ -243,6 +244,9 @@ class Lidar:
         b0 = np.searchsorted(self.elevations, el_lo - margin, side="left")
         b1 = np.searchsorted(self.elevations, el_hi + margin, side="right")
         nbeam = np.maximum(b1 - b0, 0)
+        if not self.prune:  # every primitive against every ray (for testing the binning)
+            c0, ncol = np.zeros_like(c0), np.full_like(ncol, c.columns)
+            b0, nbeam = np.zeros_like(b0), np.full_like(nbeam, c.beams)
         count = ncol * nbeam
 
         kinds = bounds[:, 5].astype(np.int64)

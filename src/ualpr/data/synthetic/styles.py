@@ -194,7 +194,7 @@ def campus(rng: np.random.Generator, size: tuple[float, float]) -> World:
     def place(p: np.ndarray, u: np.ndarray, n: np.ndarray, hw: float, room: float) -> float:
         if room < 15.0:
             return room + 1.0
-        if rng.random() < 0.2:  # plaza: open paving, a sculpture, benches, lamps
+        if rng.random() < 0.15:  # plaza: open paving, a sculpture, benches, lamps
             span = float(min(rng.uniform(30, 55), room))
             c = p + u * span / 2 + n * (hw + rng.uniform(12, 25))
             wb.box(c[0], c[1], _yaw(u), rng.uniform(1, 4), rng.uniform(1, 4), 0.0,
@@ -208,7 +208,7 @@ def campus(rng: np.random.Generator, size: tuple[float, float]) -> World:
         length = float(min(rng.uniform(25, 70), room))
         depth = float(rng.uniform(18, 45))
         height = float(rng.choice([rng.uniform(12, 25), rng.uniform(25, 60)], p=[0.6, 0.4]))
-        setback = hw + rng.uniform(7, 16)
+        setback = hw + rng.uniform(3, 8)
         c = p + u * length / 2 + n * (setback + depth / 2)
         wb.building(c[0], c[1], _yaw(u), length - rng.uniform(0, 2), depth, height, rng,
                     refl=0.5, roof=0.2, details=0.0)
@@ -216,7 +216,7 @@ def campus(rng: np.random.Generator, size: tuple[float, float]) -> World:
             c2 = p + u * length * rng.uniform(0.3, 0.7) + n * (setback - 2)
             wb.box(c2[0], c2[1], _yaw(u), length * rng.uniform(0.3, 0.6), 6, 0.0,
                    rng.uniform(4, 8), 0.45)
-        return length + float(rng.uniform(4, 20))
+        return length + float(rng.uniform(2, 10))
 
     frontage(roads, rng, clear=14.0, place=place)
     # rows of avenue trees and light poles, regular like a planned campus, with missing ones

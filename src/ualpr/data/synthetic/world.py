@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ualpr.data.synthetic.lidar import Scene
 
@@ -39,6 +40,38 @@ class RoadGraph:
         u = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-9), 0, 1)
         closest = a[None] + u[..., None] * ab[None]
         return np.linalg.norm(points[:, None, :] - closest, axis=-1)
+
+    def _samples(self) -> tuple[cKDTree, np.ndarray]:
+        """Centre lines sampled every 0.5 m (KD-tree) and the edge of each sample."""
+        if not hasattr(self, "_sample_tree"):
+            pts, owner = [], []
+            for e, (i, j) in enumerate(self.edges):
+                a, b = self.nodes[i], self.nodes[j]
+                k = max(2, int(np.ceil(np.hypot(*(b - a)) / 0.5)) + 1)
+                f = np.linspace(0, 1, k)[:, None]
+                pts.append(a + f * (b - a))
+                owner.append(np.full(k, e))
+            self._sample_tree = cKDTree(np.concatenate(pts))
+            self._sample_edge = np.concatenate(owner)
+        return self._sample_tree, self._sample_edge
+
+    def clearance(self, points: np.ndarray, k: int = 6) -> np.ndarray:
+        """Distance of each point to the nearest street edge (kerb); negative on a street.
+
+        Approximated on centre-line samples 0.5 m apart (error below 0.25 m), with the `k`
+        nearest samples so a wider street a little farther away still counts.
+        """
+        if len(self.edges) == 0 or len(points) == 0:
+            return np.full(len(points), np.inf)
+        tree, edge = self._samples()
+        k = min(k, tree.n)
+        d, i = tree.query(np.asarray(points, np.float64).reshape(-1, 2), k=k)
+        d, i = d.reshape(len(points), k), i.reshape(len(points), k)
+        return (d - 0.5 * self.widths[edge[i]]).min(axis=1)
+
+    def nearest_edge(self, points: np.ndarray) -> np.ndarray:
+        tree, edge = self._samples()
+        return edge[tree.query(np.asarray(points, np.float64).reshape(-1, 2))[1]]
 
 
 @dataclass
@@ -105,8 +138,7 @@ class World:
         mids = 0.5 * (route[:-1] + route[1:])
         if len(mids) == 0:
             return np.zeros(0)
-        d = self.roads.segment_distance(mids)
-        return 0.5 * self.roads.widths[np.argmin(d, axis=1)]
+        return 0.5 * self.roads.widths[self.roads.nearest_edge(mids)]
 
 
 @dataclass
@@ -203,29 +235,22 @@ class WorldBuilder:
         """Drop primitives that would stand on a street (corners and centre tested)."""
         if len(roads.edges) == 0:
             return
-        half = 0.5 * roads.widths
-
-        def blocked(points: np.ndarray) -> np.ndarray:
-            return (roads.segment_distance(points) < half[None] + margin).any(axis=1)
-
         if self.boxes:
             b = np.array(self.boxes)
             c, s = np.cos(b[:, 2]), np.sin(b[:, 2])
-            pts = [b[:, :2]]
+            bad = roads.clearance(b[:, :2]) < margin
             for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
                 dx, dy = sx * b[:, 3], sy * b[:, 4]
-                pts.append(np.column_stack([b[:, 0] + dx * c - dy * s, b[:, 1] + dx * s + dy * c]))
-            bad = np.zeros(len(b), bool)
-            for p in pts:
-                bad |= blocked(p)
+                corner = np.column_stack([b[:, 0] + dx * c - dy * s, b[:, 1] + dx * s + dy * c])
+                bad |= roads.clearance(corner) < margin
             self.boxes = [x for x, k in zip(self.boxes, bad) if not k]
         if self.cylinders:
             c = np.array(self.cylinders)
-            bad = (roads.segment_distance(c[:, :2]) < half[None] + c[:, 2:3]).any(axis=1)
+            bad = roads.clearance(c[:, :2]) < c[:, 2]
             self.cylinders = [x for x, k in zip(self.cylinders, bad) if not k]
         if self.ellipsoids:
             e = np.array(self.ellipsoids)
             low = e[:, 2] - e[:, 4] < 4.5  # crowns above the street are fine, bushes are not
-            bad = low & (roads.segment_distance(e[:, :2]) < half[None] + e[:, 3:4]).any(axis=1)
+            bad = low & (roads.clearance(e[:, :2]) < e[:, 3])
             self.ellipsoids = [x for x, k in zip(self.ellipsoids, bad) if not k]
             self.foliage = [x for x, k in zip(self.foliage, bad) if not k]
