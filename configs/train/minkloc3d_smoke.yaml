@@ -3,7 +3,7 @@
 seed: 0
 device: auto
 data:
-  training_set: smoke
+  training_set: smoke_town
 model:
   name: minkloc3d
   kwargs: {quantization_step: 0.02, planes: [16, 32, 32], output_dim: 64}

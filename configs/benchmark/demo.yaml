@@ -1,0 +1,23 @@
+# The default main job: four generated environments, MinkLoc3D trained on the old town, every
+# method tested on every environment (cross-run) and on two in-session loops. Meant to finish in
+# under 30 minutes on a 2-core laptop CPU; the measured time is in the README.
+name: demo
+description: >
+  Procedural worlds (old town, suburb, campus, riverside). MinkLoc3D trained on the old town;
+  the other environments are novel.
+seed: 0
+device: auto
+data:
+  worlds: ../worlds/demo.yaml
+network: ../train/minkloc3d_demo.yaml
+train_on: [oldtown]
+test_on: [oldtown, suburb, campus, riverside, oldtown_01, riverside_01]
+methods:
+  standard: {}
+  ppe: {}
+  stun: {train: {epochs: 10}}
+  dropout: {}
+  ensemble: {}
+ablation:
+  ensemble_sizes: [1, 2, 3, 4, 5]
+runtime: {database: 1000, queries: 10, rounds: 3}

@@ -1,0 +1,19 @@
+# CI's benchmark: every stage on the smoke worlds, small networks, a few epochs (minutes on 2 cores).
+name: smoke
+description: Pipeline check on the smoke worlds; the numbers mean little.
+seed: 0
+device: auto
+data:
+  worlds: ../worlds/smoke.yaml
+network: ../train/minkloc3d_smoke.yaml
+train_on: [smoke_town]
+test_on: [smoke_town, smoke_river, smoke_town_01]
+methods:
+  standard: {}
+  ppe: {train: {epochs: 3}}
+  stun: {train: {epochs: 2, lr: 1.0e-4}}
+  dropout: {options: {passes: 3}}
+  ensemble: {train: {members: 3}}
+ablation:
+  ensemble_sizes: [1, 2, 3]
+runtime: {database: 200, queries: 3, rounds: 1}

@@ -1,0 +1,131 @@
+"""The benchmark configuration (`configs/benchmark/*.yaml`), validated before any work starts.
+
+Paths inside the file are relative to the file itself, so a config and the configs it names
+travel together. Unknown keys, missing files, unknown methods and unknown sets are one-line
+errors naming the key or the file.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from ualpr.errors import ConfigError
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class DataSection(_Strict):
+    """Where the benchmark folder comes from: generated worlds, or an existing folder."""
+
+    worlds: str | None = Field(None, description="worlds config, generated into OUT/data")
+    root: str | None = Field(None, description="an existing benchmark folder or dataset root")
+
+    @model_validator(mode="after")
+    def _one(self) -> DataSection:
+        if (self.worlds is None) == (self.root is None):
+            raise ValueError("give exactly one of data.worlds or data.root")
+        return self
+
+
+class MethodEntry(_Strict):
+    """One method of the benchmark: its config (name defaults) and overrides."""
+
+    config: str | None = Field(None, description="method YAML; default: the method's defaults")
+    options: dict[str, Any] = Field(default_factory=dict)
+    train: dict[str, Any] = Field(default_factory=dict)
+
+
+class AblationSection(_Strict):
+    ensemble_sizes: list[int] = Field(default_factory=list, description="M values to evaluate")
+
+
+class RuntimeSection(_Strict):
+    enabled: bool = True
+    database: int = Field(1000, ge=1)
+    queries: int = Field(10, ge=1)
+    rounds: int = Field(3, ge=1)
+
+
+class BenchmarkConfig(_Strict):
+    name: str
+    description: str = ""
+    seed: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    data: DataSection
+    network: str = Field(description="training config of the base network (configs/train/)")
+    train_on: list[str] = Field(min_length=1, description="training sets (training_queries_*)")
+    test_on: list[str] = Field(min_length=1, description="evaluation sets")
+    environments: dict[str, str] = Field(
+        default_factory=dict, description="set name -> environment, for novel-environment marks")
+    methods: dict[str, MethodEntry] = Field(min_length=1)
+    ablation: AblationSection = Field(default_factory=AblationSection)
+    runtime: RuntimeSection = Field(default_factory=RuntimeSection)
+    workers: int = Field(2, ge=1, description="processes for world generation")
+
+    # Set by `load_benchmark_config`: the folder relative paths start from.
+    base_dir: Path = Field(Path("."), exclude=True)
+
+    def path(self, value: str) -> Path:
+        p = Path(value).expanduser()
+        return p if p.is_absolute() else (self.base_dir / p).resolve()
+
+
+def _first_error(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    where = ".".join(str(p) for p in err["loc"]) or "(top level)"
+    if err["type"] == "extra_forbidden":
+        return f"unknown key {where!r}"
+    if err["type"] == "missing":
+        return f"missing key {where!r}"
+    return f"{where}: {err['msg']}"
+
+
+def load_benchmark_config(path: str | Path) -> BenchmarkConfig:
+    """Read and validate; check that every file it names exists and every method is known."""
+    from ualpr.methods import load_method_config, method_class
+
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: benchmark config not found") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {str(exc).splitlines()[0]}") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    if "base_dir" in raw:
+        raise ConfigError(f"{path}: unknown key 'base_dir'")
+    try:
+        cfg = BenchmarkConfig.model_validate({**raw, "base_dir": path.resolve().parent})
+    except ValidationError as exc:
+        raise ConfigError(f"{path}: {_first_error(exc)}") from None
+
+    def must_exist(value: str, key: str) -> None:
+        if not cfg.path(value).exists():
+            raise ConfigError(f"{path}: {key}: {cfg.path(value)} does not exist")
+
+    must_exist(cfg.network, "network")
+    if cfg.data.worlds is not None:
+        must_exist(cfg.data.worlds, "data.worlds")
+    if cfg.data.root is not None and not cfg.path(cfg.data.root).is_dir():
+        raise ConfigError(f"{path}: data.root: dataset root {cfg.path(cfg.data.root)} "
+                          "is not a folder")
+    for name, entry in cfg.methods.items():
+        try:
+            method_class(name)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: methods: {exc}") from None
+        if entry.config is not None:
+            must_exist(entry.config, f"methods.{name}.config")
+            if load_method_config(cfg.path(entry.config)).name != name:
+                raise ConfigError(f"{path}: methods.{name}.config names another method")
+    for m in cfg.ablation.ensemble_sizes:
+        if m < 1:
+            raise ConfigError(f"{path}: ablation.ensemble_sizes: sizes must be >= 1, got {m}")
+    return cfg

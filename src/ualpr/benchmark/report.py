@@ -1,0 +1,156 @@
+"""From the benchmark's results folders to `report.md`, `report.html`, tables and figures.
+
+Everything here is recomputed from files on disk (`results/<train>/<method>/<set>/metrics.json`
+and `queries.csv`), so a report can be rebuilt without re-running any network.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ualpr.data.sets import CrossRunSet, InSessionSet
+from ualpr.evaluation.metrics import error_rejection_curve
+from ualpr.evaluation.table import QueryTable
+from ualpr.report import figures
+from ualpr.report.document import Report, environment_info, machine_name, write_report
+from ualpr.report.tables import (
+    CellResult,
+    error_type_table,
+    main_table,
+    runtime_table,
+)
+
+if TYPE_CHECKING:
+    from ualpr.benchmark.runner import BenchmarkRunner
+
+RECALL_KS = range(1, 26)
+
+
+def _cells(runner: BenchmarkRunner, results: dict) -> list[CellResult]:
+    cells = []
+    for train_set, by_method in results.items():
+        train_env = runner.environment_of(train_set)
+        for method, by_set in by_method.items():
+            for test_set, metrics in by_set.items():
+                novel = runner.environment_of(test_set) != train_env
+                clean = {k: (math.nan if v is None else v) for k, v in metrics.items()
+                         if isinstance(v, (int, float)) or v is None}
+                cells.append(CellResult(train_set, method, test_set, novel, clean))
+    return cells
+
+
+def _table(runner: BenchmarkRunner, train_set: str, method: str, test_set: str) -> QueryTable:
+    return QueryTable.from_csv(runner.out / "results" / train_set / method / test_set
+                               / "queries.csv")
+
+
+def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict) -> list:
+    fig_dir = runner.out / "figures"
+    out: list[tuple[str, Path]] = []
+    names = [s.name for s in sets]
+    for train_set, by_method in results.items():
+        recall = {ts: {m: [by_method[m][ts].get(f"recall@{k}", math.nan) for k in RECALL_KS]
+                       for m in by_method} for ts in names}
+        out.append((f"Recall@K, trained on {train_set}",
+                    figures.recall_curves(recall, fig_dir / f"recall_{train_set}.png",
+                                          title=f"Recall@K (trained on {train_set})")))
+        pr, er = {}, {}
+        for ts in names:
+            pr[ts], er[ts] = {}, {}
+            for m in by_method:
+                t = _table(runner, train_set, m, ts)
+                pr[ts][m] = (t.correct, t.uncertainty)
+                curve = error_rejection_curve(t.correct, t.uncertainty,
+                                              rejection=np.linspace(0, 1, 101))
+                er[ts][m] = (curve.rejection, 100 * curve.error_rate)
+        out.append((f"Precision-recall of accepted predictions, trained on {train_set}",
+                    figures.precision_recall_curves(pr, fig_dir / f"pr_{train_set}.png")))
+        out.append((f"Error vs rejection (native uncertainty), trained on {train_set}",
+                    figures.error_rejection_curves(er, fig_dir / f"er_{train_set}.png")))
+        if train_set in ablation and ablation[train_set]:
+            sizes = sorted(ablation[train_set])
+            base = by_method["standard"]
+            gains = {
+                label: {ts: [ablation[train_set][m][ts][key] - base[ts][key] for m in sizes]
+                        for ts in names}
+                for key, label in (("recall@1", "R@1"), ("auroc", "AuROC"))
+            }
+            out.append((f"Ensemble size ablation (gain over Standard), trained on {train_set}",
+                        figures.ensemble_size_ablation(gains, sizes,
+                                                       fig_dir / f"ablation_{train_set}.png")))
+        insession = [s for s in sets if isinstance(s, InSessionSet)]
+        if insession:
+            s = insession[0]
+            method = "ensemble" if "ensemble" in by_method else "standard"
+            t = _table(runner, train_set, method, s.name)
+            index = {p: i for i, p in enumerate(s.paths())}
+            is_query = np.zeros(len(s.scans), bool)
+            rows = np.array([index[p] for p in t.query_path])
+            is_query[rows] = True
+            order = np.argsort(rows)  # rejection_map wants queries in scan order
+            out.append((f"{s.name}: {method} trained on {train_set}, 50% most uncertain "
+                        "rejected",
+                        figures.rejection_map(s.positions, t.correct[order],
+                                              t.uncertainty[order], is_query,
+                                              fig_dir / f"map_{train_set}_{s.name}.png",
+                                              title=f"{s.name} ({method})")))
+    return out
+
+
+def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet],
+                 results: dict, ablation: dict, runtime: list[dict]) -> Path:
+    cells = _cells(runner, results)
+    names = [s.name for s in sets]
+    insession = [s.name for s in sets if isinstance(s, InSessionSet)]
+    tables = [("table1_native", main_table(cells, names)),
+              ("table1_similarity", main_table(
+                  cells, names, suffix="_similarity",
+                  title="Table I (similarity-based uncertainty, as the released code scores "
+                        "every method)"))]
+    if insession:
+        tables.append(("table2_error_types", error_type_table(cells, insession)))
+    if runtime:
+        tables.append(("table3_runtime", runtime_table(runtime, machine_name())))
+    if ablation:
+        from ualpr.report.tables import Table
+
+        rows = []
+        for train_set, by_m in ablation.items():
+            for m, by_set in sorted(by_m.items()):
+                for ts, metrics in by_set.items():
+                    rows.append([train_set, f"M={m}", ts,
+                                 float(metrics["recall@1"]), float(metrics["auroc"]),
+                                 float(metrics["auer"])])
+        tables.append(("ensemble_sizes", Table("Ensemble size ablation",
+                                               ["trained on", "members", "test set", "R@1",
+                                                "AuROC", "AuER"], rows)))
+    figs = _figures(runner, sets, results, ablation)
+    gen = runner.steps.record("generate")
+    if gen is not None:
+        for p in gen.info.get("previews", [])[:2]:
+            if Path(p).exists():
+                figs.append((f"Generated world: {Path(p).stem}", Path(p)))
+    provenance = {
+        "environment": environment_info(),
+        "config": runner.cfg.model_dump(mode="json"),
+        "seed": runner.cfg.seed,
+        "data": str(runner.data_dir),
+        "steps": {r.name: round(r.seconds, 2) for r in runner.steps.all_records()},
+        "wall_time_this_invocation_s": round(time.time() - runner.started, 1),
+    }
+    intro = (
+        f"Benchmark `{runner.cfg.name}`. {runner.cfg.description}\n\n"
+        "Each method is trained on the training set named in the row and tested on every test "
+        "set. Uncertainty metrics use each method's native uncertainty (Table I) and, for "
+        "comparison, the similarity-based score the released code used for every method. "
+        "AuER is the exact, tie-aware area; metrics.json also holds the released code's "
+        "101-percentile variant (auer_released). Standard is the ensemble's member 0 and the "
+        "PPE / STUN teacher."
+    )
+    report = Report(f"ualpr benchmark: {runner.cfg.name}", intro, tables, figs, provenance)
+    return write_report(report, runner.out)["markdown"]

@@ -1,0 +1,312 @@
+"""`ualpr benchmark`: worlds → training → evaluation of every method → the paper's report.
+
+Every stage is a step of a `StepStore`, keyed by its inputs, so re-running skips finished work
+and a killed run resumes where it stopped. Methods are reached only through their registry
+interface (`train_runs`, `from_runs`, `match`); the runner knows one shared fact about them:
+Standard is the baseline the tables are relative to, and its network (seed s) is also the
+ensemble's first member and the PPE / STUN teacher, so it is trained once.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from ualpr.benchmark.config import BenchmarkConfig
+from ualpr.benchmark.steps import StepStore, file_digest
+from ualpr.data.sets import CrossRunSet, InSessionSet
+from ualpr.errors import ConfigError
+from ualpr.fileio import write_text_atomic
+
+BASELINE = "standard"
+
+
+@dataclass
+class MethodRuns:
+    method: str
+    runs: list[Path]
+
+
+def _method_config(cfg: BenchmarkConfig, name: str) -> tuple[dict, dict]:
+    """The (options, train) of a method: its config file's sections, then the overrides."""
+    from ualpr.methods import load_method_config
+
+    entry = cfg.methods[name]
+    base = load_method_config(cfg.path(entry.config) if entry.config else name)
+    return {**base.options, **entry.options}, {**base.train, **entry.train}
+
+
+class BenchmarkRunner:
+    def __init__(self, cfg: BenchmarkConfig, out: str | Path,
+                 log: Callable[[str], None] = print, progress: bool = True) -> None:
+        if BASELINE not in cfg.methods:
+            raise ConfigError(f"methods: the benchmark needs {BASELINE!r}, the baseline every "
+                              "table is relative to")
+        self.cfg = cfg
+        self.out = Path(out)
+        self.log = log
+        self.progress = progress
+        self.steps = StepStore(self.out)
+        self.started = time.time()
+
+    # ------------------------------------------------------------------ data
+    @property
+    def data_dir(self) -> Path:
+        if self.cfg.data.root is not None:
+            return self.cfg.path(self.cfg.data.root)
+        return self.out / "data"
+
+    def planned_sets(self) -> tuple[set[str], set[str]] | None:
+        """(evaluation sets, training sets) the worlds config will produce, without generating."""
+        if self.cfg.data.worlds is None:
+            return None
+        from ualpr.data.synthetic.config import load_config
+        from ualpr.data.synthetic.generate import plan_environment
+
+        worlds = load_config(self.cfg.path(self.cfg.data.worlds))
+        evaluation, training = set(), set()
+        for spec in worlds.environments:
+            if spec.cross_run is not None:
+                evaluation.add(spec.name)
+                training.add(spec.name)
+            if spec.insession is not None:
+                plan = plan_environment(worlds, spec)
+                evaluation.update(r.folder for r in plan.test_sequences)
+                if plan.train_sequences:
+                    training.add(f"{spec.name}_insession")
+        return evaluation, training
+
+    def existing_sets(self) -> tuple[set[str], set[str]]:
+        d = self.data_dir
+        evaluation = {p.name.removesuffix("_evaluation_database.pickle")
+                      for p in d.glob("*_evaluation_database.pickle")}
+        training = {p.name.removeprefix("training_queries_").removesuffix(".pickle")
+                    for p in d.glob("training_queries_*.pickle")}
+        return evaluation, training
+
+    def check_sets(self) -> None:
+        """Unknown training or test sets are an error before any work starts."""
+        planned = self.planned_sets()
+        evaluation, training = planned if planned is not None else self.existing_sets()
+        for name in self.cfg.train_on:
+            if name not in training:
+                raise ConfigError(f"train_on: unknown training set {name!r} "
+                                  f"(available: {', '.join(sorted(training)) or 'none'})")
+        for name in self.cfg.test_on:
+            if name not in evaluation:
+                raise ConfigError(f"test_on: unknown evaluation set {name!r} "
+                                  f"(available: {', '.join(sorted(evaluation)) or 'none'})")
+
+    def generate(self) -> None:
+        if self.cfg.data.worlds is None:
+            return
+        from ualpr.data.synthetic.config import load_config
+        from ualpr.data.synthetic.generate import generate
+
+        worlds_path = self.cfg.path(self.cfg.data.worlds)
+        worlds = load_config(worlds_path)
+
+        def run() -> dict:
+            summary = generate(worlds, self.data_dir, workers=self.cfg.workers,
+                               progress=self.progress, preview=True)
+            return {"previews": [str(p) for p in summary.get("previews", [])]}
+
+        self.steps.run("generate", {"worlds": worlds.model_dump(mode="json")}, run, self.log)
+
+    def environment_of(self, set_name: str) -> str:
+        """The environment a set belongs to: the config's map, else the longest known
+        environment name the set's name starts with, else the name itself."""
+        if set_name in self.cfg.environments:
+            return self.cfg.environments[set_name]
+        known = set(self.cfg.environments.values())
+        meta = self.data_dir / "benchmark.json"
+        if meta.is_file():
+            known |= {e["name"] for e in json.loads(meta.read_text()).get("environments", [])}
+        matches = [e for e in known if set_name == e or set_name.startswith(e + "_")]
+        return max(matches, key=len) if matches else set_name
+
+    # ------------------------------------------------------------------ training
+    def _train_config(self, train_set: str) -> Path:
+        """The network's training config for one training set, saved beside the results."""
+        from ualpr.training import load_config
+
+        base = load_config(self.cfg.path(self.cfg.network))
+        data = base.data.model_copy(update={"training_set": train_set})
+        cfg = base.model_copy(update={"data": data, "seed": self.cfg.seed,
+                                      "device": self.cfg.device})
+        path = self.out / "configs" / f"train_{train_set}.yaml"
+        write_text_atomic(path, cfg.to_yaml())
+        return path
+
+    def train(self, train_set: str) -> dict[str, MethodRuns]:
+        from ualpr.methods import TrainRequest, method_class
+
+        config = self._train_config(train_set)
+        pickle_path = self.data_dir / f"training_queries_{train_set}.pickle"
+        data_key = file_digest(pickle_path)
+        runs_dir = self.out / "runs" / train_set
+        order = [BASELINE] + [m for m in self.cfg.methods if m != BASELINE]
+        result: dict[str, MethodRuns] = {}
+        standard_run: Path | None = None
+        for name in order:
+            _, train_opts = _method_config(self.cfg, name)
+            out = runs_dir / name
+            step = f"train/{train_set}/{name}"
+            inputs = {"config": config.read_text(), "train": train_opts, "data": data_key,
+                      "seed": self.cfg.seed}
+            if name != BASELINE:
+                inputs["teacher"] = self.steps.record(f"train/{train_set}/{BASELINE}").key
+            key = self.steps.key(inputs)
+            if not self.steps.is_done(step, key) and out.exists() and self.steps.record(step):
+                shutil.rmtree(out)  # trained from other inputs: start again
+            cls = method_class(name)
+            shared = getattr(cls, "standard_member", None)
+            if standard_run is not None and shared:
+                _share_run(out / shared, standard_run)
+            request = TrainRequest(
+                data=self.data_dir, out=out, config=config, method_train=train_opts,
+                teacher=standard_run, seed=self.cfg.seed, resume=True, device=self.cfg.device,
+                progress=self.progress)
+            holder: dict[str, list[Path]] = {}
+
+            def run(cls=cls, request=request, holder=holder) -> dict:
+                holder["runs"] = cls.train_runs(request)
+                return {"runs": [str(p) for p in holder["runs"]]}
+
+            rec = self.steps.run(step, inputs, run, self.log)
+            runs = holder.get("runs") or [Path(p) for p in rec.info["runs"]]
+            result[name] = MethodRuns(name, runs)
+            if name == BASELINE:
+                standard_run = runs[0]
+        return result
+
+    # ------------------------------------------------------------------ evaluation
+    def load_test_sets(self) -> list[CrossRunSet | InSessionSet]:
+        from ualpr.methods.evaluate import find_benchmark_sets
+
+        return find_benchmark_sets(self.data_dir, self.cfg.test_on)
+
+    def _set_digest(self, s: CrossRunSet | InSessionSet) -> str:
+        files = sorted(self.data_dir.glob(f"{s.name}_evaluation_*.pickle"))
+        return file_digest(*files)
+
+    def evaluate(self, train_set: str, method: str, runs: list[Path],
+                 sets: list[CrossRunSet | InSessionSet], label: str | None = None,
+                 train_key: str = "") -> dict[str, dict]:
+        """Evaluate one method (its runs) on every test set; returns {set: metrics}."""
+        from ualpr.methods import method_class
+        from ualpr.methods.evaluate import evaluate_method_on_sets
+
+        label = label or method
+        options, _ = _method_config(self.cfg, method)
+        out = self.out / "results" / train_set / label
+        inputs = {"train": train_key, "runs": [str(r) for r in runs], "options": options,
+                  "sets": {s.name: self._set_digest(s) for s in sets}}
+
+        def run() -> dict:
+            m = method_class(method).from_runs(runs, options, device=_device(self.cfg.device))
+            results = evaluate_method_on_sets(m, sets, out, cache_dir=self.out / "cache")
+            return {"seconds": {r.name: r.seconds for r in results}}
+
+        self.steps.run(f"eval/{train_set}/{label}", inputs, run, self.log)
+        return {s.name: json.loads((out / s.name / "metrics.json").read_text()) for s in sets}
+
+    def runtime(self) -> list[dict]:
+        if not self.cfg.runtime.enabled:
+            return []
+        from ualpr.methods.runtime import measure_runtime
+        from ualpr.training import load_config
+
+        net = load_config(self.cfg.path(self.cfg.network)).model
+        rows = []
+        for name in self.cfg.methods:
+            options, train_opts = _method_config(self.cfg, name)
+            size = int(options.get("passes") or train_opts.get("members") or 1)
+            rows.append((name if size == 1 else f"{name}{size}", name, size))
+        path = self.out / "runtime.json"
+        inputs = {"rows": rows, "model": net.model_dump(mode="json"),
+                  "runtime": self.cfg.runtime.model_dump()}
+
+        def run() -> dict:
+            measured = measure_runtime(rows, model=net.name, model_kwargs=net.kwargs,
+                                       database_size=self.cfg.runtime.database,
+                                       queries=self.cfg.runtime.queries,
+                                       rounds=self.cfg.runtime.rounds)
+            table = [{"method": r.label, "queries_per_s": r.queries_per_second,
+                      "ms_per_query": r.ms_per_query, "ms_embed": r.ms_embed,
+                      "ms_match": r.ms_match} for r in measured]
+            write_text_atomic(path, json.dumps(table, indent=2) + "\n")
+            return {}
+
+        self.steps.run("runtime", inputs, run, self.log)
+        return json.loads(path.read_text())
+
+    # ------------------------------------------------------------------ everything
+    def run(self) -> Path:
+        from ualpr.benchmark.report import build_report
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(self.out / "benchmark_config.yaml",
+                          yaml.safe_dump(self.cfg.model_dump(mode="json"), sort_keys=False))
+        self.check_sets()
+        self.generate()
+        self.check_sets()
+        sets = self.load_test_sets()
+        results: dict[str, dict[str, dict[str, dict]]] = {}
+        ablation: dict[str, dict[int, dict[str, dict]]] = {}
+        for train_set in self.cfg.train_on:
+            trained = self.train(train_set)
+            results[train_set] = {}
+            for name, mr in trained.items():
+                key = self.steps.record(f"train/{train_set}/{name}").key
+                results[train_set][name] = self.evaluate(train_set, name, mr.runs, sets,
+                                                         train_key=key)
+            if self.cfg.ablation.ensemble_sizes and "ensemble" in trained:
+                from ualpr.methods.ensemble import member_runs
+
+                members = member_runs(trained["ensemble"].runs)
+                key = self.steps.record(f"train/{train_set}/ensemble").key
+                ablation[train_set] = {
+                    m: self.evaluate(train_set, "ensemble", members[:m], sets,
+                                     label=f"ensemble_M{m}", train_key=key)
+                    for m in self.cfg.ablation.ensemble_sizes if m <= len(members)
+                }
+        runtime = self.runtime()
+        return build_report(self, sets, results, ablation, runtime)
+
+
+def _device(device: str) -> str:
+    if device == "auto":
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
+
+
+def _share_run(link: Path, standard_run: Path) -> None:
+    """A method whose sub-run is the Standard network (same config and seed) links to it."""
+    if link.exists() or link.is_symlink():
+        return
+    link.parent.mkdir(parents=True, exist_ok=True)
+    os.symlink(os.path.relpath(standard_run, link.parent), link)
+
+
+def run_benchmark(config_path: str | Path, out: str | Path, progress: bool = True,
+                  log: Callable[[str], None] = print) -> Path:
+    from ualpr.benchmark.config import load_benchmark_config
+
+    cfg = load_benchmark_config(config_path)
+    runner = BenchmarkRunner(cfg, out, log=log, progress=progress)
+    return runner.run()
+
+
+def describe(obj: Any) -> str:
+    return json.dumps(obj, indent=2, default=str)

@@ -1,0 +1,25 @@
+"""`ualpr benchmark --config FILE --out DIR`: the whole benchmark, resumable."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "benchmark", help="generate worlds, train, evaluate every method, write the report",
+        description="Run the benchmark end to end. Re-running skips finished steps; a killed "
+                    "run resumes where it stopped.")
+    p.add_argument("--config", default="configs/benchmark/demo.yaml",
+                   help="benchmark config (default: %(default)s)")
+    p.add_argument("--out", required=True, help="output folder (data, runs, results, report)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ualpr.benchmark.runner import run_benchmark
+
+    report = run_benchmark(args.config, args.out, progress=not args.quiet)
+    print(f"report: {report} (and {report.with_suffix('.html')})")
+    return 0
