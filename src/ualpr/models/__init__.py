@@ -17,6 +17,7 @@ from ualpr.errors import ConfigError
 MODELS: dict[str, str] = {
     "minkloc3d": "ualpr.models.minkloc3d:MinkLoc3D",
     "pointnetvlad": "ualpr.models.pointnetvlad:PointNetVLAD",
+    "transloc3d": "ualpr.models.transloc3d:TransLoc3D",
 }
 
 
