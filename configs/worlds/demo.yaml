@@ -5,10 +5,10 @@ seed: 2023
 environments:
   - name: oldtown
     style: oldtown
-    size_m: [700, 700]
-    cross_run: {runs: 5, reverse_runs: 1, route_m: 1100, test_regions: 2, test_region_m: 150,
+    size_m: [800, 800]
+    cross_run: {runs: 5, reverse_runs: 1, route_m: 1400, test_regions: 2, test_region_m: 110,
                 train_spacing_m: 6, test_spacing_m: 10}
-    insession: {train_sequences: 1, test_sequences: 1, segment_m: 450, spacing_m: 5,
+    insession: {train_sequences: 1, test_sequences: 1, segment_m: 450, spacing_m: 6,
                 pattern: [new, new, revisit, new, revisit]}
   - name: suburb
     style: suburb
@@ -25,5 +25,5 @@ environments:
     size_m: [2000, 450]
     cross_run: {runs: 5, reverse_runs: 1, route_m: 1100, test_regions: 2, test_region_m: 150,
                 train_spacing_m: 6, test_spacing_m: 10}
-    insession: {train_sequences: 1, test_sequences: 1, segment_m: 450, spacing_m: 5,
+    insession: {train_sequences: 1, test_sequences: 1, segment_m: 450, spacing_m: 6,
                 pattern: [new, new, revisit, new, revisit]}
