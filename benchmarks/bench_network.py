@@ -79,7 +79,7 @@ def train_step_fn(model: torch.nn.Module, clouds: torch.Tensor) -> Callable[[], 
         loss = torch.cdist(d, d).mean() + d.pow(2).mean()
         loss.backward()
         opt.step()
-        return float(loss)
+        return float(loss.detach())
 
     return step
 
@@ -108,7 +108,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--infer-clouds", type=int, default=10)
     ap.add_argument("--profile", action="store_true", help="print a torch.profiler table")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="torch threads (0: torch's default); on a loaded machine 1 thread is "
+                         "far less noisy than 2, whose parallel regions wait for each other")
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     train_clouds = box_clouds(16, seed=1)
     infer_clouds = box_clouds(args.infer_clouds, seed=2)

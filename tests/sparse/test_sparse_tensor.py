@@ -80,3 +80,13 @@ def test_pooling_per_cloud() -> None:
 def test_empty_cloud_pools_to_zero() -> None:
     x = SparseTensor.from_coords(torch.tensor([[0, 0, 0, 0]]), torch.ones(1, 2), batch_size=2)
     assert torch.equal(global_avg_pool(x), torch.tensor([[1.0, 1.0], [0.0, 0.0]]))
+
+
+def test_clamp_pow_matches_autograd_pow() -> None:
+    from ualpr.sparse.functional import clamp_pow
+
+    x = (torch.rand(50, 3, dtype=DT) - 0.3).requires_grad_(True)
+    p = torch.tensor([2.7], dtype=DT, requires_grad=True)
+    torch.autograd.gradcheck(lambda a, b: clamp_pow(a, b, 1e-6), (x, p))
+    ref = x.clamp(min=1e-6).pow(p)
+    torch.testing.assert_close(clamp_pow(x, p), ref)

@@ -264,7 +264,37 @@ def global_max_pool(x: SparseTensor) -> Tensor:
     return out.scatter_reduce(0, idx, x.feats, reduce="amax", include_self=True)
 
 
+class _ClampPow(Function):
+    """clamp(x, eps) ** p with a scalar tensor p, via one log and one exp; autograd's pow with a
+    tensor exponent costs several passes (and `where`s) over the large (N, C) map."""
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, p: Tensor, eps: float) -> Tensor:
+        log_x = x.clamp(min=eps).log_()
+        y = (log_x * p).exp_()
+        ctx.save_for_backward(x, p, log_x, y)
+        ctx.eps = eps
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None]:
+        x, p, log_x, y = ctx.saved_tensors
+        gy = grad * y
+        g_p = (gy * log_x).sum().reshape(p.shape) if ctx.needs_input_grad[1] else None
+        g_x = None
+        if ctx.needs_input_grad[0]:  # d/dx x^p = p x^(p-1) = p y / x, zero where clamped
+            g_x = gy.mul_(p).div_(x.clamp(min=ctx.eps)).mul_(x > ctx.eps)
+        return g_x, g_p, None
+
+
+def clamp_pow(x: Tensor, p: Tensor, eps: float = 1e-6) -> Tensor:
+    """clamp(x, min=eps) ** p for a one-element tensor p (GeM's powering), fast backward."""
+    if p.numel() != 1:
+        return x.clamp(min=eps).pow(p)
+    return _ClampPow.apply(x, p, eps)
+
+
 def gem_pool(x: SparseTensor, p: Tensor, eps: float = 1e-6) -> Tensor:
     """Generalised-mean pooling per cloud: (mean of clamp(f, eps) ** p) ** (1 / p)."""
-    powered = x.replace(x.feats.clamp(min=eps).pow(p))
+    powered = x.replace(clamp_pow(x.feats, p, eps))
     return global_avg_pool(powered).pow(1.0 / p)
