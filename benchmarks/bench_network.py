@@ -52,15 +52,18 @@ def box_clouds(batch: int, points: int = 4096, seed: int = 0) -> torch.Tensor:
     return torch.stack(out).float()
 
 
-def best_of(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+def best_of(fn: Callable[[], object], repeats: int, warmup: int = 1) -> tuple[float, float]:
+    """Best wall-clock and best process-CPU seconds of `repeats` calls. With one thread the CPU
+    time is what the call costs on an idle core, a steadier figure on a shared machine."""
     for _ in range(warmup):
         fn()
-    best = math.inf
+    wall = cpu = math.inf
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        best = min(best, time.perf_counter() - t)
-    return best
+        wall = min(wall, time.perf_counter() - t)
+        cpu = min(cpu, time.process_time() - c)
+    return wall, cpu
 
 
 def peak_rss_gb() -> float:
@@ -96,11 +99,13 @@ def infer_fn(model: torch.nn.Module, clouds: torch.Tensor) -> Callable[[], None]
 
 
 def measure(model: torch.nn.Module, train_clouds: torch.Tensor, infer_clouds: torch.Tensor,
-            repeats: int) -> tuple[float, float, float]:
-    train = best_of(train_step_fn(model, train_clouds), repeats)
+            repeats: int) -> dict[str, float]:
+    train, train_cpu = best_of(train_step_fn(model, train_clouds), repeats)
     rss = peak_rss_gb()
-    infer = best_of(infer_fn(model, infer_clouds), repeats) / infer_clouds.shape[0]
-    return train, infer * 1e3, rss
+    infer, infer_cpu = best_of(infer_fn(model, infer_clouds), repeats)
+    n = infer_clouds.shape[0]
+    return {"train": train, "train_cpu": train_cpu, "infer_ms": infer / n * 1e3,
+            "infer_cpu_ms": infer_cpu / n * 1e3, "rss": rss}
 
 
 def main() -> None:
@@ -129,9 +134,10 @@ def main() -> None:
         with profile(activities=[ProfilerActivity.CPU]) as prof:
             step()
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
-    train, infer, rss = measure(model, train_clouds, infer_clouds, args.repeats)
-    print(f"ours:     train step b16 {train:.3f} s, inference b1 {infer:.1f} ms/cloud, "
-          f"peak RSS {rss:.2f} GB")
+    ours = measure(model, train_clouds, infer_clouds, args.repeats)
+    print(f"ours:     train step b16 {ours['train']:.3f} s (CPU {ours['train_cpu']:.3f} s), "
+          f"inference b1 {ours['infer_ms']:.1f} ms/cloud (CPU {ours['infer_cpu_ms']:.1f} ms), "
+          f"peak RSS {ours['rss']:.2f} GB")
     # spconv is the intended external baseline when installed, but a MinkLoc3D on spconv is not
     # written here (its CPU build fails in backward, see DESIGN.md), so say so and use ours-naive.
     if importlib.util.find_spec("spconv") is not None:
@@ -139,15 +145,22 @@ def main() -> None:
     baseline = "ours-naive (kernel maps rebuilt per layer, unfused top-down)"
     torch.manual_seed(0)
     naive = MinkLoc3D(cache_kernel_maps=False, fuse_top_down=False)
-    b_train, b_infer, _ = measure(naive, train_clouds, infer_clouds, args.repeats)
-    print(f"baseline: {baseline}: train step b16 {b_train:.3f} s, inference b1 {b_infer:.1f} ms")
+    base = measure(naive, train_clouds, infer_clouds, args.repeats)
+    print(f"baseline: {baseline}: train step b16 {base['train']:.3f} s "
+          f"(CPU {base['train_cpu']:.3f} s), inference b1 {base['infer_ms']:.1f} ms "
+          f"(CPU {base['infer_cpu_ms']:.1f} ms)")
     print(json.dumps({
-        "train_step_b16_s": round(train, 4),
-        "infer_b1_ms": round(infer, 2),
-        "peak_rss_gb": round(rss, 3),
+        "train_step_b16_s": round(ours["train"], 4),
+        "infer_b1_ms": round(ours["infer_ms"], 2),
+        "peak_rss_gb": round(ours["rss"], 3),
         "baseline": baseline,
-        "baseline_train_step_b16_s": round(b_train, 4),
-        "baseline_infer_b1_ms": round(b_infer, 2),
+        "baseline_train_step_b16_s": round(base["train"], 4),
+        "baseline_infer_b1_ms": round(base["infer_ms"], 2),
+        "threads": torch.get_num_threads(),
+        "train_step_b16_cpu_s": round(ours["train_cpu"], 4),
+        "infer_b1_cpu_ms": round(ours["infer_cpu_ms"], 2),
+        "baseline_train_step_b16_cpu_s": round(base["train_cpu"], 4),
+        "baseline_infer_b1_cpu_ms": round(base["infer_cpu_ms"], 2),
     }))
 
 
