@@ -58,7 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                       help="dataset root of the pickles' relative paths; when given, every "
                            "submap file is checked to exist (and .bin sizes)")
     src = p.add_argument_group("what to evaluate")
-    src.add_argument("--descriptors", type=Path, metavar="D.npz", required=True,
+    src.add_argument("--descriptors", type=Path, metavar="D.npz",
                      help="npz with 'paths' (as in the pickles) and 'descriptors' (M, N, L) or "
                           "(N, L) float; optional 'variance' of the same shape")
     proto = p.add_argument_group("protocol")
@@ -71,10 +71,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="in-session database: 'paper' (scans more than 90 s older) or "
                             "'released' (plus the released code's one boundary scan)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    from ualpr.methods.evaluate import add_method_arguments
+
+    add_method_arguments(p)  # --method NAME --runs RUN... [--data DIR]: a trained method
     p.set_defaults(func=handler)
 
 
 def handler(args: argparse.Namespace) -> int:
+    if args.method is not None:
+        from ualpr.methods.evaluate import run_evaluate_command
+
+        return run_evaluate_command(args)
+    if args.descriptors is None:
+        raise UalprError("nothing to evaluate: give --descriptors D.npz or --method NAME --runs")
     if args.k < 1:
         raise UalprError(f"--k must be >= 1, got {args.k}")
     evaluation_set = load_set(args)

@@ -15,7 +15,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Train a network (config: configs/train/*.yaml) on DIR's training tuples. "
                     "Writes RUN_DIR/config.yaml, checkpoints/epoch_NNN.pt, metrics.csv, model.pt.",
     )
-    p.add_argument("--config", required=True, help="training config (YAML)")
+    p.add_argument("--config", default=None,
+                   help="training config (YAML); required unless --method needs none (ppe, stun)")
     p.add_argument("--data", required=True, metavar="DIR",
                    help="benchmark folder holding training_queries_<name>.pickle")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder to write")
@@ -25,12 +26,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue the run in RUN_DIR from its last checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from ualpr.methods.train import add_method_arguments
+
+    add_method_arguments(p)  # --method NAME|YAML, --teacher RUN_DIR, --member I
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
+    from ualpr.errors import ConfigError
     from ualpr.training.trainer import train_from_files
 
+    if args.method is not None:
+        from ualpr.methods.train import run_train_command
+
+        return run_train_command(args)
+    if args.config is None:
+        raise ConfigError("--config is required (a training config, configs/train/*.yaml)")
     final = train_from_files(args.config, args.data, args.out, seed=args.seed,
                              device=args.device, resume=args.resume,
                              progress=not args.no_progress)

@@ -17,7 +17,7 @@ from typing import Any
 import yaml
 
 from ualpr.errors import ConfigError
-from ualpr.methods.base import Method, TrainRequest, method_class, method_names
+from ualpr.methods.base import Method, TrainRequest, method_class, method_names, parse_options
 
 __all__ = ["Method", "MethodConfig", "TrainRequest", "load_method_config", "method_class",
            "method_names"]
@@ -59,6 +59,9 @@ def load_method_config(spec: str | Path) -> MethodConfig:
         if raw.get(key) is not None and not isinstance(raw[key], dict):
             raise ConfigError(f"{path}: `{key}:` must be a mapping")
     name = str(raw["method"])
-    method_class(name)
-    return MethodConfig(name, dict(raw.get("options") or {}), dict(raw.get("train") or {}),
-                        str(path))
+    cls = method_class(name)
+    config = MethodConfig(name, dict(raw.get("options") or {}), dict(raw.get("train") or {}),
+                          str(path))
+    parse_options(cls.Options, config.options, f"{path}: options")  # typos fail here, early
+    parse_options(cls.TrainOptions, config.train, f"{path}: train")
+    return config

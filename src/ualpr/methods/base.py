@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from abc import ABC, abstractmethod
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -24,6 +24,7 @@ from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import ConfigError
 
 _REGISTRY: dict[str, type[Method]] = {}
+NetworkFactory = Callable[..., nn.Module]
 
 
 def parse_options(cls: type, values: Mapping[str, Any] | None, where: str) -> Any:
@@ -77,7 +78,8 @@ class Method(ABC):
     """
 
     name: ClassVar[str] = ""
-    Options: ClassVar[type] = type(None)  # the dataclass of test-time options (config `options:`)
+    Options: ClassVar[type]  # dataclass of the test-time options (config `options:`)
+    TrainOptions: ClassVar[type]  # dataclass of the training options (config `train:`)
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -104,6 +106,7 @@ class Method(ABC):
         self.passes = passes
         self.seed = seed
         self.batch_size = batch_size
+        self._member_keys: list[int] | None = None  # dropout seeds, from the weights at first use
 
     # ------------------------------------------------------------------ the interface
     @property
@@ -113,11 +116,16 @@ class Method(ABC):
 
     def embed(self, clouds: torch.Tensor) -> Embeddings:
         """Descriptors (members x passes, N, L) of clouds (N, P, 3), in batches of `batch_size`."""
-        from ualpr.methods.embedding import embed_clouds
+        from ualpr.methods.embedding import embed_clouds, member_keys_of
 
+        keys = None
+        if self.stochastic:
+            if self._member_keys is None:
+                self._member_keys = member_keys_of(self.members)
+            keys = self._member_keys
         return embed_clouds(
             self.members, clouds, passes=self.passes, stochastic=self.stochastic,
-            seed=self.seed, batch_size=self.batch_size, device=self.device,
+            seed=self.seed, batch_size=self.batch_size, device=self.device, member_keys=keys,
         )
 
     def embed_paths(
@@ -148,6 +156,15 @@ class Method(ABC):
     @abstractmethod
     def train_runs(cls, request: TrainRequest) -> list[Path]:
         """Train what the method needs; return the run folder(s) `from_runs` takes."""
+
+    @classmethod
+    @abstractmethod
+    def untrained(cls, make_network: NetworkFactory, size: int) -> Method:
+        """The method's structure around freshly initialised networks (run time, tests).
+
+        `make_network(seed, **model_overrides)` builds one base network; `size` is the number
+        of members or passes where the method has them.
+        """
 
 
 def method_class(name: str) -> type[Method]:

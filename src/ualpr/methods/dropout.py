@@ -19,7 +19,7 @@ from torch import nn
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import ConfigError
 from ualpr.evaluation.retrieval import mean_cosine_match
-from ualpr.methods.base import Method, TrainRequest, parse_options
+from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
 from ualpr.methods.embedding import _DROPOUT_TYPES
 from ualpr.methods.runs import load_network, single_run, train_network
 
@@ -58,6 +58,7 @@ class MCDropout(Method):
 
     name = "dropout"
     Options = DropoutOptions
+    TrainOptions = DropoutTrainOptions
 
     def __init__(self, members: Sequence[nn.Module], *, uncertainty: str = "similarity",
                  **kwargs: Any) -> None:
@@ -91,3 +92,7 @@ class MCDropout(Method):
                              f"method {cls.name!r} train")
         return [train_network(request, request.out,
                               model_overrides={"dropout": opts.p})]
+
+    @classmethod
+    def untrained(cls, make_network: NetworkFactory, size: int = 5) -> MCDropout:
+        return cls([make_network(0, dropout=DropoutTrainOptions().p)], passes=size)

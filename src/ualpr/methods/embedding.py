@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -92,6 +92,73 @@ def mc_dropout(nets: Sequence[nn.Module], active: bool) -> Iterator[None]:
                 m.training = training
 
 
+def _deterministic_roots(net: nn.Module) -> list[nn.Module]:
+    """The largest submodules holding no active dropout: the same input gives the same output."""
+    roots: list[nn.Module] = []
+
+    def has_dropout(m: nn.Module) -> bool:
+        return any(isinstance(d, _DROPOUT_TYPES) and d.p > 0 for d in m.modules())
+
+    def callable_module(m: nn.Module) -> bool:  # ModuleList / ModuleDict are never called
+        return type(m).forward is not nn.Module.forward
+
+    def visit(m: nn.Module) -> None:
+        for child in m.children():
+            if not has_dropout(child) and callable_module(child):
+                roots.append(child)
+            elif not isinstance(child, _DROPOUT_TYPES):
+                visit(child)
+
+    if has_dropout(net):
+        visit(net)
+    return roots
+
+
+@contextlib.contextmanager
+def shared_deterministic_prefix(nets: Sequence[nn.Module]) -> Iterator[Callable[[], None]]:
+    """Within the block, a dropout-free submodule called again with the very same input objects
+    returns its earlier output instead of recomputing it.
+
+    MC Dropout passes over one prepared batch are identical up to the first dropout module, so
+    with this the second and later passes run only what follows dropout (for MinkLoc3D: the FPN
+    top-down step and pooling), not the whole network. Inputs are matched by identity and kept
+    alive while cached, so a match is the same tensor, not a recycled id. Yields `clear`, to call
+    between batches. Only for inference (under `torch.no_grad`), with the network in eval mode
+    apart from its dropout modules.
+    """
+    cache: dict[tuple[int, ...], tuple[Any, Any]] = {}
+    patched: list[tuple[nn.Module, Any]] = []
+
+    def wrap(module: nn.Module) -> None:
+        original = module.forward
+
+        def forward(*args: Any, **kwargs: Any) -> Any:
+            key = (id(module), *map(id, args), *(id(v) for v in kwargs.values()),
+                   hash(tuple(kwargs)))
+            hit = cache.get(key)
+            if hit is not None:
+                return hit[1]
+            out = original(*args, **kwargs)
+            cache[key] = ((args, kwargs), out)
+            return out
+
+        patched.append((module, module.__dict__.get("forward")))
+        module.forward = forward  # type: ignore[method-assign]
+
+    try:
+        for net in nets:
+            for m in _deterministic_roots(net):
+                wrap(m)
+        yield cache.clear
+    finally:
+        for m, own in reversed(patched):
+            if own is None:
+                del m.forward  # back to the class's method
+            else:
+                m.forward = own
+        cache.clear()
+
+
 def _pass_seed(seed: int, member_key: int, pass_index: int, batch_index: int) -> int:
     h = hashlib.sha256(f"{seed}:{member_key}:{pass_index}:{batch_index}".encode())
     return int.from_bytes(h.digest()[:7], "little")
@@ -121,8 +188,10 @@ def _run_batches(
     means: list[list[list[torch.Tensor]]] = [[[] for _ in range(passes)] for _ in members]
     variances: list[list[list[Any]]] = [[[] for _ in range(passes)] for _ in members]
     n_passes = passes if stochastic else 1
-    with torch.no_grad(), mc_dropout(members, stochastic):
+    share = shared_deterministic_prefix(members if stochastic and passes > 1 else [])
+    with torch.no_grad(), mc_dropout(members, stochastic), share as clear_shared:
         for b, clouds in enumerate(batches):
+            clear_shared()
             clouds = clouds.to(device=device, dtype=torch.float32)
             for (kind, _), idx in groups.items():
                 prepared = members[idx[0]].prepare(clouds) if kind == "shared" else None
@@ -161,7 +230,8 @@ def _batches(clouds: torch.Tensor, batch_size: int) -> Iterator[torch.Tensor]:
         yield clouds[s:s + batch_size]
 
 
-def _member_keys(members: Sequence[nn.Module]) -> list[int]:
+def member_keys_of(members: Sequence[nn.Module]) -> list[int]:
+    """Per member, a number from its weights that seeds its stochastic passes."""
     return [int(module_fingerprint(m)[:12], 16) for m in members]
 
 
@@ -174,11 +244,19 @@ def embed_clouds(
     seed: int = 0,
     batch_size: int = 16,
     device: str | torch.device = "cpu",
+    member_keys: Sequence[int] | None = None,
 ) -> Embeddings:
-    """Embeddings (len(members) * passes, N, L) of clouds (N, P, 3), member-major."""
+    """Embeddings (len(members) * passes, N, L) of clouds (N, P, 3), member-major.
+
+    `member_keys` (from `member_keys(members)`) seed stochastic passes per member; pass them in
+    when embedding often (hashing the weights every call would cost more than a pass).
+    """
     if clouds.ndim != 3 or clouds.shape[-1] != 3:
         raise ValueError(f"clouds must be (N, P, 3), got {tuple(clouds.shape)}")
-    keys = _member_keys(members) if stochastic else [0] * len(members)
+    if member_keys is not None:
+        keys = list(member_keys)
+    else:
+        keys = member_keys_of(members) if stochastic else [0] * len(members)
     per_member = _run_batches(members, _batches(clouds, batch_size), passes, stochastic, seed,
                               torch.device(device), keys)
     return _stack(per_member)
@@ -195,7 +273,7 @@ def embed_one_by_one(
     device: str | torch.device = "cpu",
 ) -> Embeddings:
     """The reference path: each member alone through its plain `forward` (nothing shared)."""
-    keys = _member_keys(members) if stochastic else [0] * len(members)
+    keys = member_keys_of(members) if stochastic else [0] * len(members)
     per_member = []
     for m, key in zip(members, keys):
         per_member += _run_batches([_NoPrepare(m)], _batches(clouds, batch_size), passes,

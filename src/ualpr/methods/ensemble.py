@@ -19,7 +19,7 @@ from torch import nn
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import ConfigError, UalprError
 from ualpr.evaluation.retrieval import mean_cosine_match
-from ualpr.methods.base import Method, TrainRequest, parse_options
+from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
 from ualpr.methods.runs import load_network, train_network
 
 SEED_STRIDE = 1000  # member i trains with seed + 1000 i: far apart, and readable in logs
@@ -64,6 +64,7 @@ class Ensemble(Method):
 
     name = "ensemble"
     Options = EnsembleOptions
+    TrainOptions = EnsembleTrainOptions
 
     def __init__(self, members: Sequence[nn.Module], *, uncertainty: str = "similarity",
                  **kwargs: Any) -> None:
@@ -96,3 +97,7 @@ class Ensemble(Method):
         todo = range(opts.members) if request.member is None else [request.member]
         return [train_network(request, member_dir(request.out, i), seed_offset=SEED_STRIDE * i)
                 for i in todo]
+
+    @classmethod
+    def untrained(cls, make_network: NetworkFactory, size: int = 5) -> Ensemble:
+        return cls([make_network(SEED_STRIDE * i) for i in range(size)])

@@ -33,7 +33,7 @@ from torch import nn
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import ConfigError, UalprError
 from ualpr.evaluation.retrieval import member_similarities
-from ualpr.methods.base import Method, TrainRequest, parse_options
+from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
 from ualpr.methods.embedding import module_fingerprint, prepare_signature
 from ualpr.methods.runs import (
     find_training_set,
@@ -177,6 +177,7 @@ class PPE(Method):
 
     name = "ppe"
     Options = PPEOptions
+    TrainOptions = PPETrainOptions
 
     def __init__(self, members: Sequence[nn.Module], *, max_elements: int = 1 << 22,
                  **kwargs: Any) -> None:
@@ -206,12 +207,22 @@ class PPE(Method):
                    device=device)
 
     @classmethod
+    def untrained(cls, make_network: NetworkFactory, size: int = 1) -> PPE:
+        net = make_network(0)
+        return cls([PPENetwork(net, PPEHead(_output_dim(net))).eval()])
+
+    @classmethod
     def train_runs(cls, request: TrainRequest) -> list[Path]:
         opts = parse_options(PPETrainOptions, request.method_train, f"method {cls.name!r} train")
         if request.teacher is None:
             raise ConfigError("PPE trains a head on a frozen standard network: pass --teacher RUN")
         train_ppe(request, opts)
         return [request.out]
+
+
+def _output_dim(net: nn.Module) -> int:
+    with torch.no_grad():
+        return int(net.eval()(torch.rand(1, 256, 3) * 2 - 1).shape[-1])
 
 
 def load_ppe_network(run: Path) -> PPENetwork:

@@ -15,7 +15,7 @@ import torch
 
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.evaluation.retrieval import mean_cosine_match
-from ualpr.methods.base import Method, TrainRequest, parse_options
+from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
 from ualpr.methods.runs import NoTrainOptions, load_network, single_run, train_network
 
 
@@ -29,6 +29,7 @@ class Standard(Method):
 
     name = "standard"
     Options = StandardOptions
+    TrainOptions = NoTrainOptions
 
     def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
         return mean_cosine_match(query, database, k)
@@ -47,3 +48,7 @@ class Standard(Method):
         parse_options(NoTrainOptions, request.method_train, f"method {cls.name!r} train")
         return [train_network(request, request.out)]
 
+
+    @classmethod
+    def untrained(cls, make_network: NetworkFactory, size: int = 1) -> Standard:
+        return cls([make_network(0)])

@@ -23,7 +23,7 @@ from torch import nn
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import ConfigError, UalprError
 from ualpr.evaluation.retrieval import cosine_topk
-from ualpr.methods.base import Method, TrainRequest, parse_options
+from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
 from ualpr.methods.embedding import module_fingerprint, prepare_signature
 from ualpr.methods.runs import (
     find_training_set,
@@ -85,6 +85,7 @@ class STUN(Method):
 
     name = "stun"
     Options = STUNOptions
+    TrainOptions = STUNTrainOptions
 
     def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
         if query.variance is None:
@@ -102,6 +103,11 @@ class STUN(Method):
         opts = parse_options(STUNOptions, options, f"method {cls.name!r} options")
         return cls([load_student(single_run(cls.name, runs))], batch_size=opts.batch_size,
                    device=device)
+
+    @classmethod
+    def untrained(cls, make_network: NetworkFactory, size: int = 1) -> STUN:
+        net = make_network(0)
+        return cls([STUNStudent(net, _descriptor_dim(net, torch.rand(1, 256, 3) * 2 - 1))])
 
     @classmethod
     def train_runs(cls, request: TrainRequest) -> list[Path]:

@@ -1,0 +1,166 @@
+"""Run time per query of every method on one machine in one run (the paper's Table III).
+
+A query is what a robot does per scan at batch 1: embed the cloud (all members / passes) and
+retrieve its top-25 from a database of `database_size` entries with the method's own matcher.
+Networks are freshly initialised (time does not depend on the weights). The database is made by
+embedding a few clouds with the method and tiling them (plus noise) to the wanted size, so its
+shapes, variances included, are the method's. Methods are timed in interleaved rounds and
+summarised by the median: each query is run by every method in turn, in a rotating order, so
+the load of a busy shared machine falls on all methods alike.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from ualpr.embeddings import Embeddings
+from ualpr.methods.base import Method, method_class
+
+# (label, method name, members or passes) - the rows of the paper's Table III
+DEFAULT_ROWS: tuple[tuple[str, str, int], ...] = (
+    ("standard", "standard", 1),
+    ("ppe", "ppe", 1),
+    ("stun", "stun", 1),
+    ("dropout5", "dropout", 5),
+    ("ensemble5", "ensemble", 5),
+)
+
+
+@dataclass
+class RuntimeRow:
+    label: str
+    method: str
+    size: int
+    ms_per_query: float
+    ms_embed: float
+    ms_match: float
+    samples: int
+
+    @property
+    def queries_per_second(self) -> float:
+        return 1000.0 / self.ms_per_query
+
+
+def synthetic_clouds(n: int, points: int = 4096, seed: int = 0) -> torch.Tensor:
+    """Clouds (n, points, 3) of points on the faces of random boxes in [-1, 1]: surfaces, like
+    ground-removed lidar submaps, so voxel neighbourhoods (hence kernel maps) are realistic."""
+    rng = np.random.default_rng(seed)
+    out = np.empty((n, points, 3), np.float32)
+    for c in range(n):
+        pts: list[np.ndarray] = []
+        total = 0
+        while total < points:
+            centre = rng.uniform(-0.8, 0.8, 3)
+            half = rng.uniform(0.05, 0.4, 3)
+            k = 256
+            u = rng.uniform(-1, 1, (k, 3))
+            face = rng.integers(0, 6, k)
+            u[np.arange(k), face // 2] = np.where(face % 2 == 0, -1.0, 1.0)
+            pts.append(centre + u * half)
+            total += k
+        out[c] = np.clip(np.concatenate(pts)[:points], -1, 1)
+    return torch.from_numpy(out)
+
+
+def network_factory(
+    model: str = "minkloc3d", model_kwargs: Mapping[str, Any] | None = None,
+) -> Callable[..., torch.nn.Module]:
+    """`make_network(seed, **overrides)` for `Method.untrained`."""
+    from ualpr.models import build_model
+
+    def make(seed: int, **overrides: Any) -> torch.nn.Module:
+        torch.manual_seed(seed)
+        return build_model(model, **{**dict(model_kwargs or {}), **overrides}).eval()
+
+    return make
+
+
+def _database(method: Method, clouds: torch.Tensor, size: int, seed: int) -> Embeddings:
+    base = method.embed(clouds)
+    g = torch.Generator().manual_seed(seed)
+    reps = -(-size // len(base))
+    mean = base.mean.repeat(1, reps, 1)[:, :size]
+    mean = mean + 0.01 * mean.std() * torch.randn(mean.shape, generator=g)
+    var = None
+    if base.variance is not None:
+        var = base.variance.repeat(1, reps, 1)[:, :size]
+        var = var * torch.exp(0.01 * torch.randn(var.shape, generator=g))
+    return Embeddings(mean, var)
+
+
+def measure_runtime(
+    rows: Sequence[tuple[str, str, int]] = DEFAULT_ROWS,
+    *,
+    model: str = "minkloc3d",
+    model_kwargs: Mapping[str, Any] | None = None,
+    clouds: torch.Tensor | None = None,
+    database_size: int = 1000,
+    queries: int = 10,
+    rounds: int = 3,
+    warmup: int = 2,
+    k: int = 25,
+) -> list[RuntimeRow]:
+    """Median ms per query (embed + match, batch 1) for every row, timed in interleaved rounds."""
+    make = network_factory(model, model_kwargs)
+    if clouds is None:
+        clouds = synthetic_clouds(max(queries, 8))
+    methods = {label: method_class(name).untrained(make, size) for label, name, size in rows}
+    for m in methods.values():
+        m.batch_size = 1
+    dbs = {label: _database(m, clouds[:8], database_size, seed=1) for label, m in methods.items()}
+    samples: dict[str, list[tuple[float, float]]] = {label: [] for label in methods}
+
+    def one(label: str, cloud: torch.Tensor) -> tuple[float, float]:
+        m = methods[label]
+        t0 = time.perf_counter()
+        q = m.embed(cloud[None])
+        t1 = time.perf_counter()
+        m.match(q, dbs[label], k)
+        t2 = time.perf_counter()
+        return t1 - t0, t2 - t1
+
+    with torch.inference_mode():
+        for label in methods:
+            for i in range(warmup):
+                one(label, clouds[i % len(clouds)])
+        labels = list(methods)
+        for r in range(rounds):
+            for i in range(queries):  # every method on the same query, in a rotating order
+                turn = (r * queries + i) % len(labels)
+                for label in labels[turn:] + labels[:turn]:
+                    samples[label].append(one(label, clouds[i % len(clouds)]))
+    result = []
+    for label, name, size in rows:
+        s = samples[label]
+        total = [a + b for a, b in s]
+        result.append(RuntimeRow(
+            label, name, size, 1e3 * statistics.median(total),
+            1e3 * statistics.median(a for a, _ in s), 1e3 * statistics.median(b for _, b in s),
+            len(s),
+        ))
+    return result
+
+
+def ratios(rows: Sequence[RuntimeRow], baseline: str = "standard") -> dict[str, float]:
+    """`ratio_<label>`: ms per query relative to the baseline row."""
+    base = next(r for r in rows if r.label == baseline).ms_per_query
+    return {f"ratio_{r.label}": round(r.ms_per_query / base, 3)
+            for r in rows if r.label != baseline}
+
+
+def format_table(rows: Sequence[RuntimeRow], baseline: str = "standard") -> str:
+    base = next((r.ms_per_query for r in rows if r.label == baseline), None)
+    lines = [f"{'method':<12} {'queries/s':>10} {'ms/query':>9} {'embed':>8} {'match':>8} "
+             f"{'x std':>6}"]
+    for r in rows:
+        rel = f"{r.ms_per_query / base:6.2f}" if base else "     -"
+        lines.append(f"{r.label:<12} {r.queries_per_second:10.1f} {r.ms_per_query:9.2f} "
+                     f"{r.ms_embed:8.2f} {r.ms_match:8.2f} {rel}")
+    return "\n".join(lines)
