@@ -9,7 +9,9 @@ TransLoc3D (Xu et al., 2021) has four parts, each here a module of its own:
   convolutions (default 3x3x3 at dilations 1, 2 and 3: receptive fields 3, 5 and 7 voxels at
   the cost of 27 offsets each) + BN + ReLU, fused by channel attention computed per cloud
   (global average pool of the summed branches -> FC -> ReLU -> FC per branch -> softmax over
-  branches -> weighted sum). Each cloud picks its own receptive field per channel.
+  branches -> weighted sum). Each cloud picks its own receptive field per channel. The
+  branches keep the stem's width (64); ``projection`` (1x1 conv + BN + ReLU) then widens to
+  ``channels`` (256), which costs a quarter of branches that are 256 wide themselves.
 * ``transformer``: post-norm layers of multi-head external attention (Guo et al., 2021) and a
   feed-forward net over the voxel features. Attention reads two learnable memories shared by
   the heads, M_k and M_v (bias-free linear layers), with double normalisation: a softmax over
@@ -367,8 +369,9 @@ class TransLoc3D(nn.Module):
     """TransLoc3D place recognition: clouds (B, P, 3) in [-1, 1] -> descriptors (B, output_dim).
 
     Defaults keep it CPU-tractable at the paper's quantisation: stem planes (32, 64) (stride 4),
-    256 channels, three ARF branches (3x3x3 at dilations 1/2/3), 2 external-attention layers of
-    4 heads and 64 memory units, NetVLAD with 64 clusters and gating, 256-d output. ``dropout``
+    three ARF branches (3x3x3 at dilations 1/2/3, 64 wide), a 1x1 projection to 256 channels,
+    2 external-attention layers of 4 heads and 64 memory units, NetVLAD with 64 clusters and
+    gating, 256-d output. ``dropout``
     is the MC Dropout slot on the voxel features between the transformer and the aggregation.
     """
 
@@ -387,8 +390,10 @@ class TransLoc3D(nn.Module):
         self.quantization_step = float(quantization_step)
         self.output_dim = output_dim
         self.stem = SparseStem(1, planes, conv0_kernel_size)
-        self.arf = AdaptiveReceptiveField(self.stem.out_channels, channels, arf_branches,
-                                          arf_reduction)
+        width = self.stem.out_channels
+        self.arf = AdaptiveReceptiveField(width, width, arf_branches, arf_reduction)
+        self.projection = nn.Sequential(SparseConv3d(width, channels, 1),
+                                        SparseBatchNorm(channels), SparseReLU(inplace=True))
         self.transformer = ExternalTransformer(channels, layers, heads, memory_units, ffn_ratio)
         self.dropout = SparseDropout(dropout)
         self.aggregation = SparseNetVLAD(channels, clusters, output_dim, gating=gating)
@@ -417,7 +422,7 @@ class TransLoc3D(nn.Module):
 
     def local_features(self, x: SparseTensor) -> SparseTensor:
         """Voxel features (N, channels) at the stem's stride, before dropout and aggregation."""
-        return self.transformer(self.arf(self.stem(x)))
+        return self.transformer(self.projection(self.arf(self.stem(x))))
 
     def forward_prepared(self, x: SparseTensor) -> Tensor:
         """Descriptors (B, output_dim) of a tensor made by `prepare` (it is not modified)."""
