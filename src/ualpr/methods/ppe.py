@@ -284,7 +284,7 @@ def train_ppe(request: TrainRequest, opts: PPETrainOptions) -> None:
     teacher_run = Path(request.teacher).resolve()
     device = resolve_device(request.device or "auto")
     backbone = load_network(teacher_run).to(device)
-    training = find_training_set(request.data)
+    training = find_training_set(request.data, teacher_run)
     order = sorted(training.tuples)
     paths = [training.tuples[i].rel_scan_filepath for i in order]
     index_of = {t: n for n, t in enumerate(order)}
@@ -319,7 +319,7 @@ def train_ppe(request: TrainRequest, opts: PPETrainOptions) -> None:
             optim.zero_grad()
             loss.backward()
             optim.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
         log.append({"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else None})
         _save_torch(state_path, {"head": head.state_dict(), "optim": optim.state_dict(),
                                  "epoch": epoch + 1})

@@ -89,11 +89,17 @@ def read_method_json(run: Path, expected: str) -> dict[str, Any]:
     return record
 
 
-def find_training_set(data: str | Path) -> Any:
-    """The training tuples of a benchmark folder (`training_queries_<name>.pickle`)."""
+def find_training_set(data: str | Path, teacher: str | Path | None = None) -> Any:
+    """The training tuples a method trains on: the teacher run's `data.training_set` in `data`
+    (the same tuples the teacher saw), else the folder's only `training_queries_*.pickle`."""
     from ualpr.data.sets import load_training_set
 
     data = Path(data)
+    if teacher is not None and (Path(teacher) / "config.yaml").is_file():
+        from ualpr.training import load_config
+        from ualpr.training.trainer import open_training_set
+
+        return open_training_set(load_config(Path(teacher) / "config.yaml"), data)
     if data.is_file():
         return load_training_set(data)
     found = sorted(data.glob("training_queries_*.pickle"))

@@ -160,7 +160,7 @@ def train_stun(request: TrainRequest, opts: STUNTrainOptions) -> None:
         augment.cfg = augment.cfg.model_copy(update={"enabled": False})
     for p in teacher.parameters():
         p.requires_grad_(False)
-    training = find_training_set(request.data)
+    training = find_training_set(request.data, teacher_run)
     dataset = CloudDataset(training, cache=True)
     torch.manual_seed(seed)
     dim = _descriptor_dim(teacher, dataset[0][0][None].to(device))
@@ -197,7 +197,7 @@ def train_stun(request: TrainRequest, opts: STUNTrainOptions) -> None:
             optim.zero_grad()
             loss.backward()
             optim.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
         log.append(float(np.mean(losses)) if losses else float("nan"))
         with atomic_path(state_path) as tmp:
             torch.save({"student": student.state_dict(), "optim": optim.state_dict(),
