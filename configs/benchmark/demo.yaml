@@ -11,7 +11,7 @@ data:
   worlds: ../worlds/demo.yaml
 network: ../train/minkloc3d_demo.yaml
 train_on: [oldtown]
-test_on: [oldtown, suburb, campus, riverside, oldtown_01, riverside_01]
+test_on: [oldtown, suburb, campus, riverside, oldtown_02, riverside_02]
 methods:
   standard: {}
   ppe: {}

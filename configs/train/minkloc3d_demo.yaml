@@ -3,7 +3,7 @@
 seed: 0
 device: auto
 data:
-  training_set: demo
+  training_set: oldtown
 model:
   name: minkloc3d
   kwargs: {quantization_step: 0.02, planes: [32, 64, 64], output_dim: 256}

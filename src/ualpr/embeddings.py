@@ -25,9 +25,8 @@ class Embeddings:
         if self.mean.ndim != 3:
             raise ValueError(f"Embeddings.mean must be (M, N, L), got {tuple(self.mean.shape)}")
         if self.variance is not None and self.variance.shape != self.mean.shape:
-            raise ValueError(
-                f"variance {tuple(self.variance.shape)} does not match mean {tuple(self.mean.shape)}"
-            )
+            raise ValueError(f"variance {tuple(self.variance.shape)} does not match "
+                             f"mean {tuple(self.mean.shape)}")
 
     @property
     def num_members(self) -> int:
@@ -49,7 +48,8 @@ class Matches:
 
     `indices` (Nq, k) into the database, best first; `scores` (Nq, k), higher is more similar;
     `uncertainty` (Nq,): the method's native uncertainty, higher means less sure;
-    `similarity_uncertainty` (Nq,): minus the (mean) cosine similarity of the top-1, for every method.
+    `similarity_uncertainty` (Nq,): minus the (mean) cosine similarity of the top-1, for every
+    method.
     """
 
     indices: torch.Tensor

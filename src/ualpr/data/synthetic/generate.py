@@ -267,8 +267,12 @@ def render_submap(
                               max_range_m=min(cfg.crop_m, cfg.max_range_m) + 0.5)
     sub = make_submap(np.column_stack([points, refl]), rng, cfg)
     if mulran:
-        return normalise_mulran(sub)
-    return normalise_pointnetvlad(sub[:, :3])
+        return normalise_mulran(sub)  # MulRan scans stay in the sensor frame
+    # PointNetVLAD submaps (Oxford, NUS) are stored in the map's orientation, not the sensor's:
+    # rotate by the heading so that x points east and y north before centring.
+    c, s = np.cos(pose.yaw), np.sin(pose.yaw)
+    xyz = sub[:, :3] @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    return normalise_pointnetvlad(xyz)
 
 
 class _Worker:
