@@ -213,8 +213,8 @@ class BenchmarkRunner:
 
         def run() -> dict:
             m = method_class(method).from_runs(runs, options, device=_device(self.cfg.device))
-            results = evaluate_method_on_sets(m, sets, out, cache_dir=self.out / "cache")
-            return {"seconds": {r.name: r.seconds for r in results}}
+            evaluate_method_on_sets(m, sets, out, cache_dir=self.out / "cache")
+            return {}
 
         self.steps.run(f"eval/{train_set}/{label}", inputs, run, self.log)
         return {s.name: json.loads((out / s.name / "metrics.json").read_text()) for s in sets}

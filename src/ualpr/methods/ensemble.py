@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import torch
 from torch import nn
@@ -64,6 +64,9 @@ class Ensemble(Method):
 
     name = "ensemble"
     Options = EnsembleOptions
+    # Member 0 trains with the base seed and config: it is the Standard network, and a
+    # benchmark that trains both links it instead of training it twice.
+    standard_member: ClassVar[str] = "member_0"
     TrainOptions = EnsembleTrainOptions
 
     def __init__(self, members: Sequence[nn.Module], *, uncertainty: str = "similarity",

@@ -104,6 +104,27 @@ def _plain(args: argparse.Namespace) -> argparse.Namespace:
     })
 
 
+def _arguments(out: str | Path, *, k: int = 25, exclude_seconds: float = 90.0,
+               revisit_m: float = 10.0, boundary: str = "paper", **extra: Any,
+               ) -> argparse.Namespace:
+    """The `ualpr evaluate` arguments a library call stands for (saved as `config.json`)."""
+    return argparse.Namespace(command="evaluate", k=k, exclude_seconds=exclude_seconds,
+                              revisit_m=revisit_m, boundary=boundary, out=Path(out), **extra)
+
+
+def evaluate_method_on_sets(
+    method: Method, sets: Sequence[EvaluationSet], out: str | Path, *,
+    cache_dir: str | Path | None = None, **protocol: Any,
+) -> dict[str, dict[str, Any]]:
+    """Evaluate a built method on each set; writes `out/<set>/{metrics.json, queries.csv,
+    config.json}` and returns {set name: metrics}. `protocol`: k, exclude_seconds, revisit_m,
+    boundary, as for `ualpr evaluate`."""
+    out = Path(out)
+    args = _arguments(out, method=method.name, **protocol)
+    cache = Path(cache_dir) if cache_dir else out / "descriptor_cache"
+    return {s.name: _evaluate_one(s, method, cache, out / s.name, args) for s in sets}
+
+
 def evaluate_method_on_folder(
     method_spec: str | Path,
     runs: Sequence[str | Path],
@@ -123,11 +144,11 @@ def evaluate_method_on_folder(
     Returns {set name: metrics} and writes `out/<set>/{metrics.json, queries.csv,
     config.json}` and `out/summary.json`.
     """
-    args = argparse.Namespace(
-        command="evaluate", method=str(method_spec), runs=[Path(r) for r in runs],
-        data=Path(data), sets=list(sets) if sets else None, k=k,
-        exclude_seconds=exclude_seconds, revisit_m=revisit_m, boundary=boundary,
-        cache=Path(cache_dir) if cache_dir else None, method_device=device, out=Path(out),
+    args = _arguments(
+        out, k=k, exclude_seconds=exclude_seconds, revisit_m=revisit_m, boundary=boundary,
+        method=str(method_spec), runs=[Path(r) for r in runs], data=Path(data),
+        sets=list(sets) if sets else None, cache=Path(cache_dir) if cache_dir else None,
+        method_device=device,
     )
     return _run_on_folder(args)
 

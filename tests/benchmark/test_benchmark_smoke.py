@@ -1,0 +1,84 @@
+"""The smoke benchmark end to end, and a run killed part-way that resumes to the same tables."""
+
+import csv
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+CONFIG = REPO / "configs" / "benchmark" / "smoke.yaml"
+METHODS = ("standard", "ppe", "stun", "dropout", "ensemble")
+TEST_SETS = ("smoke_town", "smoke_river", "smoke_town_01")
+# Everything but the run-time table, whose figures are measurements.
+DETERMINISTIC_TABLES = ("table1_native.csv", "table1_similarity.csv", "table2_error_types.csv",
+                        "ensemble_sizes.csv")
+
+pytestmark = pytest.mark.slow
+
+
+def _command(out: Path) -> list[str]:
+    return [sys.executable, "-m", "ualpr", "benchmark", "--config", str(CONFIG), "--out",
+            str(out), "-q"]
+
+
+def _env() -> dict:
+    return {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("bench") / "full"
+    subprocess.run(_command(out), check=True, env=_env(), timeout=1800)
+    return out
+
+
+def test_report_tables_and_figures_hold_finite_numbers(finished):
+    assert (finished / "report.md").is_file() and (finished / "report.html").is_file()
+    rows = _rows(finished / "tables" / "table1_native.csv")
+    assert [r["method"] for r in rows] == list(METHODS)
+    for row in rows:
+        for ts in TEST_SETS:
+            for metric in ("R@1", "AuROC", "AuER"):
+                assert math.isfinite(float(row[f"{ts} {metric}"])), (row["method"], ts, metric)
+    runtime = _rows(finished / "tables" / "table3_runtime.csv")
+    assert len(runtime) == len(METHODS)
+    assert all(float(r["ms/query"]) > 0 for r in runtime)
+    for fig in ("recall", "pr", "er", "ablation"):
+        assert (finished / "figures" / f"{fig}_smoke_town.png").stat().st_size > 1000
+    assert (finished / "figures" / "map_smoke_town_smoke_town_01.png").is_file()
+    html = (finished / "report.html").read_text()
+    assert html.count("data:image/png;base64,") >= 6
+
+
+def test_killed_run_resumes_to_the_same_tables(finished, tmp_path):
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(_command(out), env=_env(), stdout=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    seen = []
+    for line in proc.stdout:  # kill while the STUN student trains
+        seen.append(line)
+        if "[run]  train/smoke_town/stun" in line:
+            time.sleep(3)
+            os.killpg(proc.pid, signal.SIGKILL)
+            break
+    proc.wait(timeout=60)
+    assert proc.returncode != 0, "the run finished before it could be killed"
+    assert not (out / "report.md").exists()
+
+    resumed = subprocess.run(_command(out), env=_env(), capture_output=True, text=True,
+                             timeout=1800, check=True)
+    assert "[skip] train/smoke_town/standard" in resumed.stdout
+    assert "[skip] generate" in resumed.stdout
+    for name in DETERMINISTIC_TABLES:
+        assert (out / "tables" / name).read_text() == (finished / "tables" / name).read_text()
