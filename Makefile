@@ -5,6 +5,7 @@ TORCH_VERSION ?= 2.13.0
 BIN := $(VENV)/bin
 
 .PHONY: venv test test-slow lint bench demo clean
+DEMO_OUT ?= runs/demo
 
 venv:
 	rm -rf $(VENV)
@@ -20,6 +21,17 @@ test: venv
 # Slow end-to-end checks; `.ci/run` runs them after `make test`, reusing its environment.
 test-slow:
 	$(BIN)/pytest -m slow
+
+# The main job: a fresh environment, then the demo benchmark on generated worlds (resumable).
+demo: $(BIN)/ualpr
+	$(BIN)/ualpr benchmark --config configs/benchmark/demo.yaml --out $(DEMO_OUT)
+
+$(BIN)/ualpr:
+	$(MAKE) venv
+
+# Performance scripts; each prints its figures and ends with one line of JSON.
+bench:
+	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
 
 lint:
 	$(BIN)/ruff check src tests benchmarks

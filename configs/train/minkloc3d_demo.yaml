@@ -8,12 +8,12 @@ model:
   name: minkloc3d
   kwargs: {quantization_step: 0.02, planes: [32, 64, 64], output_dim: 256}
 train:
-  epochs: 8
+  epochs: 16
   batch_size: 16
   batch_size_limit: 64
   lr: 1.0e-3
   weight_decay: 1.0e-3
-  milestones: [6]
+  milestones: [12]
 augmentation:
   enabled: true
 keep_checkpoints: 2

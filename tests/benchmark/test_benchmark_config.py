@@ -47,6 +47,11 @@ def test_bad_config_is_one_line_error(tmp_path, edit, message):
         load_benchmark_config(path)
 
 
+def test_paper_config_names_its_missing_root():
+    with pytest.raises(ConfigError, match="data.root: dataset root .*benchmark_datasets"):
+        load_benchmark_config(REPO / "configs" / "benchmark" / "paper.yaml")
+
+
 def test_unknown_set_and_missing_root_fail_before_work(tmp_path, capsys):
     path = _write(tmp_path, BASE.replace("test_on: [smoke_town,", "test_on: [atlantis,"))
     out = tmp_path / "out"

@@ -140,7 +140,7 @@ def test_resume_regenerates_only_what_is_missing(tmp_path: Path) -> None:
 def test_config_errors_are_one_line_and_name_the_key(tmp_path: Path) -> None:
     bad = tiny_config()
     bad["environments"][0]["cross_run"]["runz"] = 3
-    with pytest.raises(ConfigError, match="unknown key 'runz' in environments.0.cross_run"):
+    with pytest.raises(ConfigError, match="unknown key 'environments.0.cross_run.runz'"):
         parse_config(bad, "x.yaml")
     with pytest.raises(ConfigError, match="nope.yaml: config file not found"):
         load_config(tmp_path / "nope.yaml")

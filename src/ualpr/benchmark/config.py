@@ -10,9 +10,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ualpr.configfile import read_yaml, validate
 from ualpr.errors import ConfigError
 
 
@@ -76,35 +76,15 @@ class BenchmarkConfig(_Strict):
         return p if p.is_absolute() else (self.base_dir / p).resolve()
 
 
-def _first_error(exc: ValidationError) -> str:
-    err = exc.errors()[0]
-    where = ".".join(str(p) for p in err["loc"]) or "(top level)"
-    if err["type"] == "extra_forbidden":
-        return f"unknown key {where!r}"
-    if err["type"] == "missing":
-        return f"missing key {where!r}"
-    return f"{where}: {err['msg']}"
-
-
 def load_benchmark_config(path: str | Path) -> BenchmarkConfig:
     """Read and validate; check that every file it names exists and every method is known."""
     from ualpr.methods import load_method_config, method_class
 
     path = Path(path)
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: benchmark config not found") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {str(exc).splitlines()[0]}") from None
-    if not isinstance(raw, dict):
-        raise ConfigError(f"{path}: expected a mapping at the top level")
-    if "base_dir" in raw:
+    raw = read_yaml(path, "benchmark config")
+    if isinstance(raw, dict) and "base_dir" in raw:
         raise ConfigError(f"{path}: unknown key 'base_dir'")
-    try:
-        cfg = BenchmarkConfig.model_validate({**raw, "base_dir": path.resolve().parent})
-    except ValidationError as exc:
-        raise ConfigError(f"{path}: {_first_error(exc)}") from None
+    cfg = validate(BenchmarkConfig, raw, str(path), base_dir=path.resolve().parent)
 
     def must_exist(value: str, key: str) -> None:
         if not cfg.path(value).exists():

@@ -11,9 +11,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ualpr.errors import ConfigError
+from ualpr.configfile import read_yaml, validate
 
 
 class _Strict(BaseModel):
@@ -88,33 +88,10 @@ class TrainConfig(_Strict):
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
 
 
-def _first_error(exc: ValidationError) -> str:
-    err = exc.errors()[0]
-    where = ".".join(str(p) for p in err["loc"]) or "(top level)"
-    if err["type"] == "extra_forbidden":
-        return f"unknown key {where!r}"
-    if err["type"] == "missing":
-        return f"missing key {where!r}"
-    return f"key {where!r}: {err['msg']}"
-
-
 def parse_config(data: Any, source: str = "<config>") -> TrainConfig:
     """Validate a mapping; a problem becomes one ConfigError naming `source` and the key."""
-    if not isinstance(data, dict):
-        raise ConfigError(f"{source}: expected a mapping at the top level")
-    try:
-        return TrainConfig.model_validate(data)
-    except ValidationError as exc:
-        more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
-        raise ConfigError(f"{source}: {_first_error(exc)}{more}") from None
+    return validate(TrainConfig, data, source)
 
 
 def load_config(path: str | Path) -> TrainConfig:
-    path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {str(exc).splitlines()[0]}") from None
-    return parse_config(data, str(path))
+    return parse_config(read_yaml(path), str(path))

@@ -5,10 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from ualpr.errors import ConfigError
+from ualpr.configfile import read_yaml, validate
 
 
 class _Strict(BaseModel):
@@ -123,33 +122,10 @@ class WorldsConfig(_Strict):
         return v
 
 
-def _one_line(exc: ValidationError) -> str:
-    err = exc.errors()[0]
-    loc = ".".join(str(p) for p in err["loc"])
-    if err["type"] == "extra_forbidden":
-        where = ".".join(str(p) for p in err["loc"][:-1]) or "top level"
-        return f"unknown key {err['loc'][-1]!r} in {where}"
-    if err["type"] == "missing":
-        return f"missing key {loc!r}"
-    return f"{loc}: {err['msg']}"
-
-
 def parse_config(data: object, source: str = "<config>") -> WorldsConfig:
     """Validate a loaded YAML object; errors name the source and the offending key."""
-    if not isinstance(data, dict):
-        raise ConfigError(f"{source}: expected a mapping at the top level")
-    try:
-        return WorldsConfig.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(f"{source}: {_one_line(exc)}") from None
+    return validate(WorldsConfig, data, source)
 
 
 def load_config(path: str | Path) -> WorldsConfig:
-    path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {str(exc).splitlines()[0]}") from None
-    return parse_config(data, str(path))
+    return parse_config(read_yaml(path), str(path))
