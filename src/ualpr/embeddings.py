@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 @dataclass
@@ -12,10 +16,16 @@ class Embeddings:
     """Descriptors of N clouds from M members or stochastic passes (M = 1 for a single model).
 
     `mean` is (M, N, L); `variance`, for probabilistic methods, is (M, N, L) or None.
+    `positions` (N, 2) northing/easting in metres and `place_radius_m` (the radius within which
+    two entries are one place) are set by the protocols on *database* embeddings only, so that
+    training-free scores (`ualpr.methods.scores`) can tell places apart; matchers that rank by
+    descriptors alone ignore them. Query embeddings never carry positions (that is the answer).
     """
 
     mean: torch.Tensor
     variance: torch.Tensor | None = None
+    positions: torch.Tensor | None = None
+    place_radius_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.mean.ndim == 2:
@@ -27,6 +37,11 @@ class Embeddings:
         if self.variance is not None and self.variance.shape != self.mean.shape:
             raise ValueError(f"variance {tuple(self.variance.shape)} does not match "
                              f"mean {tuple(self.mean.shape)}")
+        if self.positions is not None:
+            self.positions = torch.as_tensor(self.positions, dtype=torch.float64)
+            if self.positions.shape != (self.mean.shape[1], 2):
+                raise ValueError(f"positions must be (N, 2) = ({self.mean.shape[1]}, 2), "
+                                 f"got {tuple(self.positions.shape)}")
 
     @property
     def num_members(self) -> int:
@@ -39,7 +54,14 @@ class Embeddings:
         """The embeddings of a subset of the N clouds, in the order of `index`."""
         index = torch.as_tensor(index, dtype=torch.long, device=self.mean.device)
         var = None if self.variance is None else self.variance.index_select(1, index)
-        return Embeddings(self.mean.index_select(1, index), var)
+        pos = (None if self.positions is None
+               else self.positions.index_select(0, index.to(self.positions.device)))
+        return Embeddings(self.mean.index_select(1, index), var, pos, self.place_radius_m)
+
+    def with_positions(self, positions: torch.Tensor | np.ndarray, place_radius_m: float,
+                       ) -> Embeddings:
+        """The same descriptors as a database: where each entry is, and the place radius."""
+        return Embeddings(self.mean, self.variance, torch.as_tensor(positions), place_radius_m)
 
 
 @dataclass

@@ -6,6 +6,12 @@ order, each query against the scans more than `exclude_s` older. Both go through
 `matcher(query: Embeddings, database: Embeddings, k) -> Matches` (by default mean member cosine),
 so any method's own ranking and uncertainty are evaluated the same way. `summarize` turns a table
 into the numbers of metrics.json.
+
+Database embeddings reach the matcher with their positions and the protocol's place radius
+(`Embeddings.positions`, `place_radius_m`), for scores computed from where the retrieved places
+are; queries never carry positions. A matcher whose uncertainty depends on more than its top-1
+(the whole top-K, the second-best place) sets the attribute `exact_database = True`, and the
+in-session protocol then matches each query against exactly its own database.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from ualpr.evaluation.table import QueryTable, error_types
 Matcher = Callable[[Embeddings, Embeddings, int], Matches]
 Boundary = Literal["paper", "released"]
 RECALL_KS = tuple(range(1, 26))
+CROSS_RUN_PLACE_RADIUS_M = 25.0  # the positives' radius of Oxford / NUS and the generated sets
 
 
 def _default_matcher() -> Matcher:
@@ -84,9 +91,11 @@ class CrossRunProtocol:
         self, s: CrossRunSet, embeddings: Embeddings, paths: list[str],
         matcher: Matcher | None = None,
     ) -> QueryTable:
+        radius = CROSS_RUN_PLACE_RADIUS_M
         if self.positive_m is not None:
             s = _with_positives(s, self.positive_m)
-        return evaluate_cross_run(s, embeddings, paths, matcher, self.k)
+            radius = self.positive_m
+        return evaluate_cross_run(s, embeddings, paths, matcher, self.k, place_radius_m=radius)
 
 
 def _with_positives(s: CrossRunSet, radius: float) -> CrossRunSet:
@@ -177,12 +186,13 @@ def evaluate_cross_run(
     paths: list[str],
     matcher: Matcher | None = None,
     k: int = 25,
+    place_radius_m: float = CROSS_RUN_PLACE_RADIUS_M,
 ) -> QueryTable:
     """The cross-run protocol: one table row per (query, database run) with a true match.
 
     `embeddings` hold one row per entry of `paths` (normally `s.paths()`). The top-1 is correct
     when it is among the query's positives; `first_correct_rank` is read from the top
-    max(k, Recall@1% K) list.
+    max(k, Recall@1% K) list. `place_radius_m` goes to the matcher with the database positions.
     """
     fast = _is_default(matcher)
     matcher = matcher or _default_matcher()
@@ -196,7 +206,8 @@ def evaluate_cross_run(
     if fast:
         all_runs = _AllRunsCosine(embeddings, db_rows, max(k_max))
     else:
-        db_emb = [embeddings.select(rows) for rows in db_rows]
+        db_emb = [embeddings.select(rows).with_positions(xy, place_radius_m)
+                  for rows, xy in zip(db_rows, db_xy, strict=True)]
     cols: dict[str, list[np.ndarray]] = {}
 
     def add(**values: np.ndarray) -> None:
@@ -314,8 +325,11 @@ def evaluate_insession(
     enough extra entries to drop the too-recent ones exactly. Where a block's top-1 was such a
     too-recent scan, the query is matched again against its exact database, so the method's
     uncertainty always refers to the true top-1 (assuming it depends on the query and its top-1).
+    A matcher with `exact_database = True` is matched query by query against its exact database.
     """
     matcher = matcher or _default_matcher()
+    if getattr(matcher, "exact_database", False):
+        block = 1
     index = _row_index(embeddings, paths)
     times = s.timestamps
     if not np.isfinite(times).all():
@@ -324,6 +338,7 @@ def evaluate_insession(
     times, xy = times[order], s.positions[order]
     scan_paths = np.array(s.paths(), dtype=str)[order]
     emb = embeddings.select(_rows_for(index, scan_paths.tolist(), "scan"))
+    db = emb.with_positions(xy, revisit_m)  # the same scans, as a database
     sizes = insession_database_sizes(times, exclude_s, boundary)
     queries = np.flatnonzero(sizes > 0)
     nq = len(queries)
@@ -342,7 +357,7 @@ def evaluate_insession(
         c_lo, c_hi = int(c[start]), int(c[end - 1])  # c is non-decreasing with time
         kk = min(c_hi, int(k_max[start:end].max()) + c_hi - c_lo)
         found = matcher(emb.select(torch.from_numpy(queries[start:end])),
-                        emb.select(torch.arange(c_hi)), kk)
+                        db.select(torch.arange(c_hi)), kk)
         got = _numpy(found.indices).astype(np.int64)
         valid = got < c[start:end, None]
         # first valid entries per row, in rank order
@@ -359,7 +374,7 @@ def evaluate_insession(
     for size in np.unique(c[redo_arr]) if len(redo_arr) else []:
         group = redo_arr[c[redo_arr] == size]
         found = matcher(emb.select(torch.from_numpy(queries[group])),
-                        emb.select(torch.arange(int(size))), int(k_max[group].max()))
+                        db.select(torch.arange(int(size))), int(k_max[group].max()))
         got = _numpy(found.indices).astype(np.int64)
         top[group] = -1
         top[group, : got.shape[1]] = got[:, :width]

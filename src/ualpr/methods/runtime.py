@@ -92,7 +92,9 @@ def _database(method: Method, clouds: torch.Tensor, size: int, seed: int) -> Emb
     if base.variance is not None:
         var = base.variance.repeat(1, reps, 1)[:, :size]
         var = var * torch.exp(0.01 * torch.randn(var.shape, generator=g))
-    return Embeddings(mean, var)
+    # positions on a 1 km square, for the scores that read where the retrieved places are
+    positions = 1000.0 * torch.rand(size, 2, generator=g, dtype=torch.float64)
+    return Embeddings(mean, var, positions, place_radius_m=25.0)
 
 
 def measure_runtime(

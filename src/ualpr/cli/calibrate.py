@@ -1,0 +1,154 @@
+"""`ualpr calibrate`: a rejection threshold with a precision guarantee, from per-query tables.
+
+    ualpr calibrate RESULTS/<set>/queries.csv [more ...] --target 0.99 --delta 0.1 --out DIR
+                    [--score native|similarity] [--holdout 0.3 --seed 0]
+
+Reads the `queries.csv` of `ualpr evaluate` (or folders holding one), pools their rows as
+calibration data and writes `DIR/threshold.json`: accept a match when its uncertainty <= the
+threshold, so that with probability >= 1 - delta at least `target` of the accepted matches are
+right on data like the calibration's (`ualpr.calibration`, docs/localization.md). `--holdout`
+keeps a random share of the distinct queries out of the calibration to report the precision and
+coverage the threshold gets on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ualpr.calibration import (
+    Calibration,
+    calibrate_threshold,
+    evaluate_threshold,
+    min_accepted,
+)
+from ualpr.errors import UalprError
+from ualpr.evaluation.table import QueryTable
+from ualpr.fileio import write_text_atomic
+
+THRESHOLD_JSON = "threshold.json"
+COLUMNS = {"native": "uncertainty", "similarity": "uncertainty_similarity"}
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "calibrate", help="calibrate a rejection threshold for a target precision",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("tables", nargs="+", type=Path, metavar="QUERIES",
+                   help="queries.csv files written by `ualpr evaluate`, or folders holding one")
+    p.add_argument("--target", type=float, default=0.99,
+                   help="precision to guarantee among accepted matches (default 0.99)")
+    p.add_argument("--delta", type=float, default=0.1,
+                   help="the guarantee fails with probability at most delta (default 0.1)")
+    p.add_argument("--score", choices=tuple(COLUMNS), default="native",
+                   help="native: the method's own uncertainty (column `uncertainty`); "
+                        "similarity: -cosine of the top-1 (`uncertainty_similarity`)")
+    p.add_argument("--holdout", type=float, default=0.0,
+                   help="share of distinct queries kept out of calibration to check it (0..0.9)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the --holdout split")
+    p.add_argument("--method", default=None,
+                   help="method name to record (default: from config.json beside the table)")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="where threshold.json goes (default: the first table's folder)")
+    p.set_defaults(func=handler)
+
+
+def _csv(path: Path) -> Path:
+    return path / "queries.csv" if path.is_dir() else path
+
+
+def _method_of(csv: Path) -> str | None:
+    config = csv.parent / "config.json"
+    try:
+        args = json.loads(config.read_text()).get("arguments", {})
+    except (OSError, ValueError, AttributeError):
+        return None
+    method = args.get("method") if isinstance(args, dict) else None
+    return None if method is None else str(method)
+
+
+def _query_groups(table: QueryTable, source: int) -> np.ndarray:
+    """One id per distinct query: its cross-run rows (one per database run) split together."""
+    keys = np.stack([np.full(len(table), source), np.unique(table.set_name,
+                     return_inverse=True)[1].reshape(-1), table.query_run, table.query_index], 1)
+    return keys
+
+
+def split_holdout(groups: np.ndarray, share: float, seed: int) -> np.ndarray:
+    """A boolean mask of held-out rows: a random `share` of the distinct query groups."""
+    _, inverse = np.unique(groups, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    num = int(inverse.max()) + 1 if len(inverse) else 0
+    held = np.random.default_rng(seed).permutation(num)[: int(round(share * num))]
+    return np.isin(inverse, held)
+
+
+def _finite(x: float) -> float | None:
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else x
+
+
+def refusal(cal: Calibration) -> str:
+    """Why no threshold reaches the target, in one line."""
+    need = min_accepted(cal.target_precision, cal.delta)
+    why = (f"only {cal.num_queries} calibration queries, and even with no error at least "
+           f"{need} must be accepted" if cal.num_queries < need else
+           f"among the {need} most certain calibration queries the errors are already too many")
+    return (f"no threshold reaches precision {cal.target_precision:g} at delta {cal.delta:g}: "
+            f"{why}; the rule would accept nothing (lower --target, raise --delta, or calibrate "
+            "on more queries)")
+
+
+def handler(args: argparse.Namespace) -> int:
+    if not 0.0 <= args.holdout <= 0.9:
+        raise UalprError(f"--holdout must be in [0, 0.9], got {args.holdout}")
+    column = COLUMNS[args.score]
+    correct, u, groups = [], [], []
+    methods: set[str] = set()
+    csvs = [_csv(p) for p in args.tables]
+    for i, csv in enumerate(csvs):
+        table = QueryTable.from_csv(csv)
+        correct.append(table.correct)
+        u.append(getattr(table, column))
+        groups.append(_query_groups(table, i))
+        method = _method_of(csv)
+        if method:
+            methods.add(method)
+    c, unc, g = np.concatenate(correct), np.concatenate(u), np.concatenate(groups)
+    if len(c) == 0:
+        raise UalprError(f"{csvs[0]}: the per-query table(s) hold no rows")
+    held = split_holdout(g, args.holdout, args.seed) if args.holdout > 0 else np.zeros(len(c), bool)
+    cal = calibrate_threshold(c[~held], unc[~held], args.target, args.delta)
+    if not cal.feasible:
+        raise UalprError(refusal(cal))
+    method = args.method or (", ".join(sorted(methods)) if methods else "unknown")
+    record: dict[str, Any] = {
+        **{k: _finite(v) for k, v in cal.to_dict().items()},
+        "accept": "uncertainty <= threshold", "score": args.score, "column": column,
+        "method": method, "tables": [str(p.resolve()) for p in csvs],
+    }
+    if held.any():
+        precision, coverage, accepted = evaluate_threshold(c[held], unc[held], cal.threshold)
+        record["holdout"] = {"num_queries": int(held.sum()), "num_accepted": accepted,
+                             "precision": _finite(precision), "coverage": coverage,
+                             "seed": args.seed, "share": args.holdout}
+    out = args.out if args.out is not None else csvs[0].parent
+    write_text_atomic(out / THRESHOLD_JSON, json.dumps(record, indent=2) + "\n")
+    print(f"{method} ({args.score} uncertainty): accept U <= {cal.threshold:.6g}")
+    print(f"  calibration: {cal.num_accepted} of {cal.num_queries} queries accepted "
+          f"(coverage {100 * cal.coverage:.1f}%), precision {100 * cal.precision:.2f}%; "
+          f"error bound {100 * cal.error_bound:.2f}% <= {100 * (1 - cal.target_precision):.2f}% "
+          f"at confidence {100 * (1 - cal.delta):.0f}%")
+    if "holdout" in record:
+        h = record["holdout"]
+        shown = "n/a" if h["precision"] is None else f"{100 * h['precision']:.2f}%"
+        print(f"  held out: {h['num_accepted']} of {h['num_queries']} accepted "
+              f"(coverage {100 * h['coverage']:.1f}%), precision {shown}")
+    print(f"  -> {out / THRESHOLD_JSON}")
+    return 0
