@@ -226,10 +226,11 @@ class BenchmarkRunner:
         from ualpr.training import load_config
 
         net = load_config(self.cfg.path(self.cfg.network)).model
+        from ualpr.methods import method_class
+
         rows = []
         for name in self.cfg.methods:
-            options, train_opts = _method_config(self.cfg, name)
-            size = int(options.get("passes") or train_opts.get("members") or 1)
+            size = method_class(name).size(*_method_config(self.cfg, name))
             rows.append((name if size == 1 else f"{name}{size}", name, size))
         path = self.out / "runtime.json"
         inputs = {"rows": rows, "model": net.model_dump(mode="json"),

@@ -158,6 +158,12 @@ class Method(ABC):
         """Train what the method needs; return the run folder(s) `from_runs` takes."""
 
     @classmethod
+    def size(cls, options: Mapping[str, Any] | None, train: Mapping[str, Any] | None) -> int:
+        """Networks run per query (members x passes) under these config sections: the `size`
+        `untrained` takes, so run-time rows match what is evaluated."""
+        return 1
+
+    @classmethod
     @abstractmethod
     def untrained(cls, make_network: NetworkFactory, size: int) -> Method:
         """The method's structure around freshly initialised networks (run time, tests).

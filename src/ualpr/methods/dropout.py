@@ -94,5 +94,9 @@ class MCDropout(Method):
                               model_overrides={"dropout": opts.p})]
 
     @classmethod
+    def size(cls, options: Mapping[str, Any] | None, train: Mapping[str, Any] | None) -> int:
+        return parse_options(DropoutOptions, options, f"method {cls.name!r} options").passes
+
+    @classmethod
     def untrained(cls, make_network: NetworkFactory, size: int = 5) -> MCDropout:
         return cls([make_network(0, dropout=DropoutTrainOptions().p)], passes=size)

@@ -102,5 +102,9 @@ class Ensemble(Method):
                 for i in todo]
 
     @classmethod
+    def size(cls, options: Mapping[str, Any] | None, train: Mapping[str, Any] | None) -> int:
+        return parse_options(EnsembleTrainOptions, train, f"method {cls.name!r} train").members
+
+    @classmethod
     def untrained(cls, make_network: NetworkFactory, size: int = 5) -> Ensemble:
         return cls([make_network(SEED_STRIDE * i) for i in range(size)])
