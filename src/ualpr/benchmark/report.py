@@ -133,8 +133,9 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
     gen = runner.steps.record("generate")
     if gen is not None:
         for p in gen.info.get("previews", [])[:2]:
-            if Path(p).exists():
-                figs.append((f"Generated world: {Path(p).stem}", Path(p)))
+            path = runner.data_dir / p  # relative to the data folder (absolute stays absolute)
+            if path.exists():
+                figs.append((f"Generated world: {path.stem}", path))
     provenance = {
         "environment": environment_info(),
         "config": runner.cfg.model_dump(mode="json"),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,7 +37,8 @@ def write_report(report: Report, out_dir: Path) -> dict[str, Path]:
     for _, table in report.tables:
         md += [to_markdown(table), ""]
     for caption, png in report.figures:
-        md += [f"![{caption}]({png.relative_to(out_dir).as_posix()})", "", f"*{caption}*", ""]
+        rel = os.path.relpath(png, out_dir)
+        md += [f"![{caption}]({Path(rel).as_posix()})", "", f"*{caption}*", ""]
     md += ["## Provenance", "", "```json", json.dumps(report.provenance, indent=2, default=str),
            "```", ""]
     write_text_atomic(out_dir / "report.md", "\n".join(md))
