@@ -102,6 +102,26 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict)
     return out
 
 
+def _pareto(runner: BenchmarkRunner, cells: list[CellResult], runtime: list[dict]) -> list:
+    """AuROC and AuER (averaged over the test sets) against ms per query, per method."""
+    ms = {row.get("name", row["method"]): float(row["ms_per_query"]) for row in runtime}
+    out = []
+    for train_set in dict.fromkeys(c.train_env for c in cells):
+        for key, label in (("auroc", "AuROC"), ("auer", "AuER")):
+            points = {}
+            for method, cost in ms.items():
+                vals = [c.metrics.get(key, math.nan) for c in cells
+                        if c.train_env == train_set and c.method == method]
+                vals = [v for v in vals if not math.isnan(v)]
+                if vals:
+                    points[method] = (cost, sum(vals) / len(vals))
+            path = runner.out / "figures" / f"pareto_{key}_{train_set}.png"
+            out.append((f"{label} (mean over test sets) vs cost per query, trained on {train_set}",
+                        figures.pareto(points, path, metric=f"mean {label} (%)",
+                                       title=f"{label} vs cost (trained on {train_set})")))
+    return out
+
+
 def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet],
                  results: dict, ablation: dict, runtime: list[dict]) -> Path:
     cells = _cells(runner, results)
@@ -130,6 +150,8 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
                                                ["trained on", "members", "test set", "R@1",
                                                 "AuROC", "AuER"], rows)))
     figs = _figures(runner, sets, results, ablation)
+    if runtime:
+        figs += _pareto(runner, cells, runtime)
     gen = runner.steps.record("generate")
     if gen is not None:
         for p in gen.info.get("previews", [])[:2]:

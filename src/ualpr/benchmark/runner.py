@@ -233,7 +233,7 @@ class BenchmarkRunner:
             size = method_class(name).size(*_method_config(self.cfg, name))
             rows.append((name if size == 1 else f"{name}{size}", name, size))
         path = self.out / "runtime.json"
-        inputs = {"rows": rows, "model": net.model_dump(mode="json"),
+        inputs = {"rows": rows, "model": net.model_dump(mode="json"), "format": 2,
                   "runtime": self.cfg.runtime.model_dump()}
 
         def run() -> dict:
@@ -241,7 +241,7 @@ class BenchmarkRunner:
                                        database_size=self.cfg.runtime.database,
                                        queries=self.cfg.runtime.queries,
                                        rounds=self.cfg.runtime.rounds)
-            table = [{"method": r.label, "queries_per_s": r.queries_per_second,
+            table = [{"method": r.label, "name": r.method, "queries_per_s": r.queries_per_second,
                       "ms_per_query": r.ms_per_query, "ms_embed": r.ms_embed,
                       "ms_match": r.ms_match} for r in measured]
             write_text_atomic(path, json.dumps(table, indent=2) + "\n")
