@@ -6,7 +6,10 @@ In the same run the script times a baseline: spconv if installed, else a naive v
 backend (kernel maps rebuilt in every layer, no fused top-down convolution). Timings are the
 best of several repetitions (shared machines are noisy). The last line is JSON.
 
-    python benchmarks/bench_network.py [--repeats 5] [--profile]
+PointNetVLAD and TransLoc3D (default settings) are timed in the same run, beside MinkLoc3D
+(`--only-minkloc3d` skips them).
+
+    python benchmarks/bench_network.py [--repeats 5] [--profile] [--only-minkloc3d]
 """
 
 from __future__ import annotations
@@ -113,6 +116,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--infer-clouds", type=int, default=10)
     ap.add_argument("--profile", action="store_true", help="print a torch.profiler table")
+    ap.add_argument("--only-minkloc3d", action="store_true",
+                    help="skip PointNetVLAD and TransLoc3D")
     ap.add_argument("--threads", type=int, default=0,
                     help="torch threads (0: torch's default); on a loaded machine 1 thread is "
                          "far less noisy than 2, whose parallel regions wait for each other")
@@ -149,6 +154,18 @@ def main() -> None:
     print(f"baseline: {baseline}: train step b16 {base['train']:.3f} s "
           f"(CPU {base['train_cpu']:.3f} s), inference b1 {base['infer_ms']:.1f} ms "
           f"(CPU {base['infer_cpu_ms']:.1f} ms)")
+    others: dict[str, float] = {}
+    if not args.only_minkloc3d:
+        from ualpr.models import build_model
+
+        for name in ("pointnetvlad", "transloc3d"):
+            torch.manual_seed(0)
+            r = measure(build_model(name), train_clouds, infer_clouds, args.repeats)
+            print(f"{name + ':':<13} train step b16 {r['train']:.3f} s (CPU {r['train_cpu']:.3f} "
+                  f"s), inference b1 {r['infer_ms']:.1f} ms/cloud (CPU {r['infer_cpu_ms']:.1f} "
+                  f"ms), peak RSS so far {r['rss']:.2f} GB")
+            others |= {f"{name}_train_step_b16_s": round(r["train"], 4),
+                       f"{name}_infer_b1_ms": round(r["infer_ms"], 2)}
     print(json.dumps({
         "train_step_b16_s": round(ours["train"], 4),
         "infer_b1_ms": round(ours["infer_ms"], 2),
@@ -161,6 +178,7 @@ def main() -> None:
         "infer_b1_cpu_ms": round(ours["infer_cpu_ms"], 2),
         "baseline_train_step_b16_cpu_s": round(base["train_cpu"], 4),
         "baseline_infer_b1_cpu_ms": round(base["infer_cpu_ms"], 2),
+        **others,
     }))
 
 

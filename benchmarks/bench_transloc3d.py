@@ -15,66 +15,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import resource
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_network import box_clouds  # noqa: E402  (the same clouds as MinkLoc3D's figures)
+from bench_network import (  # noqa: E402  (the same clouds and timers as MinkLoc3D's figures)
+    best_of,
+    box_clouds,
+    infer_fn,
+    peak_rss_gb,
+    train_step_fn,
+)
 
 from ualpr.models.transloc3d import TransLoc3D  # noqa: E402
-
-
-def best_of(fn: Callable[[], object], repeats: int, warmup: int = 1) -> tuple[float, float]:
-    """Best wall-clock and best process-CPU seconds of `repeats` calls after `warmup` calls."""
-    for _ in range(warmup):
-        fn()
-    wall = cpu = math.inf
-    for _ in range(repeats):
-        t, c = time.perf_counter(), time.process_time()
-        fn()
-        wall = min(wall, time.perf_counter() - t)
-        cpu = min(cpu, time.process_time() - c)
-    return wall, cpu
-
-
-def peak_rss_gb() -> float:
-    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return kb / (1024**3 if sys.platform == "darwin" else 1024**2)
-
-
-def train_step_fn(model: torch.nn.Module, clouds: torch.Tensor) -> Callable[[], float]:
-    """One Adam step on a batch-hard-like loss (exercises the whole backward pass)."""
-    opt = torch.optim.Adam(model.parameters(), lr=2e-4, weight_decay=1e-3)
-    model.train()
-
-    def step() -> float:
-        opt.zero_grad(set_to_none=True)
-        d = model(clouds)
-        loss = torch.cdist(d, d).mean() + d.pow(2).mean()
-        loss.backward()
-        opt.step()
-        return float(loss.detach())
-
-    return step
-
-
-def infer_fn(model: torch.nn.Module, clouds: torch.Tensor) -> Callable[[], None]:
-    """Each cloud alone (batch 1) through the eval-mode network."""
-    model.eval()
-
-    def run() -> None:
-        with torch.inference_mode():
-            for i in range(clouds.shape[0]):
-                model(clouds[i : i + 1])
-
-    return run
 
 
 def part_times_ms(model: TransLoc3D, cloud: torch.Tensor, repeats: int) -> dict[str, float]:

@@ -37,3 +37,8 @@ methods:
 ablation:
   ensemble_sizes: [1, 2, 3, 4, 5]
 runtime: {database: 1000, queries: 50, rounds: 3}
+architectures:              # the paper's Figure 4 (trained on Oxford)
+  train_on: [baseline]
+  networks:
+    pointnetvlad: ../train/pointnetvlad.yaml
+    transloc3d: ../train/transloc3d.yaml

@@ -17,3 +17,7 @@ methods:
 ablation:
   ensemble_sizes: [1, 2, 3]
 runtime: {database: 200, queries: 3, rounds: 1}
+architectures:              # the paper's Figure 4: Standard vs Ensembles for the other networks
+  networks:
+    pointnetvlad: ../train/pointnetvlad_smoke.yaml
+    transloc3d: ../train/transloc3d_smoke.yaml

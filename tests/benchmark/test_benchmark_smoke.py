@@ -17,7 +17,7 @@ METHODS = ("standard", "ppe", "stun", "dropout", "ensemble")
 TEST_SETS = ("smoke_town", "smoke_river", "smoke_town_01")
 # Everything but the run-time table, whose figures are measurements.
 DETERMINISTIC_TABLES = ("table1_native.csv", "table1_similarity.csv", "table2_error_types.csv",
-                        "ensemble_sizes.csv")
+                        "ensemble_sizes.csv", "architectures.csv")
 
 pytestmark = pytest.mark.slow
 
@@ -57,6 +57,10 @@ def test_report_tables_and_figures_hold_finite_numbers(finished):
     for fig in ("recall", "pr", "er", "ablation"):
         assert (finished / "figures" / f"{fig}_smoke_town.png").stat().st_size > 1000
     assert (finished / "figures" / "map_smoke_town_smoke_town_01.png").is_file()
+    # the paper's Figure 4: Standard vs Ensembles for every network
+    networks = {r["network"] for r in _rows(finished / "tables" / "architectures.csv")}
+    assert networks == {"minkloc3d", "pointnetvlad", "transloc3d"}
+    assert (finished / "figures" / "architectures_smoke_town.png").stat().st_size > 1000
     html = (finished / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 6
 

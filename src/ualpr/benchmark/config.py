@@ -45,6 +45,13 @@ class AblationSection(_Strict):
     ensemble_sizes: list[int] = Field(default_factory=list, description="M values to evaluate")
 
 
+class ArchitecturesSection(_Strict):
+    """Standard vs Ensembles for several networks (the paper's Figure 4)."""
+
+    networks: dict[str, str] = Field(min_length=1, description="name -> training config")
+    train_on: list[str] = Field(default_factory=list, description="default: the benchmark's")
+
+
 class RuntimeSection(_Strict):
     enabled: bool = True
     database: int = Field(1000, ge=1)
@@ -65,6 +72,7 @@ class BenchmarkConfig(_Strict):
         default_factory=dict, description="set name -> environment, for novel-environment marks")
     methods: dict[str, MethodEntry] = Field(min_length=1)
     ablation: AblationSection = Field(default_factory=AblationSection)
+    architectures: ArchitecturesSection | None = None
     runtime: RuntimeSection = Field(default_factory=RuntimeSection)
     workers: int = Field(2, ge=1, description="processes for world generation")
 
@@ -91,6 +99,11 @@ def load_benchmark_config(path: str | Path) -> BenchmarkConfig:
             raise ConfigError(f"{path}: {key}: {cfg.path(value)} does not exist")
 
     must_exist(cfg.network, "network")
+    if cfg.architectures is not None:
+        if "ensemble" not in cfg.methods:
+            raise ConfigError(f"{path}: architectures: needs the 'ensemble' method in methods")
+        for name, value in cfg.architectures.networks.items():
+            must_exist(value, f"architectures.networks.{name}")
     if cfg.data.worlds is not None:
         must_exist(cfg.data.worlds, "data.worlds")
     if cfg.data.root is not None and not cfg.path(cfg.data.root).is_dir():

@@ -122,8 +122,41 @@ def _pareto(runner: BenchmarkRunner, cells: list[CellResult], runtime: list[dict
     return out
 
 
+def _architectures(runner: BenchmarkRunner, results: dict, architectures: dict,
+                   names: list[str]) -> tuple[list, list]:
+    """Figure 4 and its table: Ensembles minus Standard per network, test set and metric."""
+    from ualpr.report.tables import Table
+    from ualpr.training import load_config
+
+    main = load_config(runner.cfg.path(runner.cfg.network)).model.name
+    figs, rows = [], []
+    for train_set, by_network in architectures.items():
+        networks = {main: results.get(train_set, {}), **by_network}
+        gains: dict[str, dict[str, dict[str, float]]] = {"R@1": {}, "AuROC": {}}
+        for network, by_method in networks.items():
+            if "standard" not in by_method or "ensemble" not in by_method:
+                continue
+            for key, label in (("recall@1", "R@1"), ("auroc", "AuROC")):
+                gains[label][network] = {
+                    ts: by_method["ensemble"][ts][key] - by_method["standard"][ts][key]
+                    for ts in names}
+            rows += [[train_set, network, ts,
+                      float(by_method["standard"][ts]["recall@1"]),
+                      float(by_method["ensemble"][ts]["recall@1"]),
+                      float(by_method["standard"][ts]["auroc"]),
+                      float(by_method["ensemble"][ts]["auroc"])] for ts in names]
+        path = runner.out / "figures" / f"architectures_{train_set}.png"
+        figs.append((f"Ensembles minus Standard per network (the paper's Figure 4), trained on "
+                     f"{train_set}", figures.architecture_ablation(gains, path)))
+    table = Table("Architectures: Standard vs Ensembles per network",
+                  ["trained on", "network", "test set", "Standard R@1", "Ensembles R@1",
+                   "Standard AuROC", "Ensembles AuROC"], rows)
+    return figs, [("architectures", table)] if rows else []
+
+
 def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet],
-                 results: dict, ablation: dict, runtime: list[dict]) -> Path:
+                 results: dict, ablation: dict, runtime: list[dict],
+                 architectures: dict | None = None) -> Path:
     cells = _cells(runner, results)
     names = [s.name for s in sets]
     insession = [s.name for s in sets if isinstance(s, InSessionSet)]
@@ -150,6 +183,10 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
                                                ["trained on", "members", "test set", "R@1",
                                                 "AuROC", "AuER"], rows)))
     figs = _figures(runner, sets, results, ablation)
+    if architectures:
+        arch_figs, arch_tables = _architectures(runner, results, architectures, names)
+        figs += arch_figs
+        tables += arch_tables
     if runtime:
         figs += _pareto(runner, cells, runtime)
     gen = runner.steps.record("generate")

@@ -96,7 +96,8 @@ class BenchmarkRunner:
         """Unknown training or test sets are an error before any work starts."""
         planned = self.planned_sets()
         evaluation, training = planned if planned is not None else self.existing_sets()
-        for name in self.cfg.train_on:
+        arch = self.cfg.architectures
+        for name in self.cfg.train_on + (arch.train_on if arch else []):
             if name not in training:
                 raise ConfigError(f"train_on: unknown training set {name!r} "
                                   f"(available: {', '.join(sorted(training)) or 'none'})")
@@ -134,36 +135,40 @@ class BenchmarkRunner:
         return max(matches, key=len) if matches else set_name
 
     # ------------------------------------------------------------------ training
-    def _train_config(self, train_set: str) -> Path:
-        """The network's training config for one training set, saved beside the results."""
+    def _train_config(self, train_set: str, network: str, tag: str = "") -> Path:
+        """A network's training config for one training set, saved beside the results."""
         from ualpr.training import load_config
 
-        base = load_config(self.cfg.path(self.cfg.network))
+        base = load_config(self.cfg.path(network))
         data = base.data.model_copy(update={"training_set": train_set})
         cfg = base.model_copy(update={"data": data, "seed": self.cfg.seed,
                                       "device": self.cfg.device})
-        path = self.out / "configs" / f"train_{train_set}.yaml"
+        path = self.out / "configs" / f"train_{train_set}{tag}.yaml"
         write_text_atomic(path, cfg.to_yaml())
         return path
 
-    def train(self, train_set: str) -> dict[str, MethodRuns]:
+    def train(self, train_set: str, network: str | None = None,
+              methods: list[str] | None = None, tag: str = "") -> dict[str, MethodRuns]:
+        """Train what `methods` (default: the config's) need on `train_set` with `network`
+        (default: the config's); `tag` keeps other networks' runs and steps apart."""
         from ualpr.methods import TrainRequest, method_class
 
-        config = self._train_config(train_set)
+        config = self._train_config(train_set, network or self.cfg.network, tag)
         pickle_path = self.data_dir / f"training_queries_{train_set}.pickle"
         data_key = file_digest(pickle_path)
-        runs_dir = self.out / "runs" / train_set
-        order = [BASELINE] + [m for m in self.cfg.methods if m != BASELINE]
+        runs_dir = self.out / "runs" / f"{train_set}{tag}"
+        methods = list(methods or self.cfg.methods)
+        order = [BASELINE] + [m for m in methods if m != BASELINE]
         result: dict[str, MethodRuns] = {}
         standard_run: Path | None = None
         for name in order:
             _, train_opts = _method_config(self.cfg, name)
             out = runs_dir / name
-            step = f"train/{train_set}/{name}"
+            step = f"train/{train_set}{tag}/{name}"
             inputs = {"config": config.read_text(), "train": train_opts, "data": data_key,
                       "seed": self.cfg.seed}
             if name != BASELINE:
-                inputs["teacher"] = self.steps.record(f"train/{train_set}/{BASELINE}").key
+                inputs["teacher"] = self.steps.record(f"train/{train_set}{tag}/{BASELINE}").key
             key = self.steps.key(inputs)
             if not self.steps.is_done(step, key) and out.exists() and self.steps.record(step):
                 shutil.rmtree(out)  # trained from other inputs: start again
@@ -201,7 +206,8 @@ class BenchmarkRunner:
     def evaluate(self, train_set: str, method: str, runs: list[Path],
                  sets: list[CrossRunSet | InSessionSet], label: str | None = None,
                  train_key: str = "") -> dict[str, dict]:
-        """Evaluate one method (its runs) on every test set; returns {set: metrics}."""
+        """Evaluate one method (its runs) on every test set; returns {set: metrics}.
+        Results go to `results/<train_set>/<label>/<set>/`."""
         from ualpr.methods import method_class
         from ualpr.methods.evaluate import evaluate_method_on_sets
 
@@ -280,8 +286,29 @@ class BenchmarkRunner:
                                      label=f"ensemble_M{m}", train_key=key)
                     for m in self.cfg.ablation.ensemble_sizes if m <= len(members)
                 }
+        architectures = self.architectures(sets)
         runtime = self.runtime()
-        return build_report(self, sets, results, ablation, runtime)
+        return build_report(self, sets, results, ablation, runtime, architectures)
+
+    def architectures(self, sets: list[CrossRunSet | InSessionSet]) -> dict:
+        """The paper's Figure 4: Standard and Ensembles for each network of the config's
+        `architectures` section; {train_set: {network: {method: {set: metrics}}}}."""
+        section = self.cfg.architectures
+        out: dict[str, dict[str, dict[str, dict]]] = {}
+        if section is None:
+            return out
+        for train_set in section.train_on or self.cfg.train_on:
+            out[train_set] = {}
+            for network, config in section.networks.items():
+                tag = f"@{network}"
+                trained = self.train(train_set, config, [BASELINE, "ensemble"], tag)
+                out[train_set][network] = {
+                    name: self.evaluate(f"{train_set}{tag}", name, mr.runs, sets,
+                                        train_key=self.steps.record(
+                                            f"train/{train_set}{tag}/{name}").key)
+                    for name, mr in trained.items()
+                }
+        return out
 
 
 def _device(device: str) -> str:

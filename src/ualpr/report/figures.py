@@ -137,6 +137,29 @@ def rejection_map(
     return _save(fig, path)
 
 
+def architecture_ablation(
+    gains: Mapping[str, Mapping[str, Mapping[str, float]]], path: Path,
+    title: str = "Ensembles minus Standard, per network",
+) -> Path:
+    """The paper's Figure 4. `gains[metric][network][test_set]` = Ensembles minus Standard."""
+    fig, axes = _grid(len(gains), width=6.0)
+    for ax, (metric, by_network) in zip(axes, gains.items()):
+        networks = list(by_network)
+        test_sets = list(dict.fromkeys(ts for v in by_network.values() for ts in v))
+        width = 0.8 / max(len(networks), 1)
+        x = np.arange(len(test_sets))
+        for i, network in enumerate(networks):
+            values = [by_network[network].get(ts, np.nan) for ts in test_sets]
+            ax.bar(x + (i - (len(networks) - 1) / 2) * width, values, width, label=network)
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_xticks(x, test_sets, rotation=30, ha="right")
+        ax.set(title=metric, ylabel=f"Δ {metric} (points)")
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].legend(fontsize="small")
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
 def pareto(points: Mapping[str, tuple[float, float]], path: Path, metric: str = "AuROC",
            title: str = "Uncertainty quality vs cost") -> Path:
     """`points[method]` = (ms per query, metric)."""
