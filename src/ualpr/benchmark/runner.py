@@ -16,7 +16,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import yaml
 
@@ -335,6 +334,3 @@ def run_benchmark(config_path: str | Path, out: str | Path, progress: bool = Tru
     runner = BenchmarkRunner(cfg, out, log=log, progress=progress)
     return runner.run()
 
-
-def describe(obj: Any) -> str:
-    return json.dumps(obj, indent=2, default=str)
