@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 import torch.nn.functional as F  # noqa: N812
+from plane_clouds import plane_clouds
 from torch import nn
 
 from ualpr.models import build_model
@@ -31,17 +32,7 @@ CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "train"
 
 
 def clouds(b: int = 2, n: int = 300, seed: int = 0, dtype=torch.float64) -> torch.Tensor:
-    """Points on a few random planes, in [-1, 1] (surface-like, as lidar submaps)."""
-    g = torch.Generator().manual_seed(seed)
-    out = []
-    for _ in range(b):
-        u = torch.rand(n, 2, generator=g) * 2 - 1
-        basis = torch.linalg.qr(torch.randn(3, 3, generator=g))[0]
-        plane = torch.randint(0, 3, (n,), generator=g)
-        offs = (torch.rand(3, generator=g) - 0.5)[plane]
-        p = u[:, :1] * basis[0] + u[:, 1:] * basis[1] + offs[:, None] * basis[2]
-        out.append(p / p.abs().max())
-    return torch.stack(out).to(dtype)
+    return plane_clouds(b, n, seed, dtype)
 
 
 def model(**kw) -> TransLoc3D:
