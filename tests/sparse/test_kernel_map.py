@@ -144,3 +144,28 @@ def test_grid_chunks(monkeypatch):
     monkeypatch.setattr(km_mod, "GRID_MAX_CELLS", 100)  # not even one cloud fits
     assert km_mod.grid_neighbours(cs, cs, [(1, 0, 0)], 1) is None
     assert pair_set(submanifold_map(cs, (3, 3, 3))) == ref
+
+
+def test_scratch_survives_inference_mode_switches():
+    """Scratch grids and convolution buffers made inside inference mode are reused outside it
+    (and the reverse); a fresh thread state starts without them."""
+    from ualpr.sparse import conv3d
+    from ualpr.sparse.functional import release_workspace
+    from ualpr.sparse.kernel_map import release_scratch
+
+    release_scratch()
+    release_workspace()
+    cs = random_set(300, 2, 1, extent=5, seed=6)
+    ref = brute_force(cs, cs, (3, 3, 3), 1)
+    feats = torch.randn(len(cs), 4, dtype=torch.float64)
+    w = torch.randn(27, 4, 5, dtype=torch.float64, requires_grad=True)
+    outs = []
+    for mode in (True, False, True):
+        with torch.inference_mode(mode):
+            assert pair_set(submanifold_map(cs, (3, 3, 3), method="grid")) == ref
+            x = SparseTensor(feats, cs, KernelMapCache())
+            outs.append(conv3d(x, w, 3).feats)
+    outs[1].sum().backward()
+    assert w.grad is not None
+    torch.testing.assert_close(outs[0], outs[1].detach())
+    torch.testing.assert_close(outs[0], outs[2])

@@ -19,6 +19,7 @@ Weights are (K, C_in, C_out), K the kernel volume, in the offset order of `kerne
 
 from __future__ import annotations
 
+import threading
 from typing import Any, Literal
 
 import torch
@@ -42,6 +43,46 @@ Algorithm = Literal["auto", "pairs", "im2col"]
 IM2COL_MAX_COLUMNS = 160
 
 
+class _Workspace(threading.local):
+    """Gather / product buffers reused between convolutions on CPU, one set per thread.
+
+    A convolution's gathered rows are a few MB per call (about 70 MB in a batch-16 training
+    step); fresh buffers that size come from the OS each time, and their page faults cost more
+    than the gather itself (2 ms of a 4 ms 64-channel layer). Nothing returned by a kernel
+    aliases a buffer, and the backward passes gather again instead of saving the rows.
+    """
+
+    def __init__(self) -> None:
+        self.bufs: dict[tuple[str, torch.dtype], Tensor] = {}
+
+
+_WS = _Workspace()
+
+
+def _buffer(slot: str, rows: int, cols: int, like: Tensor) -> Tensor:
+    """An uninitialised (rows, cols) buffer of `like`'s dtype: the thread's reusable one on
+    CPU, a fresh one elsewhere (CUDA's caching allocator already reuses memory)."""
+    if like.device.type != "cpu":
+        return like.new_empty(rows, cols)
+    key, n = (slot, like.dtype), rows * cols
+    buf = _WS.bufs.get(key)
+    if buf is None or buf.numel() < n:
+        with torch.inference_mode(False):  # a normal tensor, usable in and out of inference mode
+            buf = torch.empty(max(n, 1 << 16), dtype=like.dtype)
+        _WS.bufs[key] = buf
+    return buf[:n].view(rows, cols)
+
+
+def release_workspace() -> None:
+    """Free this thread's convolution buffers (they grow to the largest layer seen)."""
+    _WS.bufs.clear()
+
+
+def _gather(slot: str, src: Tensor, rows: Tensor) -> Tensor:
+    out = _buffer(slot, rows.numel(), src.shape[1], src)
+    return torch.index_select(src, 0, rows, out=out)
+
+
 class _PairConv(Function):
     @staticmethod
     def forward(ctx: Any, feats: Tensor, weight: Tensor, km: KernelMap, transpose: bool) -> Tensor:
@@ -51,21 +92,20 @@ class _PairConv(Function):
         feats = feats.contiguous()
         ident = km.identity
         out = feats @ weight[ident] if ident >= 0 else feats.new_zeros(n_out, c_out)
-        xg = None
         if bounds:
-            xg = feats.index_select(0, in_rows)
-            yg = feats.new_empty(xg.shape[0], c_out)
+            xg = _gather("x", feats, in_rows)
+            yg = _buffer("y", xg.shape[0], c_out, feats)
             for k, s, e in bounds:
                 torch.mm(xg[s:e], weight[k], out=yg[s:e])
             out.index_add_(0, out_rows, yg)
-        ctx.km, ctx.transpose, ctx.xg = km, transpose, xg
+        ctx.km, ctx.transpose = km, transpose
         ctx.save_for_backward(feats, weight)
         return out
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, None, None]:
         feats, weight = ctx.saved_tensors
-        km, xg = ctx.km, ctx.xg
+        km = ctx.km
         in_rows, out_rows, bounds = km.pairs(ctx.transpose)
         grad = grad.contiguous()
         need_x = ctx.needs_input_grad[0]
@@ -78,42 +118,48 @@ class _PairConv(Function):
         elif need_x:
             g_x = feats.new_zeros(feats.shape)
         if bounds:
-            gg = grad.index_select(0, out_rows)
+            xg = _gather("x", feats, in_rows)  # gathered again: cheaper than keeping it
+            gg = _gather("g", grad, out_rows)
             for k, s, e in bounds:
                 torch.mm(xg[s:e].t(), gg[s:e], out=g_w[k])
             if need_x:
-                buf = feats.new_empty(gg.shape[0], feats.shape[1])
+                buf = _buffer("y", gg.shape[0], feats.shape[1], feats)
                 for k, s, e in bounds:
                     torch.mm(gg[s:e], weight[k].t(), out=buf[s:e])
                 g_x.index_add_(0, in_rows, buf)
-        ctx.xg = None
         return g_x, g_w, None, None
 
 
 class _Im2colConv(Function):
     @staticmethod
-    def forward(ctx: Any, feats: Tensor, weight: Tensor, km: KernelMap, transpose: bool) -> Tensor:
-        k, c_in, c_out = weight.shape
+    def _col(feats: Tensor, km: KernelMap, transpose: bool, k: int) -> Tensor:
+        """The (n_out, K * C_in) im2col matrix: the pairs' input rows scattered into zeros."""
+        c_in = feats.shape[1]
         in_rows, _, _ = km.pairs(transpose)
-        slots = km.slots(transpose)
         n_out = km.n_in if transpose else km.n_out
-        # the im2col matrix is built by scattering the real pairs into zeros: cheap when sparse
-        col = feats.new_zeros(n_out * k, c_in)
-        col.index_copy_(0, slots, feats.index_select(0, in_rows))
+        col = _buffer("col", n_out * k, c_in, feats).zero_()
+        col.index_copy_(0, km.slots(transpose), _gather("x", feats, in_rows))
         col = col.view(n_out, k * c_in)
         if km.identity >= 0:
             col[:, km.identity * c_in : (km.identity + 1) * c_in] = feats
-        out = col @ weight.reshape(k * c_in, c_out)
+        return col
+
+    @staticmethod
+    def forward(ctx: Any, feats: Tensor, weight: Tensor, km: KernelMap, transpose: bool) -> Tensor:
+        k, c_in, c_out = weight.shape
+        feats = feats.contiguous()
+        out = _Im2colConv._col(feats, km, transpose, k) @ weight.reshape(k * c_in, c_out)
         ctx.km, ctx.transpose = km, transpose
-        ctx.save_for_backward(col, weight)
+        ctx.save_for_backward(feats, weight)
         return out
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, None, None]:
-        col, weight = ctx.saved_tensors
+        feats, weight = ctx.saved_tensors
         km = ctx.km
         k, c_in, c_out = weight.shape
         grad = grad.contiguous()
+        col = _Im2colConv._col(feats, km, ctx.transpose, k)  # rebuilt: cheaper than keeping it
         g_w = (col.t() @ grad).view(k, c_in, c_out)
         g_x = None
         if ctx.needs_input_grad[0]:

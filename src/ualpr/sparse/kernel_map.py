@@ -188,7 +188,8 @@ _SCRATCH = _Scratch()
 def _take_grid(cells: int, device: torch.device) -> Tensor:
     grid = _SCRATCH.grids.pop(device, None)
     if grid is None or grid.numel() < cells:
-        grid = torch.zeros(cells, dtype=torch.int32, device=device)
+        with torch.inference_mode(False):  # a normal tensor, usable in and out of inference mode
+            grid = torch.zeros(cells, dtype=torch.int32, device=device)
     return grid
 
 
