@@ -93,8 +93,16 @@ def test_downsample_map_kernel_equals_stride():
     from ualpr.sparse.functional import strided_coords
 
     coarse = strided_coords(x, 2)
+    assert coarse.parents is not None and coarse.parents[0] == fine.uid  # recorded rows
     km = downsample_map(fine, coarse, (2, 2, 2), (2, 2, 2))
     assert pair_set(km) == brute_force(coarse, fine, (2, 2, 2), 1)
+    key = km.offsets * len(coarse) + km.out_rows
+    assert bool((key[1:] > key[:-1]).all())  # grouped by offset, sorted by output row
+    # a coarse set without recorded parents (searched), shuffled, missing some parents
+    keep = coarse.coords[torch.randperm(len(coarse), generator=torch.Generator().manual_seed(0))]
+    other = cache.add(keep[: len(keep) * 2 // 3], 2, 2)
+    km2 = downsample_map(fine, other, (2, 2, 2), (2, 2, 2))
+    assert pair_set(km2) == brute_force(other, fine, (2, 2, 2), 1)
 
 
 def test_coordinate_range_edges_and_far_clusters():

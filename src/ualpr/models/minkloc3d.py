@@ -139,7 +139,10 @@ class MinkFPN(nn.Module):
         if self.fuse_top_down and not dropout_active and top.bias is None:
             # 1x1 conv then transposed conv, both linear: one transposed conv with the product
             # of their weights (64 -> 256 per offset instead of 256 -> 256), same function.
-            w = torch.matmul(top.weight[0], tconv.weight)
+            # (bmm of the expanded 1x1 weight: matmul would copy the 2 MB transposed-conv
+            # weight into a transposed layout first, 3x slower)
+            tw = tconv.weight
+            w = torch.bmm(top.weight[0].expand(tw.shape[0], -1, -1), tw)
             x = SF.conv_transpose3d(x, w, tconv.kernel_size, tconv.stride, target=lateral,
                                     bias=tconv.bias, algorithm=tconv.algorithm)
         else:
@@ -151,23 +154,33 @@ class MinkLoc3D(nn.Module):
     """MinkLoc3D place-recognition network: clouds (B, P, 3) in [-1, 1] -> descriptors (B, 256).
 
     ``dropout`` is the MC Dropout slot after the 1x1 conv on the stride-8 map (an `nn.Dropout`
-    subclass). ``block="eca"`` gives MinkLoc3Dv2's ECA residual blocks. ``cache_kernel_maps=False``
+    subclass). ``block="eca"`` gives MinkLoc3Dv2's ECA residual blocks. ``groups=M`` packs M
+    independent members of 1/M the width into the network (`ualpr.models.packed`); the
+    descriptor is their M descriptors side by side. ``cache_kernel_maps=False``
     rebuilds kernel maps in every layer (the naive baseline, for benchmarks only).
     """
 
     def __init__(self, quantization_step: float = 0.01, planes: tuple[int, ...] = (32, 64, 64),
                  output_dim: int = 256, dropout: float = 0.0, block: BlockKind = "basic",
                  conv0_kernel_size: int = 5, gem_p: float = 3.0, fuse_top_down: bool = True,
-                 cache_kernel_maps: bool = True) -> None:
+                 cache_kernel_maps: bool = True, groups: int = 1) -> None:
         super().__init__()
         if quantization_step <= 0:
             raise ValueError("quantization_step must be positive")
+        if groups > 1 and block == "eca":
+            raise ValueError("groups > 1 needs block='basic' (ECA mixes channels of all groups)")
         self.quantization_step = float(quantization_step)
         self.output_dim = output_dim
         self.cache_kernel_maps = cache_kernel_maps
         self.backbone = MinkFPN(1, output_dim, tuple(planes), conv0_kernel_size, dropout, block,
                                 fuse_top_down)
         self.pooling = GeM(gem_p)
+        # groups > 1: a packed ensemble of `groups` members 1/groups as wide (models/packed.py)
+        self.descriptor_groups = groups
+        if groups > 1:
+            from ualpr.models.packed import pack
+
+            pack(self.backbone, groups)
 
     def prepare(self, clouds: Tensor) -> SparseTensor:
         """Quantise clouds and build all kernel maps, to share between several forward passes

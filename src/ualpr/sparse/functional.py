@@ -202,7 +202,8 @@ def _check_weight(x: SparseTensor, weight: Tensor, kvol: int) -> None:
 def strided_coords(x: SparseTensor, stride: int | tuple[int, ...]) -> CoordinateSet:
     """The (cached) coordinate set of `x` downsampled by `stride` (floor(c / s) * s)."""
     st = as_size3(stride)
-    return x.cache.derived(("down", x.cset.uid, st), lambda: downsample_coords(x.cset, st))
+    return x.cache.derived(("down", x.cset.uid, st), lambda: downsample_coords(x.cset, st),
+                           source=x.cset)
 
 
 def conv_map(x: SparseTensor, kernel_size: Size3, stride: Size3) -> tuple[KernelMap, CoordinateSet]:
@@ -246,7 +247,8 @@ def transpose_map(x: SparseTensor, target: CoordinateSet, kernel_size: Size3,
                   stride: Size3) -> KernelMap:
     """The (cached) map of a strided convolution from `target` onto `x`'s voxels."""
     cache = x.cache
-    derived = cache.derived(("down", target.uid, stride), lambda: downsample_coords(target, stride))
+    derived = cache.derived(("down", target.uid, stride), lambda: downsample_coords(target, stride),
+                            source=target)
     if derived is x.cset:  # x lives on the strided coordinates of target: reuse the forward map
         return cache.kernel_map(("down", target.uid, kernel_size, stride),
                                 lambda: downsample_map(target, x.cset, kernel_size, stride))

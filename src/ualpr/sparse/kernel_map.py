@@ -410,38 +410,52 @@ def submanifold_map(cs: CoordinateSet, kernel_size: Size3, method: Method = "aut
                                  counts + [0] + rev, n, n, ident)
 
 
-def downsample_coords(cs: CoordinateSet, stride: Size3) -> tuple[Tensor, Tensor, int, int]:
-    """Output coordinates of a strided convolution: floor(c / s_out) * s_out, unique, sorted."""
+def downsample_coords(cs: CoordinateSet, stride: Size3) -> tuple[Tensor, Tensor, int, int,
+                                                                 Tensor]:
+    """Output coordinates of a strided convolution: floor(c / s_out) * s_out, unique, sorted;
+    with the output row of every input voxel (its parent), which the map with kernel = stride
+    reuses (`torch.unique` gives it with the same sort)."""
     if len(set(stride)) != 1:
         raise ValueError("only isotropic strides are supported")
     s_out = cs.stride * stride[0]
     c = cs.coords.clone()
     c[:, 1:] = torch.div(c[:, 1:], s_out, rounding_mode="floor") * s_out
-    keys = torch.unique(encode_keys(c))
-    return decode_keys(keys), keys, s_out, cs.batch_size
+    keys, parents = torch.unique(encode_keys(c, check=False), return_inverse=True)
+    return decode_keys(keys), keys, s_out, cs.batch_size, parents
 
 
 def downsample_map(cs_in: CoordinateSet, cs_out: CoordinateSet, kernel_size: Size3,
                    stride: Size3) -> KernelMap:
     """Map of a strided convolution from `cs_in` onto its strided coordinates `cs_out`.
 
-    When kernel == stride every input voxel has exactly one parent, found by one sorted
-    search instead of a window lookup.
+    When kernel == stride every input voxel has exactly one parent: the row `downsample_coords`
+    recorded, or one sorted search; pairs are grouped by offset with a one-hot mask (K x N), no
+    sort.
     """
     if kernel_size != stride:
         return lookup_map(cs_out, cs_in, kernel_size, cs_in.stride)
     s_out = cs_out.stride
     c = cs_in.coords
-    parent = c.clone()
-    parent[:, 1:] = torch.div(c[:, 1:], s_out, rounding_mode="floor") * s_out
-    pkeys = encode_keys(parent)
-    pos = torch.searchsorted(cs_out.sorted_keys, pkeys)
-    found = cs_out.sorted_keys[pos.clamp(max=len(cs_out) - 1)] == pkeys
-    out_rows = pos if cs_out.perm is None else cs_out.perm[pos.clamp(max=len(cs_out) - 1)]
-    d = torch.div(c[:, 1:] - parent[:, 1:], cs_in.stride, rounding_mode="floor")
+    n = c.shape[0]
+    found = None
+    if cs_out.parents is not None and cs_out.parents[0] == cs_in.uid:
+        out_rows = cs_out.parents[1]
+    else:
+        parent = c.clone()
+        parent[:, 1:] = torch.div(c[:, 1:], s_out, rounding_mode="floor") * s_out
+        pkeys = encode_keys(parent, check=False)
+        last = max(len(cs_out) - 1, 0)
+        pos = torch.searchsorted(cs_out.sorted_keys, pkeys).clamp(max=last)
+        found = cs_out.sorted_keys[pos] == pkeys if len(cs_out) else pkeys < pkeys
+        out_rows = pos if cs_out.perm is None else cs_out.perm[pos]
+    d = torch.div(torch.remainder(c[:, 1:], s_out), cs_in.stride, rounding_mode="floor")
     k = (d[:, 0] * kernel_size[1] + d[:, 1]) * kernel_size[2] + d[:, 2]
     kvol = kernel_size[0] * kernel_size[1] * kernel_size[2]
-    rows = torch.arange(len(cs_in), device=c.device)
-    if not bool(found.all()):
-        rows, out_rows, k = rows[found], out_rows[found], k[found]
-    return KernelMap(rows, out_rows, k, len(cs_in), len(cs_out), kvol)
+    onehot = k[None, :] == torch.arange(kvol, device=c.device)[:, None]  # (K, N)
+    if found is not None:
+        onehot &= found[None, :]
+    flat = onehot.view(-1).nonzero().squeeze(1)
+    bounds = torch.arange(kvol + 1, device=c.device) * n
+    counts = torch.diff(torch.searchsorted(flat, bounds)).tolist()
+    rows = flat.remainder(n) if n else flat
+    return KernelMap.from_groups(rows, out_rows.index_select(0, rows), counts, n, len(cs_out))

@@ -31,10 +31,14 @@ Y_UNIT = 1 << AXIS_BITS
 SENTINEL_KEY = torch.iinfo(torch.int64).max
 
 
-def encode_keys(coords: Tensor) -> Tensor:
-    """Pack (N, 4) integer coordinates (batch, x, y, z) into one int64 key per voxel."""
+def encode_keys(coords: Tensor, check: bool = True) -> Tensor:
+    """Pack (N, 4) integer coordinates (batch, x, y, z) into one int64 key per voxel.
+
+    ``check=False`` skips the range check (two reductions and a device sync) for coordinates
+    derived from checked ones, e.g. strided outputs.
+    """
     c = coords.to(torch.int64)
-    if c.numel():
+    if check and c.numel():
         if int(c[:, 1:].abs().max()) >= COORD_LIMIT:
             raise ValueError(f"voxel coordinates must lie within +-{COORD_LIMIT}")
         if int(c[:, 0].min()) < 0 or int(c[:, 0].max()) >= MAX_BATCH:
@@ -79,6 +83,8 @@ class CoordinateSet:
         self.stride = int(stride)
         self.batch_size = int(batch_size)
         self.uid = uid
+        #: (uid of the finer set, output row of each of its voxels) for strided outputs
+        self.parents: tuple[int, Tensor] | None = None
         if keys is not None:  # trusted: made by this package, sorted, unique, on the lattice
             self.coords, self.keys, self.sorted_keys, self.perm = coords, keys, keys, None
             return
@@ -142,15 +148,20 @@ class KernelMapCache:
                            f"(known: {sorted(self._by_stride)})") from None
 
     def derived(
-        self, key: tuple[Any, ...], build: Callable[[], tuple[Tensor, Tensor, int, int]]
+        self, key: tuple[Any, ...], build: Callable[[], tuple[Any, ...]],
+        source: CoordinateSet | None = None,
     ) -> CoordinateSet:
         """A coordinate set computed from another (e.g. a strided output); always cached.
 
-        `build` returns (coords, sorted unique keys, stride, batch_size).
+        `build` returns (coords, sorted unique keys, stride, batch_size), optionally followed by
+        the row in the new set of every voxel of `source` (kept as ``parents``).
         """
         cs = self._derived.get(key)
         if cs is None:
-            cs = self.add(*_reorder(build()))
+            coords, keys, stride, batch_size, *rest = build()
+            cs = self.add(coords, stride, batch_size, keys=keys)
+            if rest and source is not None:
+                cs.parents = (source.uid, rest[0])
             self._derived[key] = cs
         return cs
 
@@ -166,11 +177,6 @@ class KernelMapCache:
 
     def __len__(self) -> int:
         return len(self._maps)
-
-
-def _reorder(t: tuple[Tensor, Tensor, int, int]) -> tuple[Tensor, int, int, Tensor]:
-    coords, keys, stride, batch_size = t
-    return coords, stride, batch_size, keys
 
 
 @dataclass
