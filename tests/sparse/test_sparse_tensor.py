@@ -90,3 +90,25 @@ def test_clamp_pow_matches_autograd_pow() -> None:
     torch.autograd.gradcheck(lambda a, b: clamp_pow(a, b, 1e-6), (x, p))
     ref = x.clamp(min=1e-6).pow(p)
     torch.testing.assert_close(clamp_pow(x, p), ref)
+
+
+def test_no_grad_clamp_pow_and_single_cloud_pools() -> None:
+    """The in-place no-grad powering and the one-cloud sum agree with the general paths."""
+    from ualpr.sparse.functional import clamp_pow
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(40, 3, generator=g, dtype=DT) - 0.2
+    p = torch.tensor([2.5], dtype=DT, requires_grad=True)
+    ref = clamp_pow(x, p)
+    x0 = x.clone()
+    with torch.no_grad():
+        torch.testing.assert_close(clamp_pow(x, p), ref.detach())
+    assert torch.equal(x, x0)  # input untouched by the in-place path
+    coords = torch.cat([torch.zeros(40, 1, dtype=torch.int64),
+                        torch.arange(40)[:, None].repeat(1, 3)], 1)
+    one = SparseTensor.from_coords(coords, x, batch_size=1)
+    two = SparseTensor.from_coords(coords, x, batch_size=2)  # cloud 1 empty: general path
+    torch.testing.assert_close(global_avg_pool(one), global_avg_pool(two)[:1])
+    torch.testing.assert_close(gem_pool(one, p), gem_pool(two, p)[:1])
+    empty = SparseTensor.from_coords(coords[:0], x[:0], batch_size=1)
+    assert torch.equal(global_avg_pool(empty), torch.zeros(1, 3, dtype=DT))
