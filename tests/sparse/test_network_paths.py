@@ -23,3 +23,37 @@ def test_fused_top_down_gradients_equal_unfused() -> None:
     (plain(c) * r).sum().backward()
     for (name, a), (_, b) in zip(fused.named_parameters(), plain.named_parameters()):
         torch.testing.assert_close(a.grad, b.grad, msg=name)
+
+
+def test_eval_batch_norm_folding_equals_unfolded(monkeypatch) -> None:
+    """In eval mode conv + batch norm run as one convolution with a bias; values and gradients
+    (a frozen-statistics fine-tune) equal the separate layers'."""
+    from ualpr.models import minkloc3d
+    from ualpr.sparse import SparseBatchNorm
+
+    torch.manual_seed(0)
+    for block in ("basic", "eca"):
+        m = MinkLoc3D(planes=(8, 16, 16), output_dim=32, block=block).double()
+        g = torch.Generator().manual_seed(2)
+        for mod in m.modules():  # non-trivial statistics and affine parameters
+            if isinstance(mod, SparseBatchNorm):
+                c = mod.bn.num_features
+                mod.bn.running_mean.copy_(torch.randn(c, generator=g, dtype=torch.float64))
+                mod.bn.running_var.copy_(torch.rand(c, generator=g, dtype=torch.float64) + 0.5)
+                with torch.no_grad():
+                    mod.bn.weight.copy_(torch.randn(c, generator=g, dtype=torch.float64))
+                    mod.bn.bias.copy_(torch.randn(c, generator=g, dtype=torch.float64))
+        m.eval()
+        c = _clouds(2)
+        folded = m(c)
+        folded.sum().backward()
+        grads = {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
+        m.zero_grad()
+        with monkeypatch.context() as mp:
+            mp.setattr(minkloc3d, "conv_bn", lambda conv, bn, x: bn(conv(x)))
+            plain = m(c)
+            plain.sum().backward()
+        torch.testing.assert_close(folded, plain)
+        for n, p in m.named_parameters():
+            if p.grad is not None:
+                torch.testing.assert_close(grads[n], p.grad, msg=n)

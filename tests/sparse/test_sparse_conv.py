@@ -217,3 +217,42 @@ def test_bias_and_shape_errors() -> None:
     torch.testing.assert_close(conv3d(x, w, 3, bias=b).feats, conv3d(x, w, 3).feats + b)
     with pytest.raises(ValueError, match="weight must be"):
         conv3d(x, torch.randn(8, 2, 3, dtype=DT), 3)
+
+
+@pytest.mark.parametrize("algorithm", ALGOS)
+@pytest.mark.parametrize(("k", "stride"), [(1, 1), (3, 1), (2, 2)])
+def test_bias_values_and_gradients_match_dense(algorithm: str, k: int, stride: int) -> None:
+    """The bias starts the output inside the kernels: values and gradients as dense conv3d."""
+    x = random_sparse(batch=2, c_in=3, seed=9)
+    w = torch.randn(4, 3, k, k, k, dtype=DT)
+    b = torch.randn(4, dtype=DT)
+    feats, weight, bias = leaf(x.feats), leaf(ours_from_dense(w)), leaf(b)
+    out = conv3d(x.replace(feats), weight, k, stride=stride, bias=bias, algorithm=algorithm)
+    dense_in, w_d, b_d = leaf(to_dense(x)), leaf(w), leaf(b)
+    ref = at(F.conv3d(dense_in, w_d, b_d, stride=stride, padding=k // 2 if stride == 1 else 0),
+             out.coords, stride)
+    torch.testing.assert_close(out.feats, ref)
+    gs, gd = check_grads(out.feats, ref, (feats, weight, bias), (dense_in, w_d, b_d))
+    torch.testing.assert_close(gs[0], at(gd[0], x.coords, 1))
+    torch.testing.assert_close(gs[1], ours_from_dense(gd[1]))
+    torch.testing.assert_close(gs[2], gd[2])
+
+
+@pytest.mark.parametrize("algorithm", ALGOS)
+def test_transposed_bias_gradient(algorithm: str) -> None:
+    cache = KernelMapCache()
+    fine = random_sparse(batch=2, c_in=1, seed=10, cache=cache)
+    coarse_cs = strided_coords(fine, 2)
+    g = torch.Generator().manual_seed(11)
+    coarse = SparseTensor(torch.randn(len(coarse_cs), 3, generator=g, dtype=DT), coarse_cs, cache)
+    wt = torch.randn(3, 4, 2, 2, 2, dtype=DT)
+    bt = torch.randn(4, dtype=DT)
+    weight, bias, feats = leaf(wt.permute(2, 3, 4, 0, 1).reshape(8, 3, 4)), leaf(bt), leaf(
+        coarse.feats)
+    out = conv_transpose3d(coarse.replace(feats), weight, 2, 2, bias=bias, algorithm=algorithm)
+    dense_in, w_d, b_d = leaf(to_dense(coarse, tuple(n // 2 for n in GRID))), leaf(wt), leaf(bt)
+    ref = at(F.conv_transpose3d(dense_in, w_d, b_d, stride=2), out.coords, 1)
+    torch.testing.assert_close(out.feats, ref)
+    gs, gd = check_grads(out.feats, ref, (feats, weight, bias), (dense_in, w_d, b_d))
+    torch.testing.assert_close(gs[0], at(gd[0], coarse.coords, 2))
+    torch.testing.assert_close(gs[2], gd[2])

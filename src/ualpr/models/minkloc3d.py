@@ -46,6 +46,21 @@ from ualpr.sparse.kernel_map import as_size3
 BlockKind = Literal["basic", "eca"]
 
 
+def conv_bn(conv: SparseConv3d, bn: SparseBatchNorm, x: SparseTensor) -> SparseTensor:
+    """bn(conv(x)); with the batch norm in eval mode (running statistics) it is folded into the
+    convolution, weight * scale and bias = shift, the bias starting the output: one pass over
+    the features less per layer, the same function."""
+    b = bn.bn
+    if b.training or b.running_var is None or b.running_mean is None or conv.bias is not None:
+        return bn(conv(x))
+    scale = torch.rsqrt(b.running_var + b.eps)
+    shift = -b.running_mean * scale
+    if b.weight is not None:
+        scale = scale * b.weight
+        shift = shift * b.weight + b.bias
+    return SF.conv3d(x, conv.weight * scale, conv.kernel_size, conv.stride, shift, conv.algorithm)
+
+
 class BasicBlock(nn.Module):
     """Residual block: conv3-BN-ReLU-conv3-BN (+ ECA) + shortcut, ReLU (MinkowskiEngine ResNet)."""
 
@@ -63,11 +78,14 @@ class BasicBlock(nn.Module):
         )
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        out = self.relu(self.norm1(self.conv1(x)))
-        out = self.norm2(self.conv2(out))
+        out = self.relu(conv_bn(self.conv1, self.norm1, x))
+        out = conv_bn(self.conv2, self.norm2, out)
         if self.eca is not None:
             out = self.eca(out)
-        residual = self.downsample(x) if self.downsample is not None else x
+        if self.downsample is None:
+            residual = x
+        else:
+            residual = conv_bn(self.downsample[0], self.downsample[1], x)
         return self.relu(out + residual)
 
 
@@ -127,10 +145,10 @@ class MinkFPN(nn.Module):
             SF.conv_map(cur, (3, 3, 3), (1, 1, 1))
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        x = self.relu(self.bn0(self.conv0(x)))
+        x = self.relu(conv_bn(self.conv0, self.bn0, x))
         lateral = None
         for i, (conv, bn, block) in enumerate(zip(self.convs, self.bn, self.blocks)):
-            x = block(self.relu(bn(conv(x))))
+            x = block(self.relu(conv_bn(conv, bn, x)))
             if i == len(self.convs) - 2:
                 lateral = x
         assert lateral is not None
@@ -147,7 +165,10 @@ class MinkFPN(nn.Module):
                                     bias=tconv.bias, algorithm=tconv.algorithm)
         else:
             x = tconv(self.dropout(top(x)), target=lateral)
-        return x + self.conv1x1[1](lateral)
+        side = self.conv1x1[1]
+        if x.cset is lateral.cset and side.bias is None:  # the 1x1 lateral added by one addmm
+            return x.replace(torch.addmm(x.feats, lateral.feats, side.weight[0]))
+        return x + side(lateral)
 
 
 class MinkLoc3D(nn.Module):

@@ -83,15 +83,26 @@ def _gather(slot: str, src: Tensor, rows: Tensor) -> Tensor:
     return torch.index_select(src, 0, rows, out=out)
 
 
+def _start(feats: Tensor, weight: Tensor, bias: Tensor | None, ident: int, n_out: int) -> Tensor:
+    """The output before the gathered pairs are added: the identity offset's dense product and
+    the bias (fused into one addmm), or the bias / zeros."""
+    c_out = weight.shape[2]
+    if ident >= 0:
+        return feats @ weight[ident] if bias is None else torch.addmm(bias, feats, weight[ident])
+    if bias is None:
+        return feats.new_zeros(n_out, c_out)
+    return bias.expand(n_out, c_out).clone()
+
+
 class _PairConv(Function):
     @staticmethod
-    def forward(ctx: Any, feats: Tensor, weight: Tensor, km: KernelMap, transpose: bool) -> Tensor:
+    def forward(ctx: Any, feats: Tensor, weight: Tensor, bias: Tensor | None, km: KernelMap,
+                transpose: bool) -> Tensor:
         in_rows, out_rows, bounds = km.pairs(transpose)
         n_out = km.n_in if transpose else km.n_out
         c_out = weight.shape[2]
         feats = feats.contiguous()
-        ident = km.identity
-        out = feats @ weight[ident] if ident >= 0 else feats.new_zeros(n_out, c_out)
+        out = _start(feats, weight, bias, km.identity, n_out)
         if bounds:
             xg = _gather("x", feats, in_rows)
             yg = _buffer("y", xg.shape[0], c_out, feats)
@@ -103,7 +114,8 @@ class _PairConv(Function):
         return out
 
     @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, None, None]:
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, Tensor | None, None,
+                                                  None]:
         feats, weight = ctx.saved_tensors
         km = ctx.km
         in_rows, out_rows, bounds = km.pairs(ctx.transpose)
@@ -127,7 +139,8 @@ class _PairConv(Function):
                 for k, s, e in bounds:
                     torch.mm(gg[s:e], weight[k].t(), out=buf[s:e])
                 g_x.index_add_(0, in_rows, buf)
-        return g_x, g_w, None, None
+        g_b = grad.sum(0) if ctx.needs_input_grad[2] else None
+        return g_x, g_w, g_b, None, None
 
 
 class _Im2colConv(Function):
@@ -145,16 +158,20 @@ class _Im2colConv(Function):
         return col
 
     @staticmethod
-    def forward(ctx: Any, feats: Tensor, weight: Tensor, km: KernelMap, transpose: bool) -> Tensor:
+    def forward(ctx: Any, feats: Tensor, weight: Tensor, bias: Tensor | None, km: KernelMap,
+                transpose: bool) -> Tensor:
         k, c_in, c_out = weight.shape
         feats = feats.contiguous()
-        out = _Im2colConv._col(feats, km, transpose, k) @ weight.reshape(k * c_in, c_out)
+        col = _Im2colConv._col(feats, km, transpose, k)
+        w2 = weight.reshape(k * c_in, c_out)
+        out = col @ w2 if bias is None else torch.addmm(bias, col, w2)
         ctx.km, ctx.transpose = km, transpose
         ctx.save_for_backward(feats, weight)
         return out
 
     @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, None, None]:
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, Tensor | None, None,
+                                                  None]:
         feats, weight = ctx.saved_tensors
         km = ctx.km
         k, c_in, c_out = weight.shape
@@ -172,7 +189,8 @@ class _Im2colConv(Function):
                 g_x = grad.new_zeros(n_in, c_in)
             picked = g_col.view(-1, c_in).index_select(0, km.slots(ctx.transpose))
             g_x.index_add_(0, in_rows, picked)
-        return g_x, g_w, None, None
+        g_b = grad.sum(0) if ctx.needs_input_grad[2] else None
+        return g_x, g_w, g_b, None, None
 
 
 def apply_kernel_map(
@@ -181,15 +199,17 @@ def apply_kernel_map(
     km: KernelMap,
     transpose: bool = False,
     algorithm: Algorithm = "auto",
+    bias: Tensor | None = None,
 ) -> Tensor:
-    """out[o] = sum over pairs (i, o, k) of feats[i] @ weight[k]; with `transpose`, i and o swap."""
+    """out[o] = bias + sum over pairs (i, o, k) of feats[i] @ weight[k]; with `transpose`, i and
+    o swap. The bias costs no pass of its own (it starts the output)."""
     if algorithm == "auto":
         algorithm = "im2col" if weight.shape[0] * weight.shape[1] <= IM2COL_MAX_COLUMNS else "pairs"
     if algorithm == "im2col":
-        return _Im2colConv.apply(feats, weight, km, transpose)
+        return _Im2colConv.apply(feats, weight, bias, km, transpose)
     if algorithm != "pairs":
         raise ValueError(f"unknown algorithm {algorithm!r}")
-    return _PairConv.apply(feats, weight, km, transpose)
+    return _PairConv.apply(feats, weight, bias, km, transpose)
 
 
 def _check_weight(x: SparseTensor, weight: Tensor, kvol: int) -> None:
@@ -233,13 +253,11 @@ def conv3d(
     kvol = ks[0] * ks[1] * ks[2]
     _check_weight(x, weight, kvol)
     if kvol == 1 and st == (1, 1, 1):
-        out = x.feats @ weight[0]
+        out = x.feats @ weight[0] if bias is None else torch.addmm(bias, x.feats, weight[0])
         cs = x.cset
     else:
         km, cs = conv_map(x, ks, st)
-        out = apply_kernel_map(x.feats, weight, km, False, algorithm)
-    if bias is not None:
-        out = out + bias
+        out = apply_kernel_map(x.feats, weight, km, False, algorithm, bias)
     return SparseTensor(out, cs, x.cache)
 
 
@@ -282,9 +300,7 @@ def conv_transpose3d(
             raise ValueError(f"target stride {tcs.stride} x {st[0]} != input stride {x.stride}")
     _check_weight(x, weight, ks[0] * ks[1] * ks[2])
     km = transpose_map(x, tcs, ks, st)
-    out = apply_kernel_map(x.feats, weight, km, True, algorithm)
-    if bias is not None:
-        out = out + bias
+    out = apply_kernel_map(x.feats, weight, km, True, algorithm, bias)
     return SparseTensor(out, tcs, x.cache)
 
 
