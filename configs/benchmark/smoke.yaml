@@ -14,6 +14,11 @@ methods:
   stun: {train: {epochs: 2, lr: 1.0e-4}}
   dropout: {options: {passes: 3}}
   ensemble: {train: {members: 3}}
+  distilled: {train: {heads: 3, epochs: 2}}   # beyond the paper: the ensemble in one network
+  standard+spread: {}                          # beyond the paper: training-free scores
+  standard+margin: {}
+  standard+ratio: {}
+  standard+zscore: {}
 ablation:
   ensemble_sizes: [1, 2, 3]
 runtime: {database: 200, queries: 3, rounds: 1}

@@ -58,6 +58,20 @@ class Embeddings:
                else self.positions.index_select(0, index.to(self.positions.device)))
         return Embeddings(self.mean.index_select(1, index), var, pos, self.place_radius_m)
 
+    def unpack(self, groups: int) -> Embeddings:
+        """Single-member descriptors (1, N, G * L) that hold G descriptors side by side (a
+        packed ensemble, a multi-head network) as G members (G, N, L), the shape the ensemble
+        matcher compares member by member."""
+        if self.num_members != 1 or self.mean.shape[-1] % groups:
+            raise ValueError(f"expected (1, N, {groups} * L) descriptors, "
+                             f"got {tuple(self.mean.shape)}")
+
+        def split(x: torch.Tensor) -> torch.Tensor:
+            return x[0].reshape(x.shape[1], groups, -1).permute(1, 0, 2).contiguous()
+
+        var = None if self.variance is None else split(self.variance)
+        return Embeddings(split(self.mean), var, self.positions, self.place_radius_m)
+
     def with_positions(self, positions: torch.Tensor | np.ndarray, place_radius_m: float,
                        ) -> Embeddings:
         """The same descriptors as a database: where each entry is, and the place radius."""

@@ -1,5 +1,6 @@
-"""Every uncertainty method works with every network: Standard, PPE, STUN, MC Dropout and
-Ensembles around MinkLoc3D, PointNetVLAD and TransLoc3D (tiny kwargs, untrained weights)."""
+"""Every uncertainty method works with every network: Standard, PPE, STUN, MC Dropout,
+Ensembles and the distilled ensemble around MinkLoc3D, PointNetVLAD and TransLoc3D (tiny
+kwargs, untrained weights)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import torch
 from torch import nn
 
 from ualpr.embeddings import Matches
+from ualpr.errors import ConfigError
 from ualpr.methods import method_class
 from ualpr.methods.dropout import dropout_modules
 from ualpr.methods.embedding import embed_clouds
@@ -23,8 +25,10 @@ TINY: dict[str, dict[str, Any]] = {
     "transloc3d": dict(quantization_step=0.05, planes=(8, 16), channels=16, heads=2,
                        memory_units=8, clusters=4, output_dim=16),
 }
-METHODS = ["standard", "ppe", "stun", "dropout", "ensemble"]
-SIZE = {"dropout": 3, "ensemble": 2}
+METHODS = ["standard", "ppe", "stun", "dropout", "ensemble", "distilled", "packed"]
+SIZE = {"dropout": 3, "ensemble": 2, "distilled": 3, "packed": 2}
+WIDTH = {"distilled": 3}  # descriptors per cloud: the distilled heads are concatenated
+PACKABLE = {"minkloc3d"}  # networks whose layers can be grouped (`groups`)
 
 
 def factory(network: str) -> Callable[..., nn.Module]:
@@ -47,11 +51,16 @@ def clouds(n: int, seed: int, points: int = 128) -> torch.Tensor:
 def test_embed_and_match_give_finite_matches_with_both_uncertainties(name: str,
                                                                      network: str) -> None:
     cls = method_class(name)
+    if name == "packed" and network not in PACKABLE:
+        with pytest.raises(ConfigError, match="groups"):
+            cls.untrained(factory(network), SIZE[name])
+        return
     method = cls.untrained(factory(network), SIZE.get(name, 1))
     method.batch_size = 3  # several batches, the last one short
     query, database = method.embed(clouds(4, 0)), method.embed(clouds(7, 1))
     members = len(method.members) * (method.passes if method.stochastic else 1)
-    assert query.mean.shape == (members, 4, 16) and database.mean.shape == (members, 7, 16)
+    dim = 16 * WIDTH.get(name, 1)
+    assert query.mean.shape == (members, 4, dim) and database.mean.shape == (members, 7, dim)
     if name in ("ppe", "stun"):
         assert query.variance is not None and query.variance.shape == query.mean.shape
     matches = method.match(query, database, k=3)

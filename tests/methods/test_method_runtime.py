@@ -29,3 +29,30 @@ def test_runtime_command_ends_with_json(capsys: pytest.CaptureFixture[str]) -> N
                  "--rounds", "1", "--database-size", "20", "--points", "128"]) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert set(json.loads(last)) == {"ratio_ensemble2"}
+
+
+def test_rows_build_the_network_their_method_trains(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A row's model-kwarg overrides (a wider packed ensemble) reach the timed network."""
+    from ualpr.methods import runtime
+    from ualpr.methods.runtime import synthetic_clouds
+
+    built = []
+    real = runtime.network_factory
+
+    def spy(model, kwargs):
+        make = real(model, kwargs)
+
+        def wrapped(seed, **kw):
+            net = make(seed, **kw)
+            built.append((kw, net.output_dim))
+            return net
+
+        return wrapped
+
+    wide = {"planes": [8, 16, 16], "output_dim": 32}
+    monkeypatch.setattr(runtime, "network_factory", spy)
+    rows = measure_runtime([("standard", "standard", 1), ("packed2", "packed", 2, wide)],
+                           model_kwargs=TINY, clouds=synthetic_clouds(8, 256),
+                           database_size=20, queries=1, rounds=1, warmup=1)
+    assert [r.label for r in rows] == ["standard", "packed2"]
+    assert ({**wide, "groups": 2}, 32) in built and ({}, 16) in built

@@ -6,6 +6,7 @@ from ualpr.report.document import Report, write_report
 from ualpr.report.figures import error_rejection_curves, rejection_map
 from ualpr.report.tables import (
     CellResult,
+    cost_benefit_table,
     error_type_table,
     main_table,
     runtime_table,
@@ -59,6 +60,25 @@ def test_error_type_table_is_relative_to_standard():
     want = by[("a", "ensemble", "c_loop")]["auroc_no_match"] - by[("a", "standard", "c_loop")][
         "auroc_no_match"]
     assert math.isclose(t.rows[1][4], want)
+
+
+def test_cost_benefit_table_shares_and_ratios():
+    def cell(method, ts, auroc):
+        return CellResult("a", method, ts, novel=False, metrics={"auroc": auroc})
+
+    cells = [cell("standard", "x", 70.0), cell("standard", "y", 74.0),   # mean 72
+             cell("ensemble", "x", 78.0), cell("ensemble", "y", 74.0),   # mean 76: gain 4
+             cell("distilled", "x", 75.0), cell("distilled", "y", 72.0)]  # mean 73.5: gain 1.5
+    runtime = [{"method": "standard", "name": "standard", "ms_per_query": 20.0},
+               {"method": "ensemble5", "name": "ensemble", "ms_per_query": 70.0},
+               {"method": "distilled5", "name": "distilled", "ms_per_query": 24.0}]
+    t = cost_benefit_table(cells, runtime)
+    rows = {r[1]: r[2:] for r in t.rows}
+    assert rows["standard"] == [72.0, 0.0, 0.0, 20.0, 1.0]
+    assert rows["ensemble5"] == [76.0, 4.0, 100.0, 70.0, 3.5]
+    auroc, gain, share, ms, ratio = rows["distilled5"]
+    assert (auroc, gain, ms) == (73.5, 1.5, 24.0)
+    assert math.isclose(share, 37.5) and math.isclose(ratio, 1.2)
 
 
 def test_write_report_embeds_figures(tmp_path):

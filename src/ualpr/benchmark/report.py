@@ -20,6 +20,7 @@ from ualpr.report import figures
 from ualpr.report.document import Report, environment_info, machine_name, write_report
 from ualpr.report.tables import (
     CellResult,
+    cost_benefit_table,
     error_type_table,
     main_table,
     runtime_table,
@@ -169,6 +170,7 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
         tables.append(("table2_error_types", error_type_table(cells, insession)))
     if runtime:
         tables.append(("table3_runtime", runtime_table(runtime, machine_name())))
+        tables.append(("cost_benefit", cost_benefit_table(cells, runtime)))
     if ablation:
         from ualpr.report.tables import Table
 

@@ -49,6 +49,7 @@ class BenchmarkRunner:
         if BASELINE not in cfg.methods:
             raise ConfigError(f"methods: the benchmark needs {BASELINE!r}, the baseline every "
                               "table is relative to")
+        training_order(list(cfg.methods))  # a missing teacher fails before any work
         self.cfg = cfg
         self.out = Path(out)
         self.log = log
@@ -156,28 +157,29 @@ class BenchmarkRunner:
         pickle_path = self.data_dir / f"training_queries_{train_set}.pickle"
         data_key = file_digest(pickle_path)
         runs_dir = self.out / "runs" / f"{train_set}{tag}"
-        methods = list(methods or self.cfg.methods)
-        order = [BASELINE] + [m for m in methods if m != BASELINE]
         result: dict[str, MethodRuns] = {}
         standard_run: Path | None = None
-        for name in order:
+        for name in training_order(methods or list(self.cfg.methods)):
             _, train_opts = _method_config(self.cfg, name)
             out = runs_dir / name
             step = f"train/{train_set}{tag}/{name}"
             inputs = {"config": config.read_text(), "train": train_opts, "data": data_key,
                       "seed": self.cfg.seed}
+            cls = method_class(name)
+            teacher = None
             if name != BASELINE:
-                inputs["teacher"] = self.steps.record(f"train/{train_set}{tag}/{BASELINE}").key
+                teacher = runs_dir / cls.teacher_method
+                inputs["teacher"] = self.steps.record(
+                    f"train/{train_set}{tag}/{cls.teacher_method}").key
             key = self.steps.key(inputs)
             if not self.steps.is_done(step, key) and out.exists() and self.steps.record(step):
                 shutil.rmtree(out)  # trained from other inputs: start again
-            cls = method_class(name)
             shared = getattr(cls, "standard_member", None)
             if standard_run is not None and shared:
                 _share_run(out / shared, standard_run)
             request = TrainRequest(
                 data=self.data_dir, out=out, config=config, method_train=train_opts,
-                teacher=standard_run, seed=self.cfg.seed, resume=True, device=self.cfg.device,
+                teacher=teacher, seed=self.cfg.seed, resume=True, device=self.cfg.device,
                 progress=self.progress)
             holder: dict[str, list[Path]] = {}
 
@@ -235,8 +237,12 @@ class BenchmarkRunner:
 
         rows = []
         for name in self.cfg.methods:
-            size = method_class(name).size(*_method_config(self.cfg, name))
-            rows.append((name if size == 1 else f"{name}{size}", name, size))
+            options, train = _method_config(self.cfg, name)
+            cls = method_class(name)
+            size = cls.size(options, train)
+            row = (name if size == 1 else f"{name}{size}", name, size)
+            overrides = cls.network_overrides(train)
+            rows.append((*row, overrides) if overrides else row)
         path = self.out / "runtime.json"
         inputs = {"rows": rows, "model": net.model_dump(mode="json"), "format": 2,
                   "runtime": self.cfg.runtime.model_dump()}
@@ -308,6 +314,28 @@ class BenchmarkRunner:
                     for name, mr in trained.items()
                 }
         return out
+
+
+def training_order(methods: list[str]) -> list[str]:
+    """Standard first, then every method after the method it learns from (its
+    `teacher_method`), otherwise in the given order. A teacher missing from `methods` is an
+    error that names it."""
+    from ualpr.methods import method_class
+
+    todo = [BASELINE] + [m for m in methods if m != BASELINE]
+    for name in todo[1:]:
+        teacher = method_class(name).teacher_method
+        if teacher not in todo:
+            raise ConfigError(f"methods: {name!r} learns from {teacher!r}, which is not among "
+                              f"the benchmark's methods; add `{teacher}: {{}}`")
+    order: list[str] = [BASELINE]
+    while len(order) < len(todo):
+        ready = [m for m in todo if m not in order
+                 and method_class(m).teacher_method in order]
+        if not ready:
+            raise ConfigError(f"methods: circular teachers among {', '.join(todo)}")
+        order.append(ready[0])
+    return order
 
 
 def _device(device: str) -> str:

@@ -52,7 +52,8 @@ class TrainRequest:
 
     `config` is the base-network training config (engineer E's format) or None for the
     method's defaults; `method_train` is the `train:` section of the method config; `teacher` is
-    a trained standard run for methods that start from one (PPE, STUN); `member` restricts an
+    the run folder of the method's `teacher_method` (a standard run for PPE and STUN, an
+    ensemble run for the distilled ensemble); `member` restricts an
     ensemble to one member so a cluster can train members as separate jobs.
     """
 
@@ -80,6 +81,10 @@ class Method(ABC):
     name: ClassVar[str] = ""
     Options: ClassVar[type]  # dataclass of the test-time options (config `options:`)
     TrainOptions: ClassVar[type]  # dataclass of the training options (config `train:`)
+    # The method whose trained run(s) `TrainRequest.teacher` holds: a benchmark trains it first
+    # and passes its run folder (PPE and STUN start from Standard; a distilled ensemble learns
+    # from an ensemble). Methods that train from scratch ignore it.
+    teacher_method: ClassVar[str] = "standard"
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -162,6 +167,13 @@ class Method(ABC):
         """Networks run per query (members x passes) under these config sections: the `size`
         `untrained` takes, so run-time rows match what is evaluated."""
         return 1
+
+    @classmethod
+    def network_overrides(cls, train: Mapping[str, Any] | None) -> dict[str, Any]:
+        """Model kwargs in which this method's networks differ from the base network under
+        these `train:` options (a packed ensemble's width), so run-time rows build the network
+        that is evaluated. Most methods change nothing."""
+        return {}
 
     @classmethod
     @abstractmethod

@@ -19,11 +19,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from ualpr.embeddings import Embeddings
 from ualpr.methods.base import Method, method_class
 
-# (label, method name, members or passes) - the rows of the paper's Table III
+# (label, method name, members or passes[, model-kwarg overrides]) - the paper's Table III
 DEFAULT_ROWS: tuple[tuple[str, str, int], ...] = (
     ("standard", "standard", 1),
     ("ppe", "ppe", 1),
@@ -98,7 +99,7 @@ def _database(method: Method, clouds: torch.Tensor, size: int, seed: int) -> Emb
 
 
 def measure_runtime(
-    rows: Sequence[tuple[str, str, int]] = DEFAULT_ROWS,
+    rows: Sequence[tuple[Any, ...]] = DEFAULT_ROWS,
     *,
     model: str = "minkloc3d",
     model_kwargs: Mapping[str, Any] | None = None,
@@ -111,9 +112,14 @@ def measure_runtime(
 ) -> list[RuntimeRow]:
     """Median ms per query (embed + match, batch 1) for every row, timed in interleaved rounds."""
     make = network_factory(model, model_kwargs)
+
+    def make_with(overrides: Mapping[str, Any]) -> Callable[..., nn.Module]:
+        return lambda seed, **kw: make(seed, **{**overrides, **kw})
+
     if clouds is None:
         clouds = synthetic_clouds(max(queries, 8))
-    methods = {label: method_class(name).untrained(make, size) for label, name, size in rows}
+    methods = {row[0]: method_class(row[1]).untrained(make_with(_overrides(row)), row[2])
+               for row in rows}
     for m in methods.values():
         m.batch_size = 1
     dbs = {label: _database(m, clouds[:8], database_size, seed=1) for label, m in methods.items()}
@@ -139,7 +145,7 @@ def measure_runtime(
                 for label in labels[turn:] + labels[:turn]:
                     samples[label].append(one(label, clouds[i % len(clouds)]))
     result = []
-    for label, name, size in rows:
+    for label, name, size, *_ in rows:
         s = samples[label]
         total = [a + b for a, b in s]
         result.append(RuntimeRow(
@@ -148,6 +154,11 @@ def measure_runtime(
             len(s),
         ))
     return result
+
+
+def _overrides(row: Sequence[Any]) -> Mapping[str, Any]:
+    """A row's model-kwarg overrides (its optional 4th entry, `Method.network_overrides`)."""
+    return row[3] if len(row) > 3 else {}
 
 
 def ratios(rows: Sequence[RuntimeRow], baseline: str = "standard") -> dict[str, float]:

@@ -154,6 +154,41 @@ def runtime_table(runtimes: Sequence[dict], machine: str) -> Table:
                  note="Embedding one query and retrieving it against the database.")
 
 
+def cost_benefit_table(
+    cells: Sequence[CellResult], runtimes: Sequence[dict], baseline: str = "standard",
+    reference: str = "ensemble",
+) -> Table:
+    """Uncertainty per cost: each method's native AuROC averaged over the test sets, its gain
+    over `baseline`, that gain as a share of `reference`'s gain, and its cost per query as a
+    multiple of the baseline's (the issue's goal for a sampling-free method: >= 80% of
+    Ensembles' gain at <= 1.3x Standard's cost)."""
+    ms = {r.get("name", r["method"]): float(r["ms_per_query"]) for r in runtimes}
+    labels = {r.get("name", r["method"]): r["method"] for r in runtimes}
+    train_envs = list(dict.fromkeys(c.train_env for c in cells))
+    methods = list(dict.fromkeys(c.method for c in cells))
+    header = ["trained on", "method", "mean AuROC", "gain", f"share of {reference}'s gain",
+              "ms/query", f"cost vs {baseline}"]
+    table = Table("Uncertainty gain per cost", header, [])
+
+    def mean_auroc(env: str, method: str) -> float:
+        return _mean([float(c.metrics.get("auroc", math.nan)) for c in cells
+                      if c.train_env == env and c.method == method])
+
+    for env in train_envs:
+        base = mean_auroc(env, baseline)
+        ref_gain = mean_auroc(env, reference) - base
+        for method in methods:
+            auroc = mean_auroc(env, method)
+            gain = auroc - base
+            share = 100 * gain / ref_gain if ref_gain and not math.isnan(ref_gain) else math.nan
+            cost = ms.get(method, math.nan)
+            ratio = cost / ms[baseline] if baseline in ms else math.nan
+            table.rows.append([env, labels.get(method, method), auroc, gain, share, cost, ratio])
+    table.note = (f"Mean over the test sets of each method's native AuROC; gain and share relative "
+                  f"to {baseline} and {reference}; cost from Table III.")
+    return table
+
+
 # --------------------------------------------------------------------------- renderers
 def to_markdown(table: Table) -> str:
     def cell(r: int, c: int, v: object) -> str:

@@ -90,7 +90,15 @@ def compute_loss(
     embeddings = gather_with_grad(model(clouds), ctx)
     all_labels = gather(labels.to(ctx.device), ctx)
     pos, neg = masks(all_labels)
-    loss, stats = loss_fn(embeddings, pos, neg)
+    groups = getattr(getattr(model, "module", model), "descriptor_groups", 1)
+    if groups == 1:
+        loss, stats = loss_fn(embeddings, pos, neg)
+        return loss * ctx.world_size, stats
+    # A packed ensemble: each member learns from its own loss, as separately trained members
+    # would (one loss on the joined descriptor would train one network, not an ensemble).
+    parts = [loss_fn(e, pos, neg) for e in embeddings.chunk(groups, dim=1)]
+    loss = torch.stack([p[0] for p in parts]).mean()
+    stats = {k: sum(p[1][k] for p in parts) / groups for k in parts[0][1]}
     return loss * ctx.world_size, stats
 
 

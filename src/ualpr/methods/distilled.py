@@ -1,0 +1,300 @@
+"""Distilled ensemble: one network with M light heads that learns a trained Deep Ensemble.
+
+The paper's best method, Ensembles, runs M networks per query. Its ranking is the mean cosine
+similarity over members, which is the cosine similarity of the concatenation of the members'
+unit descriptors (scaled by 1/sqrt(M)). This method learns that concatenation in one pass: a
+student (a copy of member 0, fine-tuned) followed by M residual heads
+`h_m(d) = d + W2_m relu(W1_m d)`, head m trained to point where member m points on the same
+(augmented) training clouds:
+
+    loss = mean over heads m and clouds x of  1 - cos(h_m(student(x)), member_m(x))
+
+`W2_m` starts at zero, so before training every head is member 0 and the method is Standard.
+At test time it is matched exactly as the ensemble is (mean cosine over heads; U = -(top-1 mean
+similarity), or the variance over heads of the top-1 similarity), at the cost of one network
+plus M small matrix products and a M times wider database.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ualpr.embeddings import Embeddings, Matches
+from ualpr.errors import ConfigError, UalprError
+from ualpr.evaluation.retrieval import mean_cosine_match
+from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
+from ualpr.methods.embedding import module_fingerprint, prepare_signature
+from ualpr.methods.runs import (
+    find_training_set,
+    load_network,
+    read_method_json,
+    refuse_to_overwrite,
+    single_run,
+    write_method_json,
+)
+
+
+class ResidualHead(nn.Module):
+    """d + W2 relu(W1 d): the identity until trained (W2 starts at zero)."""
+
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.inner = nn.Linear(dim, hidden)
+        self.outer = nn.Linear(hidden, dim)
+        nn.init.zeros_(self.outer.weight)
+        nn.init.zeros_(self.outer.bias)
+
+    def forward(self, d: torch.Tensor) -> torch.Tensor:
+        return d + self.outer(torch.relu(self.inner(d)))
+
+
+class MultiHeadNetwork(nn.Module):
+    """A network and M heads: `forward(clouds) -> (B, M * L)`, the heads' unit descriptors
+    concatenated and scaled by 1/sqrt(M), so cosine similarity of two outputs is the mean
+    cosine similarity over heads (and the output is a unit vector, like an ensemble's)."""
+
+    def __init__(self, net: nn.Module, dim: int, heads: int = 5, hidden: int = 256) -> None:
+        super().__init__()
+        if heads < 1:
+            raise ValueError(f"heads must be >= 1, got {heads}")
+        self.net = net
+        self.heads = nn.ModuleList(ResidualHead(dim, hidden) for _ in range(heads))
+
+    @property
+    def num_heads(self) -> int:
+        return len(self.heads)
+
+    def per_head(self, d: torch.Tensor) -> torch.Tensor:
+        """(M, B, L) unit descriptors of the heads from the network's descriptors (B, L)."""
+        return F.normalize(torch.stack([h(d) for h in self.heads]), dim=-1)
+
+    def from_descriptor(self, d: torch.Tensor) -> torch.Tensor:
+        heads = self.per_head(d)
+        return heads.permute(1, 0, 2).reshape(d.shape[0], -1) / self.num_heads ** 0.5
+
+    def forward(self, clouds: torch.Tensor) -> torch.Tensor:
+        return self.from_descriptor(self.net(clouds))
+
+    def prepare(self, clouds: torch.Tensor) -> Any:
+        return self.net.prepare(clouds)
+
+    def forward_prepared(self, x: Any) -> torch.Tensor:
+        return self.from_descriptor(self.net.forward_prepared(x))
+
+    def prepare_signature(self) -> Any:
+        """The network's: None (plain forward) when it cannot prepare."""
+        return prepare_signature(self.net)
+
+
+def distillation_loss(heads: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Mean over heads and clouds of 1 - cos(head, target); both (M, B, L)."""
+    return (1 - F.cosine_similarity(heads, targets, dim=-1)).mean()
+
+
+@dataclass
+class DistilledOptions:
+    uncertainty: Literal["similarity", "variance"] = "similarity"
+    batch_size: int = 16
+
+    def __post_init__(self) -> None:
+        if self.uncertainty not in ("similarity", "variance"):
+            raise ValueError(f"uncertainty must be 'similarity' or 'variance', "
+                             f"got {self.uncertainty!r}")
+
+
+@dataclass
+class DistilledTrainOptions:
+    heads: int = 5  # head m learns member m: at most the teacher ensemble's members
+    epochs: int = 8
+    batch_size: int = 16
+    lr: float = 1e-3          # the heads
+    backbone_lr: float = 1e-4  # the student network (0 keeps member 0 frozen)
+    hidden: int = 256
+    weight_decay: float = 0.0
+    augment: bool = True  # the teacher run's augmentation, the same clouds to members and student
+
+    def __post_init__(self) -> None:
+        if self.heads < 1 or self.epochs < 0 or self.batch_size < 2 or self.hidden < 1:
+            raise ValueError("heads must be >= 1, epochs >= 0, batch_size >= 2 and hidden >= 1")
+
+
+class DistilledEnsemble(Method):
+    """One network with M heads, matched as the ensemble it learned."""
+
+    name = "distilled"
+    Options = DistilledOptions
+    TrainOptions = DistilledTrainOptions
+    teacher_method: ClassVar[str] = "ensemble"
+
+    def __init__(self, members: Sequence[nn.Module], *, uncertainty: str = "similarity",
+                 **kwargs: Any) -> None:
+        super().__init__(members, **kwargs)
+        self.heads = int(getattr(self.members[0], "num_heads", 1))
+        if uncertainty == "variance" and self.heads < 2:
+            raise ConfigError("distilled uncertainty 'variance' needs at least 2 heads")
+        self.uncertainty = uncertainty
+
+    def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
+        if self.uncertainty == "similarity":  # the concatenation's cosine is the heads' mean
+            return mean_cosine_match(query, database, k)
+        return mean_cosine_match(query.unpack(self.heads), database.unpack(self.heads), k,
+                                 uncertainty=self.uncertainty)
+
+    @classmethod
+    def from_runs(
+        cls, runs: Sequence[Path], options: Mapping[str, Any] | None = None,
+        device: str | torch.device = "cpu",
+    ) -> DistilledEnsemble:
+        opts = parse_options(DistilledOptions, options, f"method {cls.name!r} options")
+        return cls([load_student(single_run(cls.name, runs))], uncertainty=opts.uncertainty,
+                   batch_size=opts.batch_size, device=device)
+
+    @classmethod
+    def size(cls, options: Mapping[str, Any] | None, train: Mapping[str, Any] | None) -> int:
+        """The number of heads (one network runs per query; the matcher compares M heads)."""
+        return parse_options(DistilledTrainOptions, train, f"method {cls.name!r} train").heads
+
+    @classmethod
+    def untrained(cls, make_network: NetworkFactory, size: int = 5) -> DistilledEnsemble:
+        net = make_network(0)
+        return cls([MultiHeadNetwork(net, _descriptor_dim(net), max(size, 1)).eval()])
+
+    @classmethod
+    def train_runs(cls, request: TrainRequest) -> list[Path]:
+        opts = parse_options(DistilledTrainOptions, request.method_train,
+                             f"method {cls.name!r} train")
+        if request.teacher is None:
+            raise ConfigError("the distilled ensemble learns a trained ensemble: pass "
+                              "--teacher ENSEMBLE_RUN (the folder holding member_0, member_1, ...)")
+        train_distilled(request, opts)
+        return [request.out]
+
+
+def _descriptor_dim(net: nn.Module) -> int:
+    with torch.no_grad():
+        return int(net.eval()(torch.rand(1, 256, 3) * 2 - 1).shape[-1])
+
+
+def _teacher_members(teacher: Path, heads: int) -> list[Path]:
+    """The first `heads` member runs of the teacher ensemble."""
+    from ualpr.methods.ensemble import member_runs
+
+    members = member_runs([teacher])
+    if members == [teacher]:
+        raise UalprError(f"{teacher}: not an ensemble run (no member_<i> folders); the distilled "
+                         "ensemble learns from `ualpr train --method ensemble`'s output")
+    if len(members) < heads:
+        raise ConfigError(f"{teacher}: {len(members)} ensemble members, fewer than the "
+                          f"{heads} heads asked for (train: heads)")
+    return [m.resolve() for m in members[:heads]]
+
+
+def load_student(run: Path) -> MultiHeadNetwork:
+    """The trained student of a distilled run (its architecture from the teacher's member 0)."""
+    from safetensors.torch import load_file
+
+    record = read_method_json(run, "distilled")
+    if not record.get("complete"):
+        raise UalprError(f"{run}: distillation has not finished; re-run it with --resume")
+    net = load_network(record["members"][0])
+    student = MultiHeadNetwork(net, record["dim"], record["heads"], record["train"]["hidden"])
+    path = Path(run) / "student.safetensors"
+    try:
+        student.load_state_dict(load_file(str(path)))
+    except (RuntimeError, OSError) as exc:
+        raise UalprError(f"{path}: not this run's student weights ({exc})") from None
+    return student.eval()
+
+
+def train_distilled(request: TrainRequest, opts: DistilledTrainOptions) -> None:
+    """Fit the student's heads to the frozen members on the teacher's training clouds;
+    resumable per epoch, deterministic for a seed."""
+    from safetensors.torch import save_file
+
+    from ualpr.data.clouds import CloudDataset
+    from ualpr.fileio import atomic_path
+    from ualpr.training import load_config
+    from ualpr.training.augmentation import TrainAugmentation
+    from ualpr.training.checkpoints import CONFIG_NAME
+    from ualpr.training.distributed import resolve_device
+
+    out = Path(request.out)
+    refuse_to_overwrite(out, request.resume)
+    member_paths = _teacher_members(Path(request.teacher), opts.heads)
+    out.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(request.device or "auto")
+    seed = request.seed or 0
+    members = [load_network(p).to(device).eval() for p in member_paths]
+    for m in members:
+        m.requires_grad_(False)
+    augment = TrainAugmentation(load_config(member_paths[0] / CONFIG_NAME).augmentation, seed)
+    if not opts.augment:
+        augment.cfg = augment.cfg.model_copy(update={"enabled": False})
+    dataset = CloudDataset(find_training_set(request.data, member_paths[0]), cache=True)
+    torch.manual_seed(seed)
+    dim = _descriptor_dim(members[0])
+    student = MultiHeadNetwork(copy.deepcopy(members[0]), dim, len(members), opts.hidden)
+    student.to(device).requires_grad_(True)
+    groups = [{"params": student.heads.parameters(), "lr": opts.lr}]
+    if opts.backbone_lr > 0:
+        groups.append({"params": student.net.parameters(), "lr": opts.backbone_lr})
+    else:
+        student.net.requires_grad_(False)
+    optim = torch.optim.Adam(groups, weight_decay=opts.weight_decay)
+    shared = prepare_signature(student.net) is not None and all(
+        prepare_signature(m) == prepare_signature(student.net) for m in members)
+    state_path = out / "distilled_state.pt"
+    start, log = 0, []
+    if request.resume and state_path.is_file():
+        state = torch.load(state_path, weights_only=True, map_location=device)
+        student.load_state_dict(state["student"])
+        optim.load_state_dict(state["optim"])
+        start, log = int(state["epoch"]), [float(v) for v in state["log"].reshape(-1)]
+    record = {"method": "distilled", "teacher": str(Path(request.teacher).resolve()),
+              "members": [str(p) for p in member_paths],
+              "member_fingerprints": [module_fingerprint(m) for m in members],
+              "dim": dim, "heads": len(members), "train": asdict(opts), "seed": seed,
+              "complete": False}
+    write_method_json(out, record)
+    from tqdm import tqdm
+
+    for epoch in tqdm(range(start, opts.epochs), desc="distil", initial=start,
+                      total=opts.epochs, disable=not request.progress):
+        order = np.random.default_rng([seed, epoch]).permutation(len(dataset))
+        student.train()
+        student.net.train(opts.backbone_lr > 0)  # a frozen network keeps its batch statistics
+        losses = []
+        for step, s in enumerate(range(0, len(order), opts.batch_size)):
+            idx = order[s:s + opts.batch_size]
+            if len(idx) < 2:  # batch norm cannot train on a single cloud
+                continue
+            clouds = torch.stack([dataset[int(i)][0] for i in idx])
+            clouds = augment(clouds, epoch, step).to(device)
+            x = student.net.prepare(clouds) if shared else None
+            with torch.no_grad():
+                targets = torch.stack([m(clouds) if x is None else m.forward_prepared(x)
+                                       for m in members])
+            d = student.net(clouds) if x is None else student.net.forward_prepared(x)
+            loss = distillation_loss(student.per_head(d), targets)
+            optim.zero_grad()
+            loss.backward()
+            optim.step()
+            losses.append(float(loss.detach()))
+        log.append(float(np.mean(losses)) if losses else float("nan"))
+        with atomic_path(state_path) as tmp:
+            torch.save({"student": student.state_dict(), "optim": optim.state_dict(),
+                        "epoch": epoch + 1, "log": torch.tensor(log)}, tmp)
+    with atomic_path(out / "student.safetensors") as tmp:
+        save_file({k: v.detach().cpu().contiguous() for k, v in student.state_dict().items()},
+                  str(tmp))
+    record.update(complete=True, log=[{"epoch": i + 1, "loss": v} for i, v in enumerate(log)])
+    write_method_json(out, record)
