@@ -57,3 +57,21 @@ def test_eval_batch_norm_folding_equals_unfolded(monkeypatch) -> None:
         for n, p in m.named_parameters():
             if p.grad is not None:
                 torch.testing.assert_close(grads[n], p.grad, msg=n)
+
+
+def test_observed_modules_are_called() -> None:
+    """Hooks and instance-level forward overrides (memoisation of MC Dropout passes) still see
+    every conv and batch-norm call: the folded fast path is skipped for them."""
+    m = MinkLoc3D(planes=(8, 16, 16), output_dim=32).double().eval()
+    c = _clouds(1)
+    with torch.no_grad():
+        fast = m(c)
+        seen = []
+        h = m.backbone.conv0.register_forward_hook(lambda mod, i, o: seen.append(1))
+        lateral = m.backbone.conv1x1[1]
+        lateral.forward = lateral.forward  # an instance-level override, as a memo would install
+        hooked = m(c)
+        h.remove()
+        del lateral.forward
+    assert seen == [1]
+    torch.testing.assert_close(hooked, fast)

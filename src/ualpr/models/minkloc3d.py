@@ -46,12 +46,24 @@ from ualpr.sparse.kernel_map import as_size3
 BlockKind = Literal["basic", "eca"]
 
 
+def _observed(*modules: nn.Module) -> bool:
+    """Whether a call of these modules is watched: forward hooks, or a forward replaced on the
+    instance (e.g. the MC Dropout pass sharing of `ualpr.methods.embedding`, which memoises
+    module calls). Fast paths that would skip such a call are then not taken."""
+    if getattr(nn.modules.module, "_global_forward_hooks", None) or getattr(
+            nn.modules.module, "_global_forward_pre_hooks", None):
+        return True
+    return any("forward" in m.__dict__ or m._forward_hooks or m._forward_pre_hooks
+               for m in modules)
+
+
 def conv_bn(conv: SparseConv3d, bn: SparseBatchNorm, x: SparseTensor) -> SparseTensor:
     """bn(conv(x)); with the batch norm in eval mode (running statistics) it is folded into the
     convolution, weight * scale and bias = shift, the bias starting the output: one pass over
-    the features less per layer, the same function."""
+    the features less per layer, the same function. Not when the modules are `_observed`."""
     b = bn.bn
-    if b.training or b.running_var is None or b.running_mean is None or conv.bias is not None:
+    if (b.training or b.running_var is None or b.running_mean is None or conv.bias is not None
+            or _observed(conv, bn, b)):
         return bn(conv(x))
     scale = torch.rsqrt(b.running_var + b.eps)
     shift = -b.running_mean * scale
@@ -166,7 +178,8 @@ class MinkFPN(nn.Module):
         else:
             x = tconv(self.dropout(top(x)), target=lateral)
         side = self.conv1x1[1]
-        if x.cset is lateral.cset and side.bias is None:  # the 1x1 lateral added by one addmm
+        if x.cset is lateral.cset and side.bias is None and not _observed(side):
+            # the 1x1 lateral added by one addmm
             return x.replace(torch.addmm(x.feats, lateral.feats, side.weight[0]))
         return x + side(lateral)
 
