@@ -94,24 +94,28 @@ def _start(feats: Tensor, weight: Tensor, bias: Tensor | None, ident: int, n_out
     return bias.expand(n_out, c_out).clone()
 
 
+def _pairs_forward(feats: Tensor, weight: Tensor, bias: Tensor | None, km: KernelMap,
+                   transpose: bool) -> Tensor:
+    in_rows, out_rows, bounds = km.pairs(transpose)
+    n_out = km.n_in if transpose else km.n_out
+    out = _start(feats, weight, bias, km.identity, n_out)
+    if bounds:
+        xg = _gather("x", feats, in_rows)
+        yg = _buffer("y", xg.shape[0], weight.shape[2], feats)
+        for k, s, e in bounds:
+            torch.mm(xg[s:e], weight[k], out=yg[s:e])
+        out.index_add_(0, out_rows, yg)
+    return out
+
+
 class _PairConv(Function):
     @staticmethod
     def forward(ctx: Any, feats: Tensor, weight: Tensor, bias: Tensor | None, km: KernelMap,
                 transpose: bool) -> Tensor:
-        in_rows, out_rows, bounds = km.pairs(transpose)
-        n_out = km.n_in if transpose else km.n_out
-        c_out = weight.shape[2]
         feats = feats.contiguous()
-        out = _start(feats, weight, bias, km.identity, n_out)
-        if bounds:
-            xg = _gather("x", feats, in_rows)
-            yg = _buffer("y", xg.shape[0], c_out, feats)
-            for k, s, e in bounds:
-                torch.mm(xg[s:e], weight[k], out=yg[s:e])
-            out.index_add_(0, out_rows, yg)
         ctx.km, ctx.transpose = km, transpose
         ctx.save_for_backward(feats, weight)
-        return out
+        return _pairs_forward(feats, weight, bias, km, transpose)
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, Tensor | None, None,
@@ -143,6 +147,14 @@ class _PairConv(Function):
         return g_x, g_w, g_b, None, None
 
 
+def _im2col_forward(feats: Tensor, weight: Tensor, bias: Tensor | None, km: KernelMap,
+                    transpose: bool) -> Tensor:
+    k, c_in, c_out = weight.shape
+    col = _Im2colConv._col(feats, km, transpose, k)
+    w2 = weight.reshape(k * c_in, c_out)
+    return col @ w2 if bias is None else torch.addmm(bias, col, w2)
+
+
 class _Im2colConv(Function):
     @staticmethod
     def _col(feats: Tensor, km: KernelMap, transpose: bool, k: int) -> Tensor:
@@ -160,14 +172,10 @@ class _Im2colConv(Function):
     @staticmethod
     def forward(ctx: Any, feats: Tensor, weight: Tensor, bias: Tensor | None, km: KernelMap,
                 transpose: bool) -> Tensor:
-        k, c_in, c_out = weight.shape
         feats = feats.contiguous()
-        col = _Im2colConv._col(feats, km, transpose, k)
-        w2 = weight.reshape(k * c_in, c_out)
-        out = col @ w2 if bias is None else torch.addmm(bias, col, w2)
         ctx.km, ctx.transpose = km, transpose
         ctx.save_for_backward(feats, weight)
-        return out
+        return _im2col_forward(feats, weight, bias, km, transpose)
 
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, Tensor | None, None,
@@ -205,11 +213,15 @@ def apply_kernel_map(
     o swap. The bias costs no pass of its own (it starts the output)."""
     if algorithm == "auto":
         algorithm = "im2col" if weight.shape[0] * weight.shape[1] <= IM2COL_MAX_COLUMNS else "pairs"
-    if algorithm == "im2col":
-        return _Im2colConv.apply(feats, weight, bias, km, transpose)
-    if algorithm != "pairs":
+    if algorithm not in ("im2col", "pairs"):
         raise ValueError(f"unknown algorithm {algorithm!r}")
-    return _PairConv.apply(feats, weight, bias, km, transpose)
+    fn = _Im2colConv if algorithm == "im2col" else _PairConv
+    if torch.is_grad_enabled() and (feats.requires_grad or weight.requires_grad
+                                    or (bias is not None and bias.requires_grad)):
+        return fn.apply(feats, weight, bias, km, transpose)
+    # nothing to differentiate: skip the autograd Function's bookkeeping (25 us a call)
+    run = _im2col_forward if algorithm == "im2col" else _pairs_forward
+    return run(feats.contiguous(), weight, bias, km, transpose)
 
 
 def _check_weight(x: SparseTensor, weight: Tensor, kvol: int) -> None:
