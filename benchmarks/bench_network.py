@@ -2,6 +2,7 @@
 
 Clouds are 4096 points on the surfaces of random boxes (walls and roofs of a ground-removed
 street scene), normalised to [-1, 1] as PointNetVLAD submaps, about 3,700 voxels at 0.01.
+Inference also reports its first part alone: quantisation and kernel maps (`prepare`).
 In the same run the script times a baseline: spconv if installed, else a naive variant of our
 backend (kernel maps rebuilt in every layer, no fused top-down convolution). Timings are the
 best of several repetitions (shared machines are noisy). The last line is JSON.
@@ -101,14 +102,30 @@ def infer_fn(model: torch.nn.Module, clouds: torch.Tensor) -> Callable[[], None]
     return run
 
 
+def prepare_fn(model: torch.nn.Module, clouds: torch.Tensor) -> Callable[[], None]:
+    """Quantisation and kernel maps alone, cloud by cloud (the part of inference before the
+    forward pass)."""
+
+    def run() -> None:
+        with torch.inference_mode():
+            for i in range(clouds.shape[0]):
+                model.prepare(clouds[i : i + 1])
+
+    return run
+
+
 def measure(model: torch.nn.Module, train_clouds: torch.Tensor, infer_clouds: torch.Tensor,
             repeats: int) -> dict[str, float]:
     train, train_cpu = best_of(train_step_fn(model, train_clouds), repeats)
     rss = peak_rss_gb()
     infer, infer_cpu = best_of(infer_fn(model, infer_clouds), repeats)
     n = infer_clouds.shape[0]
-    return {"train": train, "train_cpu": train_cpu, "infer_ms": infer / n * 1e3,
-            "infer_cpu_ms": infer_cpu / n * 1e3, "rss": rss}
+    out = {"train": train, "train_cpu": train_cpu, "infer_ms": infer / n * 1e3,
+           "infer_cpu_ms": infer_cpu / n * 1e3, "rss": rss}
+    if hasattr(model, "prepare"):
+        prep, _ = best_of(prepare_fn(model, infer_clouds), repeats)
+        out["prepare_ms"] = prep / n * 1e3
+    return out
 
 
 def main() -> None:
@@ -141,8 +158,8 @@ def main() -> None:
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
     ours = measure(model, train_clouds, infer_clouds, args.repeats)
     print(f"ours:     train step b16 {ours['train']:.3f} s (CPU {ours['train_cpu']:.3f} s), "
-          f"inference b1 {ours['infer_ms']:.1f} ms/cloud (CPU {ours['infer_cpu_ms']:.1f} ms), "
-          f"peak RSS {ours['rss']:.2f} GB")
+          f"inference b1 {ours['infer_ms']:.1f} ms/cloud (CPU {ours['infer_cpu_ms']:.1f} ms; "
+          f"quantisation + kernel maps {ours['prepare_ms']:.1f} ms), peak RSS {ours['rss']:.2f} GB")
     # spconv is the intended external baseline when installed, but a MinkLoc3D on spconv is not
     # written here (its CPU build fails in backward, see DESIGN.md), so say so and use ours-naive.
     if importlib.util.find_spec("spconv") is not None:
@@ -176,6 +193,7 @@ def main() -> None:
         "threads": torch.get_num_threads(),
         "train_step_b16_cpu_s": round(ours["train_cpu"], 4),
         "infer_b1_cpu_ms": round(ours["infer_cpu_ms"], 2),
+        "infer_b1_prepare_ms": round(ours["prepare_ms"], 2),
         "baseline_train_step_b16_cpu_s": round(base["train_cpu"], 4),
         "baseline_infer_b1_cpu_ms": round(base["infer_cpu_ms"], 2),
         **others,
