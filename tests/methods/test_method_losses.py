@@ -76,8 +76,8 @@ def test_ppe_head_starts_small_and_has_standard_batch_norm() -> None:
 def test_ppe_backbone_is_frozen_and_head_is_on_the_descriptor() -> None:
     net = PPENetwork(TinyNet(), PPEHead(16, 8))
     net.train()
-    assert not net.backbone.training and not net.backbone.bn.training
-    assert not any(p.requires_grad for p in net.backbone.parameters())
+    assert not net.net.training and not net.net.bn.training
+    assert not any(p.requires_grad for p in net.net.parameters())
     x = clouds(3)
     mu, var = net(x)
     assert mu.shape == var.shape == (3, 16)

@@ -33,6 +33,7 @@ from ualpr.errors import ConfigError, UalprError
 from ualpr.evaluation.retrieval import mean_cosine_match
 from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
 from ualpr.methods.embedding import module_fingerprint, prepare_signature
+from ualpr.methods.heads import OnDescriptor
 from ualpr.methods.runs import (
     find_training_set,
     load_network,
@@ -57,16 +58,15 @@ class ResidualHead(nn.Module):
         return d + self.outer(torch.relu(self.inner(d)))
 
 
-class MultiHeadNetwork(nn.Module):
+class MultiHeadNetwork(OnDescriptor):
     """A network and M heads: `forward(clouds) -> (B, M * L)`, the heads' unit descriptors
-    concatenated and scaled by 1/sqrt(M), so cosine similarity of two outputs is the mean
+    side by side, scaled by 1/sqrt(M), so cosine similarity of two outputs is the mean
     cosine similarity over heads (and the output is a unit vector, like an ensemble's)."""
 
     def __init__(self, net: nn.Module, dim: int, heads: int = 5, hidden: int = 256) -> None:
-        super().__init__()
+        super().__init__(net)
         if heads < 1:
             raise ValueError(f"heads must be >= 1, got {heads}")
-        self.net = net
         self.heads = nn.ModuleList(ResidualHead(dim, hidden) for _ in range(heads))
 
     @property
@@ -80,19 +80,6 @@ class MultiHeadNetwork(nn.Module):
     def from_descriptor(self, d: torch.Tensor) -> torch.Tensor:
         heads = self.per_head(d)
         return heads.permute(1, 0, 2).reshape(d.shape[0], -1) / self.num_heads ** 0.5
-
-    def forward(self, clouds: torch.Tensor) -> torch.Tensor:
-        return self.from_descriptor(self.net(clouds))
-
-    def prepare(self, clouds: torch.Tensor) -> Any:
-        return self.net.prepare(clouds)
-
-    def forward_prepared(self, x: Any) -> torch.Tensor:
-        return self.from_descriptor(self.net.forward_prepared(x))
-
-    def prepare_signature(self) -> Any:
-        """The network's: None (plain forward) when it cannot prepare."""
-        return prepare_signature(self.net)
 
 
 def distillation_loss(heads: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:

@@ -34,7 +34,8 @@ from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import ConfigError, UalprError
 from ualpr.evaluation.retrieval import member_similarities
 from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
-from ualpr.methods.embedding import module_fingerprint, prepare_signature
+from ualpr.methods.embedding import module_fingerprint
+from ualpr.methods.heads import OnDescriptor
 from ualpr.methods.runs import (
     find_training_set,
     load_network,
@@ -64,39 +65,24 @@ class PPEHead(nn.Module):
         return 1e-6 + torch.exp(self.scale * self.mlp(descriptor) + self.shift)
 
 
-class PPENetwork(nn.Module):
-    """Frozen backbone + variance head: `forward(clouds) -> (mu, variance)`."""
+class PPENetwork(OnDescriptor):
+    """Frozen network + variance head: `forward(clouds) -> (mu, variance)`."""
 
-    def __init__(self, backbone: nn.Module, head: PPEHead, normalize: bool = True) -> None:
-        super().__init__()
-        self.backbone = backbone
+    def __init__(self, net: nn.Module, head: PPEHead, normalize: bool = True) -> None:
+        super().__init__(net)
         self.head = head
         self.normalize = normalize
-        for p in self.backbone.parameters():
+        for p in self.net.parameters():
             p.requires_grad_(False)
 
     def train(self, mode: bool = True) -> PPENetwork:
         super().train(mode)
-        self.backbone.eval()  # frozen: its batch norm statistics never move
+        self.net.eval()  # frozen: its batch norm statistics never move
         return self
 
     def from_descriptor(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mu = F.normalize(d, dim=-1) if self.normalize else d
         return mu, self.head(d)
-
-    def forward(self, clouds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.from_descriptor(self.backbone(clouds))
-
-    # shared quantisation with other members of the same backbone
-    def prepare(self, clouds: torch.Tensor) -> Any:
-        return self.backbone.prepare(clouds)
-
-    def forward_prepared(self, x: Any) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.from_descriptor(self.backbone.forward_prepared(x))
-
-    def prepare_signature(self) -> Any:
-        """The backbone's: None (plain forward) when it cannot prepare."""
-        return prepare_signature(self.backbone)
 
 
 # --------------------------------------------------------------------------- MLS

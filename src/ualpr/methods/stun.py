@@ -24,7 +24,8 @@ from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import ConfigError, UalprError
 from ualpr.evaluation.retrieval import cosine_topk
 from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
-from ualpr.methods.embedding import module_fingerprint, prepare_signature
+from ualpr.methods.embedding import module_fingerprint
+from ualpr.methods.heads import OnDescriptor
 from ualpr.methods.runs import (
     find_training_set,
     load_network,
@@ -35,29 +36,15 @@ from ualpr.methods.runs import (
 )
 
 
-class STUNStudent(nn.Module):
+class STUNStudent(OnDescriptor):
     """The network plus a sigmoid variance head: `forward(clouds) -> (descriptor, variance)`."""
 
     def __init__(self, net: nn.Module, dim: int = 256) -> None:
-        super().__init__()
-        self.net = net
+        super().__init__(net)
         self.head = nn.Linear(dim, dim)
 
     def from_descriptor(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return d, torch.sigmoid(self.head(d))
-
-    def forward(self, clouds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.from_descriptor(self.net(clouds))
-
-    def prepare(self, clouds: torch.Tensor) -> Any:
-        return self.net.prepare(clouds)
-
-    def forward_prepared(self, x: Any) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.from_descriptor(self.net.forward_prepared(x))
-
-    def prepare_signature(self) -> Any:
-        """The network's: None (plain forward) when it cannot prepare."""
-        return prepare_signature(self.net)
 
 
 def stun_loss(teacher: torch.Tensor, student: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
