@@ -16,7 +16,7 @@ import argparse
 import json
 import math
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +33,7 @@ from ualpr.data.sets import (
 )
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import DataFormatError, UalprError
-from ualpr.evaluation.protocols import Matcher, evaluate_cross_run, evaluate_insession, summarize
+from ualpr.evaluation.protocols import Matcher, ProtocolOptions, summarize
 from ualpr.evaluation.table import QueryTable
 from ualpr.fileio import write_text_atomic
 
@@ -84,13 +84,12 @@ def handler(args: argparse.Namespace) -> int:
         return run_evaluate_command(args)
     if args.descriptors is None:
         raise UalprError("nothing to evaluate: give --descriptors D.npz or --method NAME --runs")
-    if args.k < 1:
-        raise UalprError(f"--k must be >= 1, got {args.k}")
+    protocol = protocol_options(args)
     evaluation_set = load_set(args)
     embeddings, paths, matcher = descriptor_source(args.descriptors)(evaluation_set)
-    table = run_protocol(evaluation_set, embeddings, paths, matcher, args)
+    table = protocol.run(evaluation_set, embeddings, paths, matcher)
     summary = summarize(table)
-    write_outputs(args.out, table, summary, args, evaluation_set)
+    write_outputs(args.out, table, summary, vars(args), evaluation_set)
     print_summary(evaluation_set, table, summary)
     return 0
 
@@ -226,12 +225,9 @@ def variance_matcher(query: Embeddings, database: Embeddings, k: int) -> Matches
 
 
 # --------------------------------------------------------------------------- protocol + outputs
-def run_protocol(s: EvaluationSet, embeddings: Embeddings, paths: list[str],
-                 matcher: Matcher | None, args: argparse.Namespace) -> QueryTable:
-    if isinstance(s, CrossRunSet):
-        return evaluate_cross_run(s, embeddings, paths, matcher, k=args.k)
-    return evaluate_insession(s, embeddings, paths, matcher, exclude_s=args.exclude_seconds,
-                              revisit_m=args.revisit_m, boundary=args.boundary, k=args.k)
+def protocol_options(args: argparse.Namespace) -> ProtocolOptions:
+    """The protocol flags of the command line."""
+    return ProtocolOptions(args.k, args.exclude_seconds, args.revisit_m, args.boundary)
 
 
 def _json_value(value: Any) -> Any:
@@ -244,8 +240,9 @@ def _json_value(value: Any) -> Any:
     return value
 
 
-def write_outputs(out: Path, table: QueryTable, summary: dict, args: argparse.Namespace,
+def write_outputs(out: Path, table: QueryTable, summary: dict, arguments: Mapping[str, Any],
                   s: EvaluationSet) -> None:
+    """`queries.csv`, `metrics.json` and `config.json` (the `arguments` that produced them)."""
     out.mkdir(parents=True, exist_ok=True)
     protocol = "cross_run" if isinstance(s, CrossRunSet) else "insession"
     metrics = {"set": s.name, "protocol": protocol,
@@ -253,7 +250,7 @@ def write_outputs(out: Path, table: QueryTable, summary: dict, args: argparse.Na
     config = {
         "command": "evaluate",
         "ualpr_version": __version__,
-        "arguments": {k: _json_value(v) for k, v in sorted(vars(args).items()) if k != "func"},
+        "arguments": {k: _json_value(v) for k, v in sorted(arguments.items()) if k != "func"},
     }
     table.to_csv(out / "queries.csv")
     write_text_atomic(out / "config.json", json.dumps(config, indent=2) + "\n")

@@ -459,3 +459,27 @@ def summarize(table: QueryTable, ks: tuple[int, ...] = RECALL_KS) -> dict[str, f
             else:
                 out[f"{key}{suffix}"] = value
     return out
+
+
+@dataclass(frozen=True)
+class ProtocolOptions:
+    """The protocol settings of one evaluation (`ualpr evaluate`'s protocol flags): the largest
+    K of Recall@K for both protocols, and the in-session exclusion window, revisit radius and
+    database boundary."""
+
+    k: int = 25
+    exclude_seconds: float = 90.0
+    revisit_m: float = 10.0
+    boundary: Boundary = "paper"
+
+    def __post_init__(self) -> None:
+        if self.k < 1:
+            raise UalprError(f"--k must be >= 1, got {self.k}")
+
+    def run(self, s: CrossRunSet | InSessionSet, embeddings: Embeddings, paths: list[str],
+            matcher: Matcher | None = None) -> QueryTable:
+        """The set's protocol (cross-run or in-session) with these settings."""
+        if isinstance(s, CrossRunSet):
+            return evaluate_cross_run(s, embeddings, paths, matcher, k=self.k)
+        return evaluate_insession(s, embeddings, paths, matcher, exclude_s=self.exclude_seconds,
+                                  revisit_m=self.revisit_m, boundary=self.boundary, k=self.k)

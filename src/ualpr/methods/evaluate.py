@@ -12,13 +12,15 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from ualpr.data.sets import CrossRunSet, InSessionSet, load_cross_run_set, load_insession_set
 from ualpr.embeddings import Embeddings
 from ualpr.errors import UalprError
+from ualpr.evaluation.protocols import ProtocolOptions
 from ualpr.fileio import write_text_atomic
 from ualpr.methods import load_method_config
 from ualpr.methods.base import Method
@@ -83,33 +85,29 @@ def method_source(
 
 
 def _evaluate_one(s: EvaluationSet, method: Method, cache: Path | None, out: Path,
-                  args: argparse.Namespace, show: bool = False) -> dict[str, Any]:
-    """Embed, run the set's protocol, write A2's three outputs into `out`; the metrics."""
-    from ualpr.cli.evaluate import print_summary, run_protocol, write_outputs
+                  protocol: ProtocolOptions, arguments: Mapping[str, Any],
+                  show: bool = False) -> dict[str, Any]:
+    """Embed, run the set's protocol, write `ualpr evaluate`'s three outputs into `out`;
+    the metrics. `arguments` is what `config.json` records as the command's arguments."""
+    from ualpr.cli.evaluate import print_summary, write_outputs
     from ualpr.evaluation.protocols import summarize
 
     emb, paths, matcher = method_source(method, cache)(s)
-    table = run_protocol(s, emb, paths, matcher, args)
+    table = protocol.run(s, emb, paths, matcher)
     summary = summarize(table)
-    write_outputs(out, table, summary, _plain(args), s)
+    write_outputs(out, table, summary, arguments, s)
     if show:
         print_summary(s, table, summary)
     return json.loads((out / "metrics.json").read_text())
 
 
-def _plain(args: argparse.Namespace) -> argparse.Namespace:
-    """The arguments with lists of paths as strings, for `config.json`."""
-    return argparse.Namespace(**{
-        k: [str(x) for x in v] if isinstance(v, list) else v for k, v in vars(args).items()
-    })
+def _record(protocol: ProtocolOptions, **arguments: Any) -> dict[str, Any]:
+    """The arguments of an evaluation as `config.json` keeps them (paths as strings)."""
+    def plain(v: Any) -> Any:
+        return [str(x) for x in v] if isinstance(v, list) else v
 
-
-def _arguments(out: str | Path, *, k: int = 25, exclude_seconds: float = 90.0,
-               revisit_m: float = 10.0, boundary: str = "paper", **extra: Any,
-               ) -> argparse.Namespace:
-    """The `ualpr evaluate` arguments a library call stands for (saved as `config.json`)."""
-    return argparse.Namespace(command="evaluate", k=k, exclude_seconds=exclude_seconds,
-                              revisit_m=revisit_m, boundary=boundary, out=Path(out), **extra)
+    return {"command": "evaluate", **asdict(protocol),
+            **{k: plain(v) for k, v in arguments.items()}}
 
 
 def evaluate_method_on_sets(
@@ -118,11 +116,13 @@ def evaluate_method_on_sets(
 ) -> dict[str, dict[str, Any]]:
     """Evaluate a built method on each set; writes `out/<set>/{metrics.json, queries.csv,
     config.json}` and returns {set name: metrics}. `protocol`: k, exclude_seconds, revisit_m,
-    boundary, as for `ualpr evaluate`."""
+    boundary, as for `ualpr evaluate` (`ProtocolOptions`)."""
     out = Path(out)
-    args = _arguments(out, method=method.name, **protocol)
+    options = ProtocolOptions(**protocol)
+    arguments = _record(options, method=method.name, out=str(out))
     cache = Path(cache_dir) if cache_dir else out / "descriptor_cache"
-    return {s.name: _evaluate_one(s, method, cache, out / s.name, args) for s in sets}
+    return {s.name: _evaluate_one(s, method, cache, out / s.name, options, arguments)
+            for s in sets}
 
 
 def evaluate_method_on_folder(
@@ -144,29 +144,30 @@ def evaluate_method_on_folder(
     Returns {set name: metrics} and writes `out/<set>/{metrics.json, queries.csv,
     config.json}` and `out/summary.json`.
     """
-    args = _arguments(
-        out, k=k, exclude_seconds=exclude_seconds, revisit_m=revisit_m, boundary=boundary,
-        method=str(method_spec), runs=[Path(r) for r in runs], data=Path(data),
-        sets=list(sets) if sets else None, cache=Path(cache_dir) if cache_dir else None,
-        method_device=device,
-    )
-    return _run_on_folder(args)
+    protocol = ProtocolOptions(k, exclude_seconds, revisit_m, boundary)  # type: ignore[arg-type]
+    return _run_on_folder(str(method_spec), [Path(r) for r in runs], Path(data), Path(out),
+                          list(sets) if sets else None, protocol,
+                          Path(cache_dir) if cache_dir else None, device)
 
 
-def _load_method(args: argparse.Namespace) -> Method:
-    if not args.runs:
+def _load_method(spec: str, runs: Sequence[Path], device: str) -> Method:
+    if not runs:
         raise UalprError("--method needs --runs RUN_DIR... (what `ualpr train --method` wrote)")
-    config = load_method_config(args.method)
-    return config.cls.from_runs(list(args.runs), config.options, device=args.method_device)
+    config = load_method_config(spec)
+    return config.cls.from_runs(list(runs), config.options, device=device)
 
 
-def _run_on_folder(args: argparse.Namespace, show: bool = False) -> dict[str, dict[str, Any]]:
-    method = _load_method(args)
-    out = Path(args.out)
-    cache = args.cache or out / "descriptor_cache"
-    results = {s.name: _evaluate_one(s, method, cache, out / s.name, args, show)
-               for s in find_benchmark_sets(args.data, args.sets)}
-    record = {"method": str(args.method), "runs": [str(Path(r).resolve()) for r in args.runs],
+def _run_on_folder(spec: str, runs: list[Path], data: Path, out: Path, sets: list[str] | None,
+                   protocol: ProtocolOptions, cache: Path | None, device: str,
+                   show: bool = False) -> dict[str, dict[str, Any]]:
+    method = _load_method(spec, runs, device)
+    arguments = _record(protocol, method=spec, runs=runs, data=str(data), sets=sets,
+                        out=str(out), cache=None if cache is None else str(cache),
+                        method_device=device)
+    cache = cache or out / "descriptor_cache"
+    results = {s.name: _evaluate_one(s, method, cache, out / s.name, protocol, arguments, show)
+               for s in find_benchmark_sets(data, sets)}
+    record = {"method": spec, "runs": [str(Path(r).resolve()) for r in runs],
               "sets": results}
     write_text_atomic(out / "summary.json", json.dumps(record, indent=2) + "\n")
     return results
@@ -174,17 +175,19 @@ def _run_on_folder(args: argparse.Namespace, show: bool = False) -> dict[str, di
 
 def run_evaluate_command(args: argparse.Namespace) -> int:
     """The handler of `ualpr evaluate --method ...` (sets from --data, or from the pickles)."""
-    from ualpr.cli.evaluate import load_set
+    from ualpr.cli.evaluate import load_set, protocol_options
 
-    if args.k < 1:
-        raise UalprError(f"--k must be >= 1, got {args.k}")
+    protocol = protocol_options(args)
     if args.descriptors is not None:
         raise UalprError("give either --descriptors or --method, not both")
+    runs = list(args.runs or [])
     if args.data is not None:
-        _run_on_folder(args, show=True)
+        _run_on_folder(str(args.method), runs, args.data, Path(args.out), args.sets, protocol,
+                       args.cache, args.method_device, show=True)
         return 0
     s = load_set(args)
-    method = _load_method(args)
+    method = _load_method(str(args.method), runs, args.method_device)
+    arguments = {k: v for k, v in vars(args).items() if k != "func"}
     _evaluate_one(s, method, args.cache or Path(args.out) / "descriptor_cache", Path(args.out),
-                  args, show=True)
+                  protocol, _record(protocol, **arguments), show=True)
     return 0
