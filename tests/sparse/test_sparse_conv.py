@@ -256,3 +256,32 @@ def test_transposed_bias_gradient(algorithm: str) -> None:
     gs, gd = check_grads(out.feats, ref, (feats, weight, bias), (dense_in, w_d, b_d))
     torch.testing.assert_close(gs[0], at(gd[0], coarse.coords, 2))
     torch.testing.assert_close(gs[2], gd[2])
+
+
+@pytest.mark.parametrize("algorithm", ALGOS)
+@pytest.mark.parametrize("grad", [True, False])
+def test_start_accumulates_in_place(algorithm: str, grad: bool) -> None:
+    """`start` + transposed conv: the same values and gradients as adding afterwards."""
+    from ualpr.sparse.functional import apply_kernel_map, transpose_map
+
+    cache = KernelMapCache()
+    fine = random_sparse(batch=2, c_in=3, seed=12, cache=cache)
+    coarse_cs = strided_coords(fine, 2)
+    g = torch.Generator().manual_seed(13)
+    coarse = SparseTensor(torch.randn(len(coarse_cs), 3, generator=g, dtype=DT), coarse_cs, cache)
+    w = leaf(torch.randn(8, 3, 4, generator=g, dtype=DT))
+    side = leaf(torch.randn(len(fine), 4, generator=g, dtype=DT))
+    with torch.set_grad_enabled(grad):
+        ref = conv_transpose3d(coarse, w, 2, 2, algorithm=algorithm).feats + side
+        start = side * 1.0  # a non-leaf, as a layer's output
+        out = conv_transpose3d(coarse, w, 2, 2, algorithm=algorithm, start=start)
+    assert out.feats.data_ptr() == start.data_ptr()
+    torch.testing.assert_close(out.feats, ref)
+    if grad:
+        r = torch.randn(ref.shape, generator=g, dtype=DT)
+        gs = torch.autograd.grad((out.feats * r).sum(), (w, side))
+        gr = torch.autograd.grad((ref * r).sum(), (w, side))
+        torch.testing.assert_close(gs, gr)
+    km = transpose_map(coarse, fine.cset, (2, 2, 2), (2, 2, 2))
+    with pytest.raises(ValueError, match="start must be"):
+        apply_kernel_map(coarse.feats, w.detach(), km, True, start=torch.zeros(3, 4, dtype=DT))

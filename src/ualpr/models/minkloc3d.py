@@ -166,6 +166,8 @@ class MinkFPN(nn.Module):
         assert lateral is not None
         top, tconv = self.conv1x1[0], self.tconvs[0]
         dropout_active = self.dropout.training and self.dropout.p > 0
+        side = self.conv1x1[1]
+        fast_side = side.bias is None and not _observed(side)
         if self.fuse_top_down and not dropout_active and top.bias is None:
             # 1x1 conv then transposed conv, both linear: one transposed conv with the product
             # of their weights (64 -> 256 per offset instead of 256 -> 256), same function.
@@ -173,13 +175,15 @@ class MinkFPN(nn.Module):
             # weight into a transposed layout first, 3x slower)
             tw = tconv.weight
             w = torch.bmm(top.weight[0].expand(tw.shape[0], -1, -1), tw)
+            # the 1x1 lateral starts the output, the transposed conv accumulates into it
+            start = lateral.feats @ side.weight[0] if fast_side else None
             x = SF.conv_transpose3d(x, w, tconv.kernel_size, tconv.stride, target=lateral,
-                                    bias=tconv.bias, algorithm=tconv.algorithm)
+                                    bias=tconv.bias, algorithm=tconv.algorithm, start=start)
+            if start is not None:
+                return x
         else:
             x = tconv(self.dropout(top(x)), target=lateral)
-        side = self.conv1x1[1]
-        if x.cset is lateral.cset and side.bias is None and not _observed(side):
-            # the 1x1 lateral added by one addmm
+        if x.cset is lateral.cset and fast_side:  # the 1x1 lateral added by one addmm
             return x.replace(torch.addmm(x.feats, lateral.feats, side.weight[0]))
         return x + side(lateral)
 

@@ -83,10 +83,17 @@ def _gather(slot: str, src: Tensor, rows: Tensor) -> Tensor:
     return torch.index_select(src, 0, rows, out=out)
 
 
-def _start(feats: Tensor, weight: Tensor, bias: Tensor | None, ident: int, n_out: int) -> Tensor:
+def _start(feats: Tensor, weight: Tensor, bias: Tensor | None, ident: int, n_out: int,
+           start: Tensor | None = None) -> Tensor:
     """The output before the gathered pairs are added: the identity offset's dense product and
-    the bias (fused into one addmm), or the bias / zeros."""
+    the bias (fused into one addmm), or the bias / zeros; all added into `start` when given."""
     c_out = weight.shape[2]
+    if start is not None:
+        if ident >= 0:
+            start.addmm_(feats, weight[ident])
+        if bias is not None:
+            start.add_(bias)
+        return start
     if ident >= 0:
         return feats @ weight[ident] if bias is None else torch.addmm(bias, feats, weight[ident])
     if bias is None:
@@ -95,10 +102,10 @@ def _start(feats: Tensor, weight: Tensor, bias: Tensor | None, ident: int, n_out
 
 
 def _pairs_forward(feats: Tensor, weight: Tensor, bias: Tensor | None, km: KernelMap,
-                   transpose: bool) -> Tensor:
+                   transpose: bool, start: Tensor | None = None) -> Tensor:
     in_rows, out_rows, bounds = km.pairs(transpose)
     n_out = km.n_in if transpose else km.n_out
-    out = _start(feats, weight, bias, km.identity, n_out)
+    out = _start(feats, weight, bias, km.identity, n_out, start)
     if bounds:
         xg = _gather("x", feats, in_rows)
         yg = _buffer("y", xg.shape[0], weight.shape[2], feats)
@@ -110,16 +117,18 @@ def _pairs_forward(feats: Tensor, weight: Tensor, bias: Tensor | None, km: Kerne
 
 class _PairConv(Function):
     @staticmethod
-    def forward(ctx: Any, feats: Tensor, weight: Tensor, bias: Tensor | None, km: KernelMap,
-                transpose: bool) -> Tensor:
+    def forward(ctx: Any, feats: Tensor, weight: Tensor, bias: Tensor | None,
+                start: Tensor | None, km: KernelMap, transpose: bool) -> Tensor:
         feats = feats.contiguous()
         ctx.km, ctx.transpose = km, transpose
         ctx.save_for_backward(feats, weight)
-        return _pairs_forward(feats, weight, bias, km, transpose)
+        if start is not None:
+            ctx.mark_dirty(start)
+        return _pairs_forward(feats, weight, bias, km, transpose, start)
 
     @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, Tensor | None, None,
-                                                  None]:
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, Tensor | None,
+                                                  Tensor | None, None, None]:
         feats, weight = ctx.saved_tensors
         km = ctx.km
         in_rows, out_rows, bounds = km.pairs(ctx.transpose)
@@ -144,14 +153,17 @@ class _PairConv(Function):
                     torch.mm(gg[s:e], weight[k].t(), out=buf[s:e])
                 g_x.index_add_(0, in_rows, buf)
         g_b = grad.sum(0) if ctx.needs_input_grad[2] else None
-        return g_x, g_w, g_b, None, None
+        return g_x, g_w, g_b, grad if ctx.needs_input_grad[3] else None, None, None
 
 
 def _im2col_forward(feats: Tensor, weight: Tensor, bias: Tensor | None, km: KernelMap,
-                    transpose: bool) -> Tensor:
+                    transpose: bool, start: Tensor | None = None) -> Tensor:
     k, c_in, c_out = weight.shape
     col = _Im2colConv._col(feats, km, transpose, k)
     w2 = weight.reshape(k * c_in, c_out)
+    if start is not None:
+        start.addmm_(col, w2)
+        return start if bias is None else start.add_(bias)
     return col @ w2 if bias is None else torch.addmm(bias, col, w2)
 
 
@@ -170,16 +182,18 @@ class _Im2colConv(Function):
         return col
 
     @staticmethod
-    def forward(ctx: Any, feats: Tensor, weight: Tensor, bias: Tensor | None, km: KernelMap,
-                transpose: bool) -> Tensor:
+    def forward(ctx: Any, feats: Tensor, weight: Tensor, bias: Tensor | None,
+                start: Tensor | None, km: KernelMap, transpose: bool) -> Tensor:
         feats = feats.contiguous()
         ctx.km, ctx.transpose = km, transpose
         ctx.save_for_backward(feats, weight)
-        return _im2col_forward(feats, weight, bias, km, transpose)
+        if start is not None:
+            ctx.mark_dirty(start)
+        return _im2col_forward(feats, weight, bias, km, transpose, start)
 
     @staticmethod
-    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, Tensor | None, None,
-                                                  None]:
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor, Tensor | None,
+                                                  Tensor | None, None, None]:
         feats, weight = ctx.saved_tensors
         km = ctx.km
         k, c_in, c_out = weight.shape
@@ -198,7 +212,7 @@ class _Im2colConv(Function):
             picked = g_col.view(-1, c_in).index_select(0, km.slots(ctx.transpose))
             g_x.index_add_(0, in_rows, picked)
         g_b = grad.sum(0) if ctx.needs_input_grad[2] else None
-        return g_x, g_w, g_b, None, None
+        return g_x, g_w, g_b, grad if ctx.needs_input_grad[3] else None, None, None
 
 
 def apply_kernel_map(
@@ -208,20 +222,28 @@ def apply_kernel_map(
     transpose: bool = False,
     algorithm: Algorithm = "auto",
     bias: Tensor | None = None,
+    start: Tensor | None = None,
 ) -> Tensor:
     """out[o] = bias + sum over pairs (i, o, k) of feats[i] @ weight[k]; with `transpose`, i and
-    o swap. The bias costs no pass of its own (it starts the output)."""
+    o swap. The bias costs no pass of its own (it starts the output). With `start` (n_out,
+    C_out) the result is accumulated into it in place and returned (autograd-aware): a sum
+    with another layer's output without a zero-filled buffer and an extra addition."""
     if algorithm == "auto":
         algorithm = "im2col" if weight.shape[0] * weight.shape[1] <= IM2COL_MAX_COLUMNS else "pairs"
     if algorithm not in ("im2col", "pairs"):
         raise ValueError(f"unknown algorithm {algorithm!r}")
+    if start is not None:
+        n_out = km.n_in if transpose else km.n_out
+        if start.shape != (n_out, weight.shape[2]):
+            raise ValueError(f"start must be ({n_out}, {weight.shape[2]}), "
+                             f"got {tuple(start.shape)}")
     fn = _Im2colConv if algorithm == "im2col" else _PairConv
-    if torch.is_grad_enabled() and (feats.requires_grad or weight.requires_grad
-                                    or (bias is not None and bias.requires_grad)):
-        return fn.apply(feats, weight, bias, km, transpose)
+    if torch.is_grad_enabled() and any(
+            t is not None and t.requires_grad for t in (feats, weight, bias, start)):
+        return fn.apply(feats, weight, bias, start, km, transpose)
     # nothing to differentiate: skip the autograd Function's bookkeeping (25 us a call)
     run = _im2col_forward if algorithm == "im2col" else _pairs_forward
-    return run(feats.contiguous(), weight, bias, km, transpose)
+    return run(feats.contiguous(), weight, bias, km, transpose, start)
 
 
 def _check_weight(x: SparseTensor, weight: Tensor, kvol: int) -> None:
@@ -294,12 +316,14 @@ def conv_transpose3d(
     target: SparseTensor | CoordinateSet | None = None,
     bias: Tensor | None = None,
     algorithm: Algorithm = "auto",
+    start: Tensor | None = None,
 ) -> SparseTensor:
     """Transposed convolution onto finer coordinates: out[p] += x[q] @ weight[k] for every pair
     (p, q, k) of the strided convolution from the fine voxels p onto the coarse voxels q.
 
     `target` defaults to the first coordinate set of stride x.stride / stride in the cache (the
-    tensor that was downsampled), as MinkowskiEngine does.
+    tensor that was downsampled), as MinkowskiEngine does. `start`: features on the target's
+    voxels the result is accumulated into, in place (see `apply_kernel_map`).
     """
     ks, st = as_size3(kernel_size), as_size3(stride)
     if len(set(st)) != 1 or x.stride % st[0]:
@@ -312,7 +336,7 @@ def conv_transpose3d(
             raise ValueError(f"target stride {tcs.stride} x {st[0]} != input stride {x.stride}")
     _check_weight(x, weight, ks[0] * ks[1] * ks[2])
     km = transpose_map(x, tcs, ks, st)
-    out = apply_kernel_map(x.feats, weight, km, True, algorithm, bias)
+    out = apply_kernel_map(x.feats, weight, km, True, algorithm, bias, start)
     return SparseTensor(out, tcs, x.cache)
 
 
