@@ -177,3 +177,16 @@ def test_scratch_survives_inference_mode_switches():
     assert w.grad is not None
     torch.testing.assert_close(outs[0], outs[1].detach())
     torch.testing.assert_close(outs[0], outs[2])
+
+
+def test_large_table_int32_grid():
+    """From 32,767 table voxels the grid holds int32 positions; same pairs as the search."""
+    cs = random_set(60000, 2, 1, extent=20, seed=7)
+    assert len(cs) >= 1 << 15
+    nb = km_mod.grid_neighbours(cs, cs, [(1, 0, 0)], 1)
+    assert nb is not None and nb.dtype == torch.int32
+    small = random_set(300, 1, 1, extent=5, seed=8)
+    assert km_mod.grid_neighbours(small, small, [(1, 0, 0)], 1).dtype == torch.int16
+    grid = submanifold_map(cs, (3, 3, 3), method="grid")
+    window = submanifold_map(cs, (3, 3, 3), method="window")
+    assert pair_set(grid) == pair_set(window)

@@ -179,17 +179,17 @@ class _Scratch(threading.local):
     in use and put back zeroed, so an exception can lose one but never leave one dirty."""
 
     def __init__(self) -> None:
-        self.grids: dict[torch.device, Tensor] = {}
+        self.grids: dict[tuple[torch.device, torch.dtype], Tensor] = {}
 
 
 _SCRATCH = _Scratch()
 
 
-def _take_grid(cells: int, device: torch.device) -> Tensor:
-    grid = _SCRATCH.grids.pop(device, None)
+def _take_grid(cells: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    grid = _SCRATCH.grids.pop((device, dtype), None)
     if grid is None or grid.numel() < cells:
         with torch.inference_mode(False):  # a normal tensor, usable in and out of inference mode
-            grid = torch.zeros(cells, dtype=torch.int32, device=device)
+            grid = torch.zeros(cells, dtype=dtype, device=device)
     return grid
 
 
@@ -200,9 +200,9 @@ def release_scratch() -> None:
 
 def grid_neighbours(queries: CoordinateSet, table: CoordinateSet, disp: list[tuple[int, int, int]],
                     step: int) -> Tensor | None:
-    """(K', M) int32: 1 + the position in `table`'s key order of the voxel at each query +
-    displacement, 0 where there is none; queries in key order too. None when the grid would be
-    too large (then use the sorted search).
+    """(K', M) table: 1 + the position in `table`'s key order of the voxel at each query +
+    displacement, 0 where there is none; queries in key order too; int16 below 32,767 table
+    voxels, else int32. None when the grid would be too large (then use the sorted search).
 
     Each cloud gets a dense grid over its bounding box (of the table's voxels and of the
     queries' displaced windows, so no lookup needs a bounds check), on the lattice of `step`;
@@ -214,7 +214,7 @@ def grid_neighbours(queries: CoordinateSet, table: CoordinateSet, disp: list[tup
     kp, m, n = len(disp), len(queries), len(table)
     dev = queries.coords.device
     if kp == 0 or m == 0 or n == 0:
-        return torch.zeros((kp, m), dtype=torch.int32, device=dev)
+        return torch.zeros((kp, m), dtype=torch.int16, device=dev)
     nb = max(queries.batch_size, table.batch_size)
     qc, tc = _sorted_coords(queries), _sorted_coords(table)
     dmin = [min(d[a] for d in disp) for a in range(3)]
@@ -256,19 +256,21 @@ def grid_neighbours(queries: CoordinateSet, table: CoordinateSet, disp: list[tup
         return cell
 
     lq, lt = lin(qc).to(torch.int32), lin(tc)  # int32 halves the (K', M) index traffic
-    grid = _take_grid(cells, dev)
+    # int16 entries when the positions fit (one cloud): half the grid's memory traffic
+    dtype = torch.int16 if n < (1 << 15) - 1 else torch.int32
+    grid = _take_grid(cells, dev, dtype)
     out = []
     q0 = t0 = 0
     for b0 in range(0, nb, per_chunk):
         q1 = q0 + sum(qcount[b0 : b0 + per_chunk])
         t1 = t0 + sum(tcount[b0 : b0 + per_chunk])
         cells_t = lt[t0:t1]
-        grid.index_copy_(0, cells_t, torch.arange(t0 + 1, t1 + 1, dtype=torch.int32, device=dev))
+        grid.index_copy_(0, cells_t, torch.arange(t0 + 1, t1 + 1, dtype=dtype, device=dev))
         look = (dl[:, None] + lq[None, q0:q1]).view(-1)
         out.append(grid.index_select(0, look).view(kp, q1 - q0))
         grid.index_fill_(0, cells_t, 0)
         q0, t0 = q1, t1
-    _SCRATCH.grids[dev] = grid
+    _SCRATCH.grids[(dev, dtype)] = grid
     return out[0] if len(out) == 1 else torch.cat(out, dim=1)
 
 
