@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import pytest
 import torch
@@ -69,6 +70,9 @@ def test_resume_after_a_kill_reaches_the_same_weights(tiny_world, tmp_path) -> N
         assert torch.equal(a["exp_avg"], b["exp_avg"])
     with open(tmp_path / "cut" / "metrics.csv") as f:
         assert [int(r["epoch"]) for r in csv.DictReader(f)] == [1, 2]
+    sessions = json.loads((tmp_path / "cut" / "environment.json").read_text())
+    assert [s["start_epoch"] for s in sessions] == [0, 1]  # the start and the resume
+    assert sessions[1]["torch_threads"] == torch.get_num_threads()
 
 
 def test_resume_refuses_a_changed_config(tiny_world, tmp_path) -> None:

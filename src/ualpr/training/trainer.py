@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import importlib.util
 import io
+import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -134,6 +135,18 @@ def _tensorboard(run_dir: Path, enabled: bool) -> Any:
     return SummaryWriter(str(run_dir / "tensorboard"))
 
 
+def _record_environment(run_dir: Path, start_epoch: int, world_size: int) -> None:
+    """Append what this (re)start ran on to `environment.json`: versions, machine and thread
+    count. Float results differ between thread counts (the order of parallel sums), so a run
+    that will not reproduce bit for bit can be told apart from a bug."""
+    from ualpr.report.document import environment_info
+
+    path = run_dir / "environment.json"
+    sessions = json.loads(path.read_text()) if path.is_file() else []
+    sessions.append({"start_epoch": start_epoch, "world_size": world_size, **environment_info()})
+    write_text_atomic(path, json.dumps(sessions, indent=2) + "\n")
+
+
 def _prepare_run_dir(cfg: TrainConfig, run_dir: Path, resume: bool) -> int:
     """Write or check `config.yaml`; the epoch to resume after (0 for a fresh run)."""
     config_path = run_dir / ckpt.CONFIG_NAME
@@ -177,6 +190,8 @@ def train(
     if len(training_set) < 4:
         raise DataFormatError(f"{training_set.name}: only {len(training_set)} training tuples")
     start_epoch = _prepare_run_dir(cfg, run_dir, resume) if ctx.is_main else 0
+    if ctx.is_main:
+        _record_environment(run_dir, start_epoch, ctx.world_size)
     if ctx.distributed:
         holder = [start_epoch]
         torch.distributed.broadcast_object_list(holder, src=0)
