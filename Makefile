@@ -20,7 +20,7 @@ test: venv
 
 # Slow end-to-end checks; `.ci/run` runs them after `make test`, reusing its environment.
 test-slow:
-	$(BIN)/pytest -m slow
+	$(BIN)/pytest -m slow --durations=10
 
 # The main job: a fresh environment, then the demo benchmark on generated worlds (resumable).
 demo: $(BIN)/ualpr

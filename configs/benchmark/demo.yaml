@@ -18,6 +18,13 @@ methods:
   stun: {train: {epochs: 10}}
   dropout: {}
   ensemble: {}
+  # beyond the paper: two ensembles at about one network's cost, and training-free scores
+  distilled: {}                                                       # 5 heads learn the members
+  packed: {train: {members: 4, planes: [48, 96, 96], output_dim: 384}}  # 4 members, 1.5x wide
+  standard+spread: {}
+  standard+margin: {}
+  standard+ratio: {}
+  standard+zscore: {}
 ablation:
   ensemble_sizes: [1, 2, 3, 4, 5]
 runtime: {database: 1000, queries: 10, rounds: 3}

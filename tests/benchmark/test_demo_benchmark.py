@@ -25,7 +25,9 @@ def test_demo_benchmark_standard_is_meaningful_on_its_training_environment(tmp_p
     print(f"demo benchmark: {time.perf_counter() - start:.0f} s")
     with open(out / "tables" / "table1_native.csv") as f:
         rows = {r["method"]: r for r in csv.DictReader(f)}
-    assert set(rows) == {"standard", "ppe", "stun", "dropout", "ensemble"}
+    assert set(rows) == {"standard", "ppe", "stun", "dropout", "ensemble", "distilled", "packed",
+                         "standard+spread", "standard+margin", "standard+ratio",
+                         "standard+zscore"}
     for row in rows.values():
         assert all(math.isfinite(float(v)) for k, v in row.items() if k not in
                    ("trained on", "method"))
