@@ -44,3 +44,34 @@ def test_ppe_match_uses_mls_and_reports_both_uncertainties() -> None:
     top1 = dm[idx[:, 0]]
     cos = torch.nn.functional.cosine_similarity(qm, top1, dim=1)
     assert torch.allclose(m.similarity_uncertainty, -cos.to(m.similarity_uncertainty.dtype))
+
+
+def test_ppe_head_training_is_reproducible_with_two_threads() -> None:
+    """The MLS loss gathers pairs with repeated rows; its backward must sum them in a fixed
+    order (an accumulating index_put did not, so PPE heads differed between runs)."""
+    from ualpr.methods.ppe import mls_loss
+
+    g = torch.Generator().manual_seed(0)
+    d = torch.randn(128, 256, generator=g)
+    mask = torch.rand(128, 128, generator=g) < 0.1
+
+    def train() -> torch.Tensor:
+        torch.manual_seed(0)
+        head = PPEHead(256, 256).train()
+        net = PPENetwork(torch.nn.Identity(), head)
+        opt = torch.optim.Adam(head.parameters(), lr=0.01)
+        for _ in range(20):
+            mu, var = net.from_descriptor(d)
+            loss = mls_loss(mu, var, mask)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        return torch.cat([p.detach().flatten() for p in head.parameters()])
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        first, second = train(), train()
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(first, second)

@@ -138,7 +138,11 @@ def mls_loss(mu: torch.Tensor, var: torch.Tensor, positive_mask: torch.Tensor) -
     i, j = mask.nonzero(as_tuple=True)
     if len(i) == 0:
         return mu.sum() * 0.0
-    return -mls_pairs(mu[i], var[i], mu[j], var[j]).mean()
+    # index_select, not fancy indexing: the backward of `mu[i]` with repeated indices is an
+    # accumulating index_put that sums in a thread-dependent order on CPU (PPE training was
+    # not reproducible with two threads); index_select's backward is a deterministic index_add
+    pick = torch.index_select
+    return -mls_pairs(pick(mu, 0, i), pick(var, 0, i), pick(mu, 0, j), pick(var, 0, j)).mean()
 
 
 # --------------------------------------------------------------------------- the method
