@@ -264,7 +264,9 @@ class BenchmarkRunner:
     # ------------------------------------------------------------------ everything
     def run(self) -> Path:
         from ualpr.benchmark.report import build_report
+        from ualpr.reproducibility import prepare_cpu_math
 
+        prepare_cpu_math()
         self.out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(self.out / "benchmark_config.yaml",
                           yaml.safe_dump(self.cfg.model_dump(mode="json"), sort_keys=False))

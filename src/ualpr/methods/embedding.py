@@ -28,6 +28,7 @@ from torch import nn
 
 from ualpr.embeddings import Embeddings
 from ualpr.fileio import atomic_path
+from ualpr.reproducibility import prepare_cpu_math
 
 _DROPOUT_TYPES = (nn.modules.dropout._DropoutNd,)
 
@@ -181,6 +182,7 @@ def _run_batches(
     member_keys: Sequence[int],
 ) -> list[tuple[list[torch.Tensor], list[torch.Tensor | None]]]:
     """For each member: (per pass, per batch) means and variances, sharing `prepare` per batch."""
+    prepare_cpu_math()
     groups: dict[Any, list[int]] = {}
     for i, m in enumerate(members):
         sig = prepare_signature(m)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from ualpr.methods import load_method_config
 from ualpr.methods.base import TrainRequest
+from ualpr.reproducibility import prepare_cpu_math
 
 
 def add_method_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,6 +28,7 @@ def add_method_arguments(parser: argparse.ArgumentParser) -> None:
 
 def train_method(spec: str | Path, request: TrainRequest) -> list[Path]:
     """Train method `spec` (a name or a method YAML); return the run folder(s) written."""
+    prepare_cpu_math()
     config = load_method_config(spec)
     if not request.method_train:
         request.method_train = config.train

@@ -2,7 +2,8 @@
 
 `train(cfg, data_dir, run_dir)` trains one network and leaves in `run_dir`: `config.yaml` (the
 resolved config), `checkpoints/epoch_NNN.pt` (one per epoch, the last few kept), `metrics.csv`
-(one row per epoch) and `model.pt` (final weights). It is deterministic on CPU for a given seed:
+(one row per epoch) and `model.pt` (final weights). It is deterministic on CPU for a given seed
+(and thread count; `ualpr.reproducibility` removes two hazards of MKL first):
 the model is initialised after `torch.manual_seed(seed)`, and each epoch reseeds torch and derives
 the sampler's and the augmentation's Generators from (seed, epoch), so resuming from epoch k's
 checkpoint replays epochs k+1.. exactly as an uninterrupted run would.
@@ -36,6 +37,7 @@ from ualpr.data.sets import TrainingSet, load_training_set
 from ualpr.errors import ConfigError, DataFormatError
 from ualpr.fileio import write_bytes_atomic, write_text_atomic
 from ualpr.models import build_model
+from ualpr.reproducibility import prepare_cpu_math
 from ualpr.training import checkpoints as ckpt
 from ualpr.training.augmentation import TrainAugmentation
 from ualpr.training.config import TrainConfig, load_config
@@ -185,6 +187,7 @@ def train(
     there stops training like a kill would). `model_factory` replaces `build_model` (tests).
     """
     run_dir = Path(run_dir)
+    prepare_cpu_math()
     ctx = init_distributed(cfg.device)
     training_set = open_training_set(cfg, data_dir)
     if len(training_set) < 4:
