@@ -21,7 +21,7 @@ import copy
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -31,14 +31,19 @@ from torch import nn
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import ConfigError, UalprError
 from ualpr.evaluation.retrieval import mean_cosine_match
+from ualpr.methods.agreement import AgreementOptions, checked_uncertainty
 from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
 from ualpr.methods.embedding import module_fingerprint, prepare_signature
-from ualpr.methods.heads import OnDescriptor
+from ualpr.methods.heads import OnDescriptor, descriptor_dim
 from ualpr.methods.runs import (
     find_training_set,
+    finish_student,
     load_network,
+    load_student_weights,
     read_method_json,
     refuse_to_overwrite,
+    resume_student,
+    save_student_state,
     single_run,
     write_method_json,
 )
@@ -88,14 +93,8 @@ def distillation_loss(heads: torch.Tensor, targets: torch.Tensor) -> torch.Tenso
 
 
 @dataclass
-class DistilledOptions:
-    uncertainty: Literal["similarity", "variance"] = "similarity"
+class DistilledOptions(AgreementOptions):
     batch_size: int = 16
-
-    def __post_init__(self) -> None:
-        if self.uncertainty not in ("similarity", "variance"):
-            raise ValueError(f"uncertainty must be 'similarity' or 'variance', "
-                             f"got {self.uncertainty!r}")
 
 
 @dataclass
@@ -126,9 +125,7 @@ class DistilledEnsemble(Method):
                  **kwargs: Any) -> None:
         super().__init__(members, **kwargs)
         self.heads = int(getattr(self.members[0], "num_heads", 1))
-        if uncertainty == "variance" and self.heads < 2:
-            raise ConfigError("distilled uncertainty 'variance' needs at least 2 heads")
-        self.uncertainty = uncertainty
+        self.uncertainty = checked_uncertainty("distilled", uncertainty, self.heads, "heads")
 
     def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
         if self.uncertainty == "similarity":  # the concatenation's cosine is the heads' mean
@@ -153,7 +150,7 @@ class DistilledEnsemble(Method):
     @classmethod
     def untrained(cls, make_network: NetworkFactory, size: int = 5) -> DistilledEnsemble:
         net = make_network(0)
-        return cls([MultiHeadNetwork(net, _descriptor_dim(net), max(size, 1)).eval()])
+        return cls([MultiHeadNetwork(net, descriptor_dim(net), max(size, 1)).eval()])
 
     @classmethod
     def train_runs(cls, request: TrainRequest) -> list[Path]:
@@ -164,11 +161,6 @@ class DistilledEnsemble(Method):
                               "--teacher ENSEMBLE_RUN (the folder holding member_0, member_1, ...)")
         train_distilled(request, opts)
         return [request.out]
-
-
-def _descriptor_dim(net: nn.Module) -> int:
-    with torch.no_grad():
-        return int(net.eval()(torch.rand(1, 256, 3) * 2 - 1).shape[-1])
 
 
 def _teacher_members(teacher: Path, heads: int) -> list[Path]:
@@ -187,28 +179,18 @@ def _teacher_members(teacher: Path, heads: int) -> list[Path]:
 
 def load_student(run: Path) -> MultiHeadNetwork:
     """The trained student of a distilled run (its architecture from the teacher's member 0)."""
-    from safetensors.torch import load_file
-
     record = read_method_json(run, "distilled")
     if not record.get("complete"):
         raise UalprError(f"{run}: distillation has not finished; re-run it with --resume")
     net = load_network(record["members"][0])
-    student = MultiHeadNetwork(net, record["dim"], record["heads"], record["train"]["hidden"])
-    path = Path(run) / "student.safetensors"
-    try:
-        student.load_state_dict(load_file(str(path)))
-    except (RuntimeError, OSError) as exc:
-        raise UalprError(f"{path}: not this run's student weights ({exc})") from None
-    return student.eval()
+    return load_student_weights(
+        run, MultiHeadNetwork(net, record["dim"], record["heads"], record["train"]["hidden"]))
 
 
 def train_distilled(request: TrainRequest, opts: DistilledTrainOptions) -> None:
     """Fit the student's heads to the frozen members on the teacher's training clouds;
     resumable per epoch, deterministic for a seed."""
-    from safetensors.torch import save_file
-
     from ualpr.data.clouds import CloudDataset
-    from ualpr.fileio import atomic_path
     from ualpr.training import load_config
     from ualpr.training.augmentation import TrainAugmentation
     from ualpr.training.checkpoints import CONFIG_NAME
@@ -228,7 +210,7 @@ def train_distilled(request: TrainRequest, opts: DistilledTrainOptions) -> None:
         augment.cfg = augment.cfg.model_copy(update={"enabled": False})
     dataset = CloudDataset(find_training_set(request.data, member_paths[0]), cache=True)
     torch.manual_seed(seed)
-    dim = _descriptor_dim(members[0])
+    dim = descriptor_dim(members[0])
     student = MultiHeadNetwork(copy.deepcopy(members[0]), dim, len(members), opts.hidden)
     student.to(device).requires_grad_(True)
     groups = [{"params": student.heads.parameters(), "lr": opts.lr}]
@@ -240,12 +222,8 @@ def train_distilled(request: TrainRequest, opts: DistilledTrainOptions) -> None:
     shared = prepare_signature(student.net) is not None and all(
         prepare_signature(m) == prepare_signature(student.net) for m in members)
     state_path = out / "distilled_state.pt"
-    start, log = 0, []
-    if request.resume and state_path.is_file():
-        state = torch.load(state_path, weights_only=True, map_location=device)
-        student.load_state_dict(state["student"])
-        optim.load_state_dict(state["optim"])
-        start, log = int(state["epoch"]), [float(v) for v in state["log"].reshape(-1)]
+    log = resume_student(state_path, student, optim, device, request.resume)
+    start = len(log)
     record = {"method": "distilled", "teacher": str(Path(request.teacher).resolve()),
               "members": [str(p) for p in member_paths],
               "member_fingerprints": [module_fingerprint(m) for m in members],
@@ -277,11 +255,5 @@ def train_distilled(request: TrainRequest, opts: DistilledTrainOptions) -> None:
             optim.step()
             losses.append(float(loss.detach()))
         log.append(float(np.mean(losses)) if losses else float("nan"))
-        with atomic_path(state_path) as tmp:
-            torch.save({"student": student.state_dict(), "optim": optim.state_dict(),
-                        "epoch": epoch + 1, "log": torch.tensor(log)}, tmp)
-    with atomic_path(out / "student.safetensors") as tmp:
-        save_file({k: v.detach().cpu().contiguous() for k, v in student.state_dict().items()},
-                  str(tmp))
-    record.update(complete=True, log=[{"epoch": i + 1, "loss": v} for i, v in enumerate(log)])
-    write_method_json(out, record)
+        save_student_state(state_path, student, optim, log)
+    finish_student(out, student, record, log)

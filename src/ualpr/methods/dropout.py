@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
 from torch import nn
@@ -19,22 +19,20 @@ from torch import nn
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import ConfigError
 from ualpr.evaluation.retrieval import mean_cosine_match
+from ualpr.methods.agreement import AgreementOptions, checked_uncertainty
 from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
 from ualpr.methods.embedding import _DROPOUT_TYPES
 from ualpr.methods.runs import load_network, single_run, train_network
 
 
 @dataclass
-class DropoutOptions:
+class DropoutOptions(AgreementOptions):
     passes: int = 5
-    uncertainty: Literal["similarity", "variance"] = "similarity"
     seed: int = 0
     batch_size: int = 16
 
     def __post_init__(self) -> None:
-        if self.uncertainty not in ("similarity", "variance"):
-            raise ValueError(f"uncertainty must be 'similarity' or 'variance', "
-                             f"got {self.uncertainty!r}")
+        super().__post_init__()
         if self.passes < 1:
             raise ValueError(f"passes must be >= 1, got {self.passes}")
 
@@ -67,7 +65,7 @@ class MCDropout(Method):
             if not dropout_modules(net):
                 raise ConfigError("MC Dropout needs a network trained with dropout (p > 0); "
                                   "train one with `ualpr train --method dropout`")
-        self.uncertainty = uncertainty
+        self.uncertainty = checked_uncertainty("dropout", uncertainty, self.passes, "passes")
 
     @property
     def stochastic(self) -> bool:

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 
 import torch
 from torch import nn
@@ -19,6 +19,7 @@ from torch import nn
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import ConfigError, UalprError
 from ualpr.evaluation.retrieval import mean_cosine_match
+from ualpr.methods.agreement import AgreementOptions, checked_uncertainty
 from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
 from ualpr.methods.runs import load_network, train_network
 
@@ -26,14 +27,8 @@ SEED_STRIDE = 1000  # member i trains with seed + 1000 i: far apart, and readabl
 
 
 @dataclass
-class EnsembleOptions:
-    uncertainty: Literal["similarity", "variance"] = "similarity"
+class EnsembleOptions(AgreementOptions):
     batch_size: int = 16
-
-    def __post_init__(self) -> None:
-        if self.uncertainty not in ("similarity", "variance"):
-            raise ValueError(f"uncertainty must be 'similarity' or 'variance', "
-                             f"got {self.uncertainty!r}")
 
 
 @dataclass
@@ -72,9 +67,7 @@ class Ensemble(Method):
     def __init__(self, members: Sequence[nn.Module], *, uncertainty: str = "similarity",
                  **kwargs: Any) -> None:
         super().__init__(members, **kwargs)
-        if uncertainty == "variance" and len(self.members) < 2:
-            raise ConfigError("ensemble uncertainty 'variance' needs at least 2 members")
-        self.uncertainty = uncertainty
+        self.uncertainty = checked_uncertainty("ensemble", uncertainty, len(self.members))
 
     def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
         return mean_cosine_match(query, database, k, uncertainty=self.uncertainty)

@@ -17,6 +17,16 @@ from torch import nn
 from ualpr.methods.embedding import prepare_signature
 
 
+def descriptor_dim(net: nn.Module, clouds: torch.Tensor | None = None) -> int:
+    """The length of `net`'s descriptor: one forward pass in eval mode (`net` is left in it) on
+    `clouds[:1]`, or on 256 points drawn uniformly in [-1, 1]^3 by torch's global generator."""
+    if clouds is None:
+        device = next((p.device for p in net.parameters()), torch.device("cpu"))
+        clouds = torch.rand(1, 256, 3, device=device) * 2 - 1
+    with torch.no_grad():
+        return int(net.eval()(clouds[:1]).shape[-1])
+
+
 class OnDescriptor(nn.Module):
     """`forward(clouds) = from_descriptor(net(clouds))`."""
 

@@ -14,27 +14,22 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
 from torch import nn
 
 from ualpr.embeddings import Embeddings, Matches
-from ualpr.errors import ConfigError, UalprError
+from ualpr.errors import UalprError
 from ualpr.evaluation.retrieval import mean_cosine_match
+from ualpr.methods.agreement import AgreementOptions, checked_uncertainty
 from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
 from ualpr.methods.runs import load_network, single_run, train_network
 
 
 @dataclass
-class PackedOptions:
-    uncertainty: Literal["similarity", "variance"] = "similarity"
+class PackedOptions(AgreementOptions):
     batch_size: int = 16
-
-    def __post_init__(self) -> None:
-        if self.uncertainty not in ("similarity", "variance"):
-            raise ValueError(f"uncertainty must be 'similarity' or 'variance', "
-                             f"got {self.uncertainty!r}")
 
 
 @dataclass
@@ -66,9 +61,7 @@ class PackedEnsemble(Method):
                  **kwargs: Any) -> None:
         super().__init__(members, **kwargs)
         self.groups = int(getattr(self.members[0], "descriptor_groups", 1))
-        if uncertainty == "variance" and self.groups < 2:
-            raise ConfigError("packed uncertainty 'variance' needs at least 2 members")
-        self.uncertainty = uncertainty
+        self.uncertainty = checked_uncertainty("packed", uncertainty, self.groups)
 
     def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
         return mean_cosine_match(query.unpack(self.groups), database.unpack(self.groups), k,

@@ -35,7 +35,7 @@ from ualpr.errors import ConfigError, UalprError
 from ualpr.evaluation.retrieval import member_similarities
 from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
 from ualpr.methods.embedding import module_fingerprint
-from ualpr.methods.heads import OnDescriptor
+from ualpr.methods.heads import OnDescriptor, descriptor_dim
 from ualpr.methods.runs import (
     find_training_set,
     load_network,
@@ -199,7 +199,7 @@ class PPE(Method):
     @classmethod
     def untrained(cls, make_network: NetworkFactory, size: int = 1) -> PPE:
         net = make_network(0)
-        return cls([PPENetwork(net, PPEHead(_output_dim(net))).eval()])
+        return cls([PPENetwork(net, PPEHead(descriptor_dim(net))).eval()])
 
     @classmethod
     def train_runs(cls, request: TrainRequest) -> list[Path]:
@@ -208,11 +208,6 @@ class PPE(Method):
             raise ConfigError("PPE trains a head on a frozen standard network: pass --teacher RUN")
         train_ppe(request, opts)
         return [request.out]
-
-
-def _output_dim(net: nn.Module) -> int:
-    with torch.no_grad():
-        return int(net.eval()(torch.rand(1, 256, 3) * 2 - 1).shape[-1])
 
 
 def load_ppe_network(run: Path) -> PPENetwork:

@@ -13,12 +13,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
 from torch import nn
 
 from ualpr.errors import ConfigError, UalprError
-from ualpr.fileio import write_text_atomic
+from ualpr.fileio import atomic_path, write_text_atomic
 
 METHOD_JSON = "method.json"
+STUDENT_WEIGHTS = "student.safetensors"
 
 
 @dataclass
@@ -119,3 +121,55 @@ def refuse_to_overwrite(out: Path, resume: bool) -> None:
     if held:
         raise ConfigError(f"--out {out}: already holds a run ({', '.join(sorted(held)[:3])}); "
                           "pass --resume to continue it or choose another folder")
+
+
+# --------------------------------------------------------------------------- student runs
+# STUN and the distilled ensemble train a whole student network, epoch by epoch: a state file
+# after each epoch makes the run resumable, and the finished student is written as safetensors
+# next to its `method.json`.
+
+
+def resume_student(
+    state_path: Path, student: nn.Module, optim: torch.optim.Optimizer,
+    device: str | torch.device, resume: bool,
+) -> list[float]:
+    """The per-epoch losses of the epochs already trained, with the student and the optimiser
+    restored to the end of the last one; [] for a fresh start."""
+    if not (resume and state_path.is_file()):
+        return []
+    state = torch.load(state_path, weights_only=True, map_location=device)
+    student.load_state_dict(state["student"])
+    optim.load_state_dict(state["optim"])
+    return [float(v) for v in state["log"].reshape(-1)]
+
+
+def save_student_state(state_path: Path, student: nn.Module, optim: torch.optim.Optimizer,
+                       log: Sequence[float]) -> None:
+    """The state after epoch `len(log)`, replaced atomically (a kill leaves the previous one)."""
+    with atomic_path(state_path) as tmp:
+        torch.save({"student": student.state_dict(), "optim": optim.state_dict(),
+                    "epoch": len(log), "log": torch.tensor(list(log), dtype=torch.float64)}, tmp)
+
+
+def finish_student(out: Path, student: nn.Module, record: dict[str, Any],
+                   log: Sequence[float]) -> None:
+    """Write the trained student's weights, then mark the run's record complete."""
+    from safetensors.torch import save_file
+
+    with atomic_path(Path(out) / STUDENT_WEIGHTS) as tmp:
+        save_file({k: v.detach().cpu().contiguous() for k, v in student.state_dict().items()},
+                  str(tmp))
+    record.update(complete=True, log=[{"epoch": i + 1, "loss": v} for i, v in enumerate(log)])
+    write_method_json(Path(out), record)
+
+
+def load_student_weights(run: Path, student: nn.Module) -> nn.Module:
+    """`student` with the weights of the finished run `run`, in eval mode."""
+    from safetensors.torch import load_file
+
+    path = Path(run) / STUDENT_WEIGHTS
+    try:
+        student.load_state_dict(load_file(str(path)))
+    except (RuntimeError, OSError) as exc:
+        raise UalprError(f"{path}: not this run's student weights ({exc})") from None
+    return student.eval()

@@ -25,12 +25,16 @@ from ualpr.errors import ConfigError, UalprError
 from ualpr.evaluation.retrieval import cosine_topk
 from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
 from ualpr.methods.embedding import module_fingerprint
-from ualpr.methods.heads import OnDescriptor
+from ualpr.methods.heads import OnDescriptor, descriptor_dim
 from ualpr.methods.runs import (
     find_training_set,
+    finish_student,
     load_network,
+    load_student_weights,
     read_method_json,
     refuse_to_overwrite,
+    resume_student,
+    save_student_state,
     single_run,
     write_method_json,
 )
@@ -94,7 +98,7 @@ class STUN(Method):
     @classmethod
     def untrained(cls, make_network: NetworkFactory, size: int = 1) -> STUN:
         net = make_network(0)
-        return cls([STUNStudent(net, _descriptor_dim(net, torch.rand(1, 256, 3) * 2 - 1))])
+        return cls([STUNStudent(net, descriptor_dim(net))])
 
     @classmethod
     def train_runs(cls, request: TrainRequest) -> list[Path]:
@@ -108,28 +112,16 @@ class STUN(Method):
 
 
 def load_student(run: Path) -> STUNStudent:
-    from safetensors.torch import load_file
-
     record = read_method_json(run, "stun")
     if not record.get("complete"):
         raise UalprError(f"{run}: STUN training has not finished; re-run it with --resume")
     net = load_network(record["teacher"])  # the architecture; weights come from the student
-    student = STUNStudent(net, record["dim"])
-    student.load_state_dict(load_file(str(Path(run) / "student.safetensors")))
-    return student.eval()
-
-
-def _descriptor_dim(net: nn.Module, clouds: torch.Tensor) -> int:
-    with torch.no_grad():
-        return int(net.eval()(clouds[:1]).shape[-1])
+    return load_student_weights(run, STUNStudent(net, record["dim"]))
 
 
 def train_stun(request: TrainRequest, opts: STUNTrainOptions) -> None:
     """Distil the frozen teacher into a student with a variance head; resumable per epoch."""
-    from safetensors.torch import save_file
-
     from ualpr.data.clouds import CloudDataset
-    from ualpr.fileio import atomic_path
     from ualpr.training import load_config
     from ualpr.training.augmentation import TrainAugmentation
     from ualpr.training.checkpoints import CONFIG_NAME
@@ -150,23 +142,18 @@ def train_stun(request: TrainRequest, opts: STUNTrainOptions) -> None:
     training = find_training_set(request.data, teacher_run)
     dataset = CloudDataset(training, cache=True)
     torch.manual_seed(seed)
-    dim = _descriptor_dim(teacher, dataset[0][0][None].to(device))
+    dim = descriptor_dim(teacher, dataset[0][0][None].to(device))
     student = STUNStudent(copy.deepcopy(teacher), dim).to(device)
     for p in student.parameters():
         p.requires_grad_(True)
     optim = torch.optim.Adam(student.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
     state_path = out / "stun_state.pt"
-    start, log = 0, []
-    if request.resume and state_path.is_file():
-        state = torch.load(state_path, weights_only=True, map_location=device)
-        student.load_state_dict(state["student"])
-        optim.load_state_dict(state["optim"])
-        start, log = int(state["epoch"]), list(_unpack_log(state["log"]))
+    log = resume_student(state_path, student, optim, device, request.resume)
     record = {"method": "stun", "teacher": str(teacher_run),
               "teacher_fingerprint": module_fingerprint(teacher), "dim": dim,
               "train": asdict(opts), "seed": seed, "complete": False}
     write_method_json(out, record)
-    for epoch in range(start, opts.epochs):
+    for epoch in range(len(log), opts.epochs):
         rng = np.random.default_rng([seed, epoch])
         order = rng.permutation(len(dataset))
         student.train()
@@ -186,15 +173,5 @@ def train_stun(request: TrainRequest, opts: STUNTrainOptions) -> None:
             optim.step()
             losses.append(float(loss.detach()))
         log.append(float(np.mean(losses)) if losses else float("nan"))
-        with atomic_path(state_path) as tmp:
-            torch.save({"student": student.state_dict(), "optim": optim.state_dict(),
-                        "epoch": epoch + 1, "log": torch.tensor(log)}, tmp)
-    with atomic_path(out / "student.safetensors") as tmp:
-        save_file({k: v.detach().cpu().contiguous() for k, v in student.state_dict().items()},
-                  str(tmp))
-    record.update(complete=True, log=[{"epoch": i + 1, "loss": v} for i, v in enumerate(log)])
-    write_method_json(out, record)
-
-
-def _unpack_log(log: torch.Tensor) -> list[float]:
-    return [float(v) for v in log.reshape(-1)]
+        save_student_state(state_path, student, optim, log)
+    finish_student(out, student, record, log)
