@@ -130,3 +130,15 @@ def test_mean_cosine_match_uncertainties() -> None:
         mean_cosine_match(Embeddings(query[:1]), Embeddings(database[:1]), 1, "variance")
     with pytest.raises(ValueError, match="unknown uncertainty"):
         mean_cosine_match(Embeddings(query), Embeddings(database), 1, "mls")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("k", [1, 3, 7, 9])
+def test_stable_topk_breaks_ties_by_the_lowest_index(k: int) -> None:
+    from ualpr.evaluation.retrieval import stable_topk
+
+    g = torch.Generator().manual_seed(0)
+    scores = torch.randint(0, 3, (50, 7), generator=g).float()  # many ties
+    index, values = stable_topk(scores, k)
+    for row, (idx, val) in enumerate(zip(index.tolist(), values.tolist(), strict=True)):
+        expected = sorted(range(7), key=lambda j: (-scores[row, j].item(), j))[:k]
+        assert idx == expected and val == [scores[row, j].item() for j in expected]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from methods_toy import TinyNet, clouds
 from torch import nn
 
 from ualpr.errors import ConfigError, UalprError
@@ -20,7 +21,6 @@ from ualpr.methods.runs import (
     save_student_state,
     write_method_json,
 )
-from methods_toy import TinyNet, clouds
 
 AGREEING = ("ensemble", "dropout", "packed", "distilled")
 

@@ -29,6 +29,7 @@ from ualpr.data.sets import CrossRunSet, InSessionSet
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import UalprError
 from ualpr.evaluation import metrics
+from ualpr.evaluation.retrieval import stable_topk
 from ualpr.evaluation.table import QueryTable, error_types
 
 Matcher = Callable[[Embeddings, Embeddings, int], Matches]
@@ -111,21 +112,6 @@ def _with_positives(s: CrossRunSet, radius: float) -> CrossRunSet:
     return CrossRunSet(s.name, s.root, s.database, s.queries, positives)
 
 
-def _stable_topk(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Top-k per row, best first, equal scores in order of their column (the retrieval contract).
-
-    `torch.topk` alone is not stable on ties: keep every entry above the k-th value and the
-    lowest-indexed entries equal to it, read them out in column order, then stable-sort by score.
-    """
-    kth = torch.topk(scores, k, dim=1).values[:, -1:]
-    above = scores > kth
-    tied = scores == kth
-    keep = above | (tied & (torch.cumsum(tied, dim=1) <= k - above.sum(dim=1, keepdim=True)))
-    index = keep.nonzero()[:, 1].reshape(scores.shape[0], k)
-    values, order = torch.sort(scores.gather(1, index), dim=1, descending=True, stable=True)
-    return index.gather(1, order), values
-
-
 def _is_default(matcher: Matcher | None) -> bool:
     if matcher is None:
         return True
@@ -174,7 +160,7 @@ class _AllRunsCosine:
             if self.members > 1:
                 block /= self.members
             block.masked_fill_(self.padding, float("-inf"))
-            i, v = _stable_topk(block.view(-1, self.width), self.k)
+            i, v = stable_topk(block.view(-1, self.width), self.k)
             idx.append(i.view(-1, self.num_runs, self.k))
             val.append(v.view(-1, self.num_runs, self.k))
         return _numpy(torch.cat(idx)).astype(np.int64), _numpy(torch.cat(val))

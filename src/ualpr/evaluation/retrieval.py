@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import UalprError
 
-__all__ = ["cosine_topk", "mean_cosine_match", "member_similarities"]
+__all__ = ["cosine_topk", "mean_cosine_match", "member_similarities", "stable_topk"]
 
 Backend = Literal["exact", "faiss"]
 
@@ -54,7 +54,7 @@ def _concat_unit(x: torch.Tensor) -> torch.Tensor:
     return unit.permute(1, 0, 2).reshape(n, m * length)
 
 
-def _stable_topk(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+def stable_topk(scores: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Top-k per row, best first, ties broken by the lowest column index.
 
     `torch.topk` is neither stable nor deterministic on ties (which tied entries it keeps at the
@@ -126,7 +126,7 @@ def cosine_topk(
         block = q_cat[begin : begin + chunk_size] @ d_t
         if members > 1:
             block /= members
-        idx, val = _stable_topk(block, k)
+        idx, val = stable_topk(block, k)
         indices.append(idx)
         scores.append(val)
     if not indices:
