@@ -87,3 +87,23 @@ def test_killed_run_resumes_to_the_same_tables(finished, tmp_path):
     assert "[skip] generate" in resumed.stdout
     for name in DETERMINISTIC_TABLES:
         assert (out / "tables" / name).read_text() == (finished / "tables" / name).read_text()
+
+
+def test_a_second_seed_combines_with_the_first(finished, tmp_path):
+    out = tmp_path / "seed1"
+    subprocess.run([*_command(out), "--seed", "1"], check=True, env=_env(), timeout=1800,
+                   capture_output=True)
+    seed0 = _rows(finished / "tables" / "table1_native.csv")
+    seed1 = _rows(out / "tables" / "table1_native.csv")
+    assert [r["method"] for r in seed1] == [r["method"] for r in seed0]
+    assert seed1 != seed0  # another seed trains other networks
+    combined = tmp_path / "combined"
+    subprocess.run([sys.executable, "-m", "ualpr", "combine", str(finished), str(out), "--out",
+                    str(combined)], check=True, env=_env(), timeout=300)
+    rows = _rows(combined / "table1_native.csv")
+    for r0, r1, r in zip(seed0, seed1, rows, strict=True):
+        a, b = float(r0["smoke_river AuROC"]), float(r1["smoke_river AuROC"])
+        assert float(r["smoke_river AuROC"]) == pytest.approx((a + b) / 2, abs=1e-3)
+        assert float(r["smoke_river AuROC std"]) == pytest.approx(abs(a - b) / math.sqrt(2),
+                                                                  abs=1e-3)
+    assert "± " in (combined / "summary.md").read_text()

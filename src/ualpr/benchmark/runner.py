@@ -355,10 +355,19 @@ def _share_run(link: Path, standard_run: Path) -> None:
 
 
 def run_benchmark(config_path: str | Path, out: str | Path, progress: bool = True,
-                  log: Callable[[str], None] = print) -> Path:
+                  log: Callable[[str], None] = print, seed: int | None = None) -> Path:
+    """Run the benchmark of `config_path` into `out`; `seed` replaces the config's."""
     from ualpr.benchmark.config import load_benchmark_config
 
     cfg = load_benchmark_config(config_path)
+    if seed is not None:
+        cfg = cfg.model_copy(update={"seed": seed})
+    saved = Path(out) / "benchmark_config.yaml"
+    if saved.is_file():
+        old = (yaml.safe_load(saved.read_text()) or {}).get("seed")
+        if old is not None and old != cfg.seed:
+            raise ConfigError(f"--out {out}: holds the run of seed {old}, not {cfg.seed}; give "
+                              "each seed its own folder (`ualpr combine` averages them)")
     runner = BenchmarkRunner(cfg, out, log=log, progress=progress)
     return runner.run()
 

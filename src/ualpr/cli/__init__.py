@@ -13,7 +13,8 @@ import sys
 from ualpr import __version__
 from ualpr.errors import UalprError
 
-_COMMANDS = ("generate", "prepare", "train", "evaluate", "benchmark", "runtime", "calibrate")
+_COMMANDS = ("generate", "prepare", "train", "evaluate", "benchmark", "runtime", "calibrate",
+             "combine")
 
 
 def build_parser() -> argparse.ArgumentParser:

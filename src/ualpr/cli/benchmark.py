@@ -13,6 +13,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--config", default="configs/benchmark/demo.yaml",
                    help="benchmark config (default: %(default)s)")
     p.add_argument("--out", required=True, help="output folder (data, runs, results, report)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="train with this seed instead of the config's (one --out per seed; "
+                        "`ualpr combine` averages them)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_run)
 
@@ -20,6 +23,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from ualpr.benchmark.runner import run_benchmark
 
-    report = run_benchmark(args.config, args.out, progress=not args.quiet)
+    report = run_benchmark(args.config, args.out, progress=not args.quiet, seed=args.seed)
     print(f"report: {report} (and {report.with_suffix('.html')})")
     return 0

@@ -1,0 +1,25 @@
+"""`ualpr combine OUT... --out DIR`: the benchmark's tables as mean ± std over seeds."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "combine", help="mean ± std of the tables of benchmark runs of different seeds",
+        description="Average the tables of benchmark output folders that differ only in their "
+                    "seed (`ualpr benchmark --seed S --out OUT_S`): every cell becomes the "
+                    "mean and the sample standard deviation over the runs.")
+    p.add_argument("runs", nargs="+", metavar="OUT", help="benchmark output folders")
+    p.add_argument("--out", required=True, help="folder for the combined tables")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ualpr.report.combine import combine_runs
+
+    written = combine_runs(args.runs, args.out)
+    print(f"combined {len(written)} tables of {len(args.runs)} runs into {args.out} "
+          f"(summary: {args.out}/summary.md)")
+    return 0

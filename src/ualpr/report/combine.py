@@ -1,0 +1,164 @@
+"""Mean and spread of benchmark tables over runs that differ only in their seed.
+
+One seed decides little: on the demo, Standard's mean AuROC moved by two points between two
+runs whose only difference was the rounding of one product. `ualpr benchmark --seed S` runs one
+seed into its own folder; `combine_runs` reads every table those folders share
+(`tables/*.csv`), checks that they come from the same benchmark (saved configs equal but for
+`seed`, distinct seeds, the same rows and columns), and writes each table as the mean and the
+sample standard deviation of every cell over the runs.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+from ualpr.errors import UalprError
+from ualpr.fileio import write_text_atomic
+from ualpr.report.tables import Table, to_markdown
+
+CONFIG_NAME = "benchmark_config.yaml"
+
+
+@dataclass
+class CsvTable:
+    """A table as written by the benchmark: label columns first, then numeric columns."""
+
+    header: list[str]
+    rows: list[list[str]]
+
+    @property
+    def labels(self) -> int:
+        """How many leading columns are labels (a column with any non-number is one)."""
+        n = 0
+        for c in range(len(self.header)):
+            if all(_number(row[c]) is not None for row in self.rows):
+                break
+            n += 1
+        return n
+
+    def keys(self, labels: int) -> list[tuple[str, ...]]:
+        return [tuple(row[:labels]) for row in self.rows]
+
+
+def _number(text: str) -> float | None:
+    try:
+        return float(text)
+    except ValueError:
+        return None
+
+
+def read_csv_table(path: Path) -> CsvTable:
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        raise UalprError(f"{path}: empty table")
+    if any(len(r) != len(rows[0]) for r in rows):
+        raise UalprError(f"{path}: rows of different lengths")
+    return CsvTable(rows[0], rows[1:])
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation of the finite values (nan where there are too few)."""
+    finite = [v for v in values if math.isfinite(v)]
+    if not finite:
+        return math.nan, math.nan
+    mean = sum(finite) / len(finite)
+    if len(finite) < 2:
+        return mean, math.nan
+    return mean, math.sqrt(sum((v - mean) ** 2 for v in finite) / (len(finite) - 1))
+
+
+def combine_tables(name: str, tables: Sequence[CsvTable], runs: Sequence[Path]) -> CsvTable:
+    """Cell-wise mean and std; labels and column names must agree across runs."""
+    first = tables[0]
+    labels = first.labels
+    for run, t in zip(runs[1:], tables[1:], strict=True):
+        if t.header != first.header:
+            raise UalprError(f"{run / 'tables' / name}: columns differ from {runs[0]}'s")
+        if t.keys(labels) != first.keys(labels):
+            raise UalprError(f"{run / 'tables' / name}: rows differ from {runs[0]}'s")
+    header = first.header[:labels]
+    for col in first.header[labels:]:
+        header += [col, f"{col} std"]
+    rows = []
+    for r, row in enumerate(first.rows):
+        out = list(row[:labels])
+        for c in range(labels, len(first.header)):
+            cells = [_number(t.rows[r][c]) for t in tables]
+            values = [math.nan if v is None else v for v in cells]
+            out += [f"{v:.4f}" for v in mean_std(values)]
+        rows.append(out)
+    return CsvTable(header, rows)
+
+
+def _markdown(name: str, table: CsvTable, labels: int, n: int) -> str:
+    """`mean ± std` per cell, one decimal."""
+    header = table.header[:labels] + table.header[labels::2]
+    rows = []
+    for row in table.rows:
+        cells: list[object] = list(row[:labels])
+        for c in range(labels, len(row), 2):
+            mean, std = float(row[c]), float(row[c + 1])
+            cells.append("–" if math.isnan(mean) else
+                         f"{mean:.1f}" + ("" if math.isnan(std) else f" ± {std:.1f}"))
+        rows.append(cells)
+    return to_markdown(Table(f"{name}: mean ± std over {n} seeds", header, rows))
+
+
+def _seed_and_config(run: Path) -> tuple[int, dict]:
+    path = run / CONFIG_NAME
+    if not path.is_file():
+        raise UalprError(f"{run}: not a benchmark output folder (no {CONFIG_NAME})")
+    config = yaml.safe_load(path.read_text()) or {}
+    return int(config.pop("seed", 0)), config
+
+
+def combine_runs(runs: Sequence[str | Path], out: str | Path) -> list[Path]:
+    """Write `out/<table>.csv` (mean and std columns) and `.md` for every table all `runs`
+    have, plus `out/summary.md` and `out/combined.json`; returns the CSV paths."""
+    runs = [Path(r) for r in runs]
+    if len(runs) < 2:
+        raise UalprError("combine needs at least two benchmark output folders")
+    seeds, configs = zip(*(_seed_and_config(r) for r in runs), strict=True)
+    for run, config in zip(runs[1:], configs[1:], strict=True):
+        if config != configs[0]:
+            keys = sorted(k for k in set(config) | set(configs[0])
+                          if config.get(k) != configs[0].get(k))
+            raise UalprError(f"{run}: another benchmark than {runs[0]} (its config differs in "
+                             f"{', '.join(keys)}, not only in seed)")
+    if len(set(seeds)) < len(seeds):
+        raise UalprError(f"the runs share seeds ({', '.join(map(str, seeds))}); combine runs "
+                         "of different seeds (`ualpr benchmark --seed S`)")
+    names = sorted(set.intersection(*({p.name for p in (r / "tables").glob("*.csv")}
+                                      for r in runs)))
+    if not names:
+        raise UalprError(f"{runs[0]}: no tables in common with the other runs (run the "
+                         "benchmark to the end first)")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written, sections = [], [f"# {configs[0].get('name', 'benchmark')}: {len(runs)} seeds "
+                             f"({', '.join(map(str, seeds))})", ""]
+    for name in names:
+        tables = [read_csv_table(r / "tables" / name) for r in runs]
+        labels = tables[0].labels
+        combined = combine_tables(name, tables, runs)
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerows([combined.header, *combined.rows])
+        path = out / name
+        write_text_atomic(path, buf.getvalue())
+        md = _markdown(Path(name).stem, combined, labels, len(runs))
+        write_text_atomic(path.with_suffix(".md"), md)
+        sections.append(md)
+        written.append(path)
+    write_text_atomic(out / "summary.md", "\n".join(sections))
+    write_text_atomic(out / "combined.json", json.dumps(
+        {"runs": [str(r) for r in runs], "seeds": list(seeds), "tables": names}, indent=2) + "\n")
+    return written
