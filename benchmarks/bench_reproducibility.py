@@ -1,99 +1,65 @@
-"""How often a fresh process trains a different network from the same seed, with and without
+"""How often a fresh process computes its first large `log` at low accuracy, with and without
 the vector-math warm-up of `ualpr.reproducibility` (pytorch/pytorch#188792).
 
-A trial is one fresh `ualpr benchmark` process running Standard alone on the smoke worlds:
-generate them, train the smoke MinkLoc3D (4 epochs), evaluate, as CI's smoke benchmark starts.
-A busy-looping process runs beside it, because the race needs the two cores to compete. Trials
-alternate between the code as it is and the code with `warm_up_vector_math` replaced by a
-no-op (the baseline). A trial "differs" when its trained weights differ from the most common
-result of all trials. The last line is JSON.
+Each trial is a fresh process: a few matrix products (the thread pool at work, as in a network's
+first layers), then `log_` of 285,504 floats on the intra-op threads, compared with a float64
+log. The correct result is within 5e-7; a chunk computed by MKL's low-accuracy kernel is off by
+up to 4e-5, and a trial counts as bad above 1e-5. Trials run three at a time so that the cores
+are contended, which the race needs. Variants alternate by wave: `warm-up` calls
+`prepare_cpu_math()` first (what every ualpr trainer and embedding does), `baseline` does not.
+In the smoke benchmark this race made about one fresh training process in ten train another
+network. The last line is JSON.
 
-    python benchmarks/bench_reproducibility.py [--trials 8] [--no-load]
+    python benchmarks/bench_reproducibility.py [--waves 15] [--parallel 3]
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import subprocess
 import sys
-import tempfile
-from collections import Counter
-from pathlib import Path
 
-import torch
-import yaml
-
-REPO = Path(__file__).resolve().parents[1]
-SMOKE = REPO / "configs" / "benchmark" / "smoke.yaml"
-BUSY = "import time\nwhile True:\n    t = time.time()\n    while time.time() - t < 0.05: pass\n" \
-       "    time.sleep(0.03)\n"
-CHILD = """
-import sys
-import ualpr.reproducibility as r
-if sys.argv[1] == "baseline":
-    r.warm_up_vector_math = lambda: None
-from ualpr.cli import main
-sys.exit(main(sys.argv[2:]))
+TRIAL = """
+import sys, torch
+if sys.argv[1] == "warm-up":
+    from ualpr.reproducibility import prepare_cpu_math
+    prepare_cpu_math()
+g = torch.Generator().manual_seed(0)
+a = torch.randn(4000, 64, generator=g)
+for _ in range(3):
+    (a.t() @ a).relu_()
+x = torch.rand(285504, generator=g) * 3 + 1e-3
+err = (x.clone().log_().double() - x.double().log()).abs().max().item()
+print(err)
 """
 
 
-def standard_only_config(folder: Path) -> Path:
-    """The smoke benchmark reduced to Standard, with absolute paths."""
-    cfg = yaml.safe_load(SMOKE.read_text())
-    cfg["data"]["worlds"] = str((SMOKE.parent / cfg["data"]["worlds"]).resolve())
-    cfg["network"] = str((SMOKE.parent / cfg["network"]).resolve())
-    cfg["methods"] = {"standard": {}}
-    cfg["runtime"] = {"database": 20, "queries": 1, "rounds": 1}
-    for key in ("ablation", "architectures"):
-        cfg.pop(key, None)
-    path = folder / "standard_only.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    return path
-
-
-def weights_hash(model: Path) -> str:
-    state = torch.load(model, weights_only=True)
-    h = hashlib.sha1()
-    for name in sorted(state):
-        h.update(name.encode())
-        h.update(state[name].contiguous().numpy().tobytes())
-    return h.hexdigest()[:12]
-
-
-def trial(variant: str, config: Path, out: Path) -> str:
-    subprocess.run([sys.executable, "-c", CHILD, variant, "benchmark", "--config", str(config),
-                    "--out", str(out), "-q"], check=True, capture_output=True, text=True)
-    return weights_hash(out / "runs" / "smoke_town" / "standard" / "model.pt")
+def wave(variant: str, parallel: int) -> list[float]:
+    procs = [subprocess.Popen([sys.executable, "-c", TRIAL, variant], stdout=subprocess.PIPE,
+                              text=True) for _ in range(parallel)]
+    return [float(p.communicate()[0]) for p in procs]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--trials", type=int, default=8, help="trials per variant")
-    parser.add_argument("--no-load", action="store_true", help="no busy process beside")
+    parser.add_argument("--waves", type=int, default=15, help="waves per variant")
+    parser.add_argument("--parallel", type=int, default=3, help="processes per wave")
     args = parser.parse_args()
-    results: dict[str, list[str]] = {"warm-up": [], "baseline": []}
-    with tempfile.TemporaryDirectory() as tmp:
-        config = standard_only_config(Path(tmp))
-        busy = None if args.no_load else subprocess.Popen([sys.executable, "-c", BUSY])
-        try:
-            for i in range(args.trials):
-                for variant in results:
-                    results[variant].append(trial(variant, config, Path(tmp) / f"{variant}{i}"))
-                    print(f"trial {i + 1}/{args.trials} {variant:8s} {results[variant][-1]}",
-                          flush=True)
-        finally:
-            if busy is not None:
-                busy.kill()
-    common = Counter(h for hs in results.values() for h in hs).most_common(1)[0][0]
-    differing = {v: sum(h != common for h in hs) for v, hs in results.items()}
-    for variant, hs in results.items():
-        print(f"{variant:8s}: {differing[variant]} of {len(hs)} trials trained another network "
-              f"({len(set(hs))} distinct results)")
-    print(json.dumps({"trials": args.trials, "load": not args.no_load,
-                      "differing_warm_up": differing["warm-up"],
-                      "differing_baseline": differing["baseline"]}))
+    errors: dict[str, list[float]] = {"warm-up": [], "baseline": []}
+    for i in range(args.waves):
+        for variant in errors:
+            errors[variant] += wave(variant, args.parallel)
+        bad = {v: sum(e > 1e-5 for e in errs) for v, errs in errors.items()}
+        print(f"wave {i + 1}/{args.waves}: low-accuracy first logs so far {bad}", flush=True)
+    for variant, errs in errors.items():
+        print(f"{variant:8s}: {sum(e > 1e-5 for e in errs)} of {len(errs)} fresh processes "
+              f"computed their first log at low accuracy (worst error {max(errs):.1e})")
+    print(json.dumps({"processes": len(errors["warm-up"]),
+                      "bad_warm_up": sum(e > 1e-5 for e in errors["warm-up"]),
+                      "bad_baseline": sum(e > 1e-5 for e in errors["baseline"]),
+                      "worst_error_warm_up": max(errors["warm-up"]),
+                      "worst_error_baseline": max(errors["baseline"])}))
 
 
 if __name__ == "__main__":
