@@ -137,15 +137,16 @@ def _architectures(runner: BenchmarkRunner, results: dict, architectures: dict,
         for network, by_method in networks.items():
             if "standard" not in by_method or "ensemble" not in by_method:
                 continue
+            def value(method: str, ts: str, key: str, by_method=by_method) -> float:
+                v = by_method[method][ts][key]  # None: undefined (AuROC without errors)
+                return math.nan if v is None else float(v)
+
             for key, label in (("recall@1", "R@1"), ("auroc", "AuROC")):
                 gains[label][network] = {
-                    ts: by_method["ensemble"][ts][key] - by_method["standard"][ts][key]
-                    for ts in names}
-            rows += [[train_set, network, ts,
-                      float(by_method["standard"][ts]["recall@1"]),
-                      float(by_method["ensemble"][ts]["recall@1"]),
-                      float(by_method["standard"][ts]["auroc"]),
-                      float(by_method["ensemble"][ts]["auroc"])] for ts in names]
+                    ts: value("ensemble", ts, key) - value("standard", ts, key) for ts in names}
+            rows += [[train_set, network, ts, value("standard", ts, "recall@1"),
+                      value("ensemble", ts, "recall@1"), value("standard", ts, "auroc"),
+                      value("ensemble", ts, "auroc")] for ts in names]
         path = runner.out / "figures" / f"architectures_{train_set}.png"
         figs.append((f"Ensembles minus Standard per network (the paper's Figure 4), trained on "
                      f"{train_set}", figures.architecture_ablation(gains, path)))
