@@ -7,7 +7,7 @@ Two hazards, both in the MKL that PyTorch's x86 builds link:
   call of each VML function picks its kernel; when that call runs on several threads at once,
   one thread can compute its whole chunk with a low-accuracy kernel. Here this hit GeM pooling's
   first `log` in a fresh process: half the batch's values off by up to 4e-5, a different
-  gradient, a different network after training, in about one run in ten on two busy cores.
+  gradient, a different network after training, in about one run in thirteen on two busy cores.
   Calling each function once on one element, before any parallel call, resolves the kernels.
 * **MKL adjusts its thread count at run time** until `torch.set_num_threads` turns that off
   (MKL_DYNAMIC; Intel's conditions for reproducible results require it off). A weight gradient
