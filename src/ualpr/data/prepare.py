@@ -31,6 +31,7 @@ import re
 import time
 from collections import Counter, OrderedDict
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -499,12 +500,20 @@ def _run_tasks(tasks: list[_Task], options: PrepareOptions, workers: int, progre
                 results.append(_process(task))
                 bar.update()
         else:
-            ctx = multiprocessing.get_context()
             chunk = max(1, min(16, len(tasks) // (4 * workers)))
-            with ctx.Pool(workers, initializer=_init_worker, initargs=(options,)) as pool:
-                for res in pool.imap(_process, tasks, chunksize=chunk):
+            pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(),
+                                       initializer=_init_worker, initargs=(options,))
+            try:
+                for res in pool.map(_process, tasks, chunksize=chunk):
                     results.append(res)
                     bar.update()
+            except BaseException:
+                # Cancel what has not started and let running chunks end. (With
+                # multiprocessing.Pool, terminating after a worker's error could deadlock
+                # against its task feeder blocked on a full pipe; CI hung there once.)
+                pool.shutdown(wait=True, cancel_futures=True)
+                raise
+            pool.shutdown(wait=True)
     finally:
         bar.close()
         _CACHE.clear()
