@@ -61,6 +61,33 @@ def test_cross_run_outputs(pnv_dataset, tmp_path, capsys):
     assert config["arguments"]["descriptors"] == str(tmp_path / "d.npz")
 
 
+def test_intervals_are_written_printed_and_reproducible_from_the_table(pnv_dataset, tmp_path,
+                                                                       capsys):
+    ds = pnv_dataset
+    write_descriptors(tmp_path / "d.npz", ds.set.paths(), seed=3)
+    out = tmp_path / "out"
+    assert main(cross_args(ds, tmp_path / "d.npz", out, "--bootstrap", "400",
+                           "--bootstrap-seed", "5")) == 0
+    printed = capsys.readouterr().out
+    assert "95% CI" in printed and "paired bootstrap, 400 resamples" in printed
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["bootstrap_resamples"] == 400 and metrics["bootstrap_units"] == 18
+    for key in ("recall@1", "auroc", "auer", "auroc_similarity", "auer_similarity"):
+        lo, hi = metrics[f"{key}_ci"]
+        assert lo <= metrics[key] <= hi, key
+    # offline: the per-query table alone gives the same intervals
+    from ualpr.evaluation.bootstrap import BootstrapOptions, summary_intervals
+
+    again = summary_intervals(QueryTable.from_csv(out / "queries.csv"),
+                              BootstrapOptions(resamples=400, seed=5))
+    assert again["auroc_ci"] == pytest.approx(metrics["auroc_ci"])
+    assert again["recall@1_ci"] == pytest.approx(metrics["recall@1_ci"])
+    assert main(cross_args(ds, tmp_path / "d.npz", tmp_path / "none", "--bootstrap", "0")) == 0
+    assert "auroc_ci" not in json.loads((tmp_path / "none" / "metrics.json").read_text())
+    run_error(capsys, cross_args(ds, tmp_path / "d.npz", tmp_path / "x", "--block-seconds",
+                                 "-1"))
+
+
 def test_cross_run_without_submaps_on_disk(pnv_dataset, tmp_path):
     """Descriptors from another framework need no submaps: without --root nothing is read."""
     ds = pnv_dataset

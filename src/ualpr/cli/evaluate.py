@@ -33,6 +33,7 @@ from ualpr.data.sets import (
 )
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import DataFormatError, UalprError
+from ualpr.evaluation.bootstrap import BootstrapOptions, summary_intervals
 from ualpr.evaluation.protocols import Matcher, ProtocolOptions, summarize
 from ualpr.evaluation.table import QueryTable
 from ualpr.fileio import write_text_atomic
@@ -70,6 +71,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     proto.add_argument("--boundary", choices=("paper", "released"), default="paper",
                        help="in-session database: 'paper' (scans more than 90 s older) or "
                             "'released' (plus the released code's one boundary scan)")
+    ci = p.add_argument_group("confidence intervals (paired bootstrap over queries)")
+    ci.add_argument("--bootstrap", type=int, default=1000, metavar="N",
+                    help="bootstrap resamples for the 95%% intervals; 0: none (default 1000)")
+    ci.add_argument("--bootstrap-seed", type=int, default=0, metavar="S",
+                    help="seed of the resamples (default 0)")
+    ci.add_argument("--block-seconds", type=float, default=30.0, metavar="S",
+                    help="in-session: resample blocks of this many seconds of scans, since "
+                         "neighbouring scans are correlated (default 30)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     from ualpr.methods.evaluate import add_method_arguments
 
@@ -85,10 +94,11 @@ def handler(args: argparse.Namespace) -> int:
     if args.descriptors is None:
         raise UalprError("nothing to evaluate: give --descriptors D.npz or --method NAME --runs")
     protocol = protocol_options(args)
+    bootstrap = bootstrap_options(args)
     evaluation_set = load_set(args)
     embeddings, paths, matcher = descriptor_source(args.descriptors)(evaluation_set)
     table = protocol.run(evaluation_set, embeddings, paths, matcher)
-    summary = summarize(table)
+    summary = {**summarize(table), **summary_intervals(table, bootstrap)}
     write_outputs(args.out, table, summary, vars(args), evaluation_set)
     print_summary(evaluation_set, table, summary)
     return 0
@@ -230,9 +240,16 @@ def protocol_options(args: argparse.Namespace) -> ProtocolOptions:
     return ProtocolOptions(args.k, args.exclude_seconds, args.revisit_m, args.boundary)
 
 
+def bootstrap_options(args: argparse.Namespace) -> BootstrapOptions:
+    """The interval flags of the command line."""
+    return BootstrapOptions(args.bootstrap, args.bootstrap_seed, args.block_seconds)
+
+
 def _json_value(value: Any) -> Any:
     if isinstance(value, Path):
         return str(value)
+    if isinstance(value, (list, tuple)):
+        return [_json_value(v) for v in value]
     if isinstance(value, float) and math.isnan(value):
         return None  # undefined metric (e.g. AuROC without errors); JSON has no NaN
     if isinstance(value, (np.integer, np.floating)):
@@ -270,7 +287,23 @@ def print_summary(s: EvaluationSet, table: QueryTable, summary: dict) -> None:
         return "n/a" if value is None or (isinstance(value, float) and math.isnan(value)) \
             else f"{value:.2f}"
 
-    print(f"  {'metric':<14}{'native':>10}{'similarity':>12}")
+    def interval(key: str) -> str:
+        ci = summary.get(f"{key}_ci")
+        if ci is None:
+            return ""
+        return "[n/a]" if any(v is None or math.isnan(v) for v in ci) else \
+            f"[{ci[0]:.1f}, {ci[1]:.1f}]"
+
+    level = summary.get("confidence_level")
+    ci_head = f"{round(100 * level)}% CI" if level else ""
+    print(f"  {'metric':<14}{'native':>10}{ci_head:>15}{'similarity':>12}{ci_head:>15}")
     for key in _SHOWN:
         sim = summary.get(f"{key}_similarity")
-        print(f"  {key:<14}{cell(summary[key]):>10}{'' if sim is None else cell(sim):>12}")
+        sim_key = f"{key}_similarity"
+        print(f"  {key:<14}{cell(summary[key]):>10}{interval(key):>15}"
+              f"{'' if sim is None else cell(sim):>12}{interval(sim_key):>15}")
+    if level:
+        unit = (f"blocks of {summary['bootstrap_block_s']:g} s" if summary.get("bootstrap_block_s")
+                else "query submaps")
+        print(f"  intervals: paired bootstrap, {summary['bootstrap_resamples']} resamples of "
+              f"{summary['bootstrap_units']} {unit}")

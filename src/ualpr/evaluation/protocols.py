@@ -71,6 +71,12 @@ def _numpy(x: torch.Tensor) -> np.ndarray:
     return x.detach().cpu().numpy()
 
 
+def descriptor_l1(embeddings: Embeddings) -> np.ndarray:
+    """Per cloud, the L1 norm of its member-mean descriptor (the per-query table keeps it, so
+    that an uncertainty that is merely a function of the norm can be found)."""
+    return _numpy(embeddings.mean.double().mean(dim=0).abs().sum(dim=-1))
+
+
 def _first_true(hit: np.ndarray) -> np.ndarray:
     """Per row, the index of the first True column, -1 if none."""
     if hit.shape[1] == 0:
@@ -189,6 +195,7 @@ def evaluate_cross_run(
     db_xy = [np.array([[e.northing, e.easting] for e in run]).reshape(-1, 2) for run in s.database]
     db_paths = [np.array([e.path for e in run], dtype=str) for run in s.database]
     k_max = [_k_max(len(run), k) for run in s.database]
+    l1 = descriptor_l1(embeddings)
     if fast:
         all_runs = _AllRunsCosine(embeddings, db_rows, max(k_max))
     else:
@@ -206,6 +213,8 @@ def evaluate_cross_run(
             continue
         q_xy = np.array([[e.northing, e.easting] for e in queries])
         q_paths = np.array([e.path for e in queries], dtype=str)
+        q_times = np.array([e.timestamp for e in queries], np.float64)
+        q_l1 = l1[_numpy(q_rows[n])]
         empty = np.zeros(0, np.int64)
         lists = {m: [s.positives[n][i].get(m, empty) for i in range(len(queries))]
                  for m in runs if m != n}
@@ -242,7 +251,8 @@ def evaluate_cross_run(
                 top1_distance_m=np.hypot(*(db_xy[m][top1] - q_xy[evaluated]).T),
                 correct=hit[:, 0], has_true_match=np.ones(rows, bool),
                 first_correct_rank=_first_true(hit), uncertainty=unc,
-                uncertainty_similarity=unc_sim,
+                uncertainty_similarity=unc_sim, query_time_s=q_times[evaluated],
+                query_descriptor_l1=q_l1[evaluated],
             )
     return _table(s.name, "cross_run", cols)
 
@@ -382,7 +392,8 @@ def evaluate_insession(
         "num_database": [c], "top1_index": [order[top1]], "top1_path": [scan_paths[top1]],
         "top1_distance_m": [dist[:, 0]], "correct": [correct], "has_true_match": [revisit],
         "first_correct_rank": [_first_true(hit)], "uncertainty": [unc],
-        "uncertainty_similarity": [unc_sim],
+        "uncertainty_similarity": [unc_sim], "query_time_s": [times[queries]],
+        "query_descriptor_l1": [descriptor_l1(emb)[queries]],
     }
     return _table(s.name, "insession", cols)
 

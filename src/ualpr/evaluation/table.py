@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import csv
 import io
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +28,11 @@ class QueryTable:
     the 0-based rank of the first correct entry among the top K_max = max(25, Recall@1% K)
     retrieved, -1 if none; `uncertainty` is the method's native one, `uncertainty_similarity`
     minus the (mean) cosine similarity of the top-1 (the released code's score for every method).
+
+    Two columns serve the checks on a result rather than its metrics, and are NaN in tables
+    written before they existed: `query_time_s`, the query's timestamp in seconds (in-session
+    intervals resample blocks of time), and `query_descriptor_l1`, the L1 norm of the query's
+    (member-mean) descriptor (an uncertainty that is only a function of it is degenerate).
     """
 
     set_name: np.ndarray
@@ -46,12 +51,17 @@ class QueryTable:
     uncertainty: np.ndarray
     uncertainty_similarity: np.ndarray
     error_type: np.ndarray
+    query_time_s: np.ndarray | None = field(default=None)
+    query_descriptor_l1: np.ndarray | None = field(default=None)
 
     def __post_init__(self) -> None:
         n = None
         for f in fields(self):
             kind = _KINDS[f.name]
-            value = np.asarray(getattr(self, f.name))
+            value = getattr(self, f.name)
+            if value is None:  # an optional column not given: NaN for every row
+                value = np.full(len(np.asarray(self.correct).reshape(-1)), np.nan)
+            value = np.asarray(value)
             if value.ndim == 0:
                 value = value.reshape(1)
             if kind == "str":
@@ -117,11 +127,13 @@ class QueryTable:
         if not rows:
             raise DataFormatError(f"{path}: empty file, expected a header")
         header, body = rows[0], [r for r in rows[1:] if r]
-        missing = [c for c in cls.columns() if c not in header]
+        missing = [c for c in cls.columns() if c not in header and c not in _OPTIONAL]
         if missing:
             raise DataFormatError(f"{path}: missing column(s) {', '.join(missing)}")
         data = {}
         for name in cls.columns():
+            if name not in header:
+                continue  # an optional column of a table written before it existed
             j = header.index(name)
             kind = _KINDS[name]
             try:
@@ -148,8 +160,9 @@ _KINDS = {
     "query_index": "int", "query_path": "str", "num_database": "int", "top1_index": "int",
     "top1_path": "str", "top1_distance_m": "float", "correct": "bool", "has_true_match": "bool",
     "first_correct_rank": "int", "uncertainty": "float", "uncertainty_similarity": "float",
-    "error_type": "str",
+    "error_type": "str", "query_time_s": "float", "query_descriptor_l1": "float",
 }
+_OPTIONAL = {"query_time_s", "query_descriptor_l1"}
 _DTYPES = {"str": np.str_, "int": np.int64, "float": np.float64, "bool": bool}
 _BOOLS = {"true": True, "false": False, "1": True, "0": False}
 

@@ -20,6 +20,7 @@ from typing import Any
 from ualpr.data.sets import CrossRunSet, InSessionSet, load_cross_run_set, load_insession_set
 from ualpr.embeddings import Embeddings
 from ualpr.errors import UalprError
+from ualpr.evaluation.bootstrap import BootstrapOptions
 from ualpr.evaluation.protocols import ProtocolOptions
 from ualpr.fileio import write_text_atomic
 from ualpr.methods import load_method_config
@@ -86,15 +87,17 @@ def method_source(
 
 def _evaluate_one(s: EvaluationSet, method: Method, cache: Path | None, out: Path,
                   protocol: ProtocolOptions, arguments: Mapping[str, Any],
-                  show: bool = False) -> dict[str, Any]:
+                  show: bool = False, bootstrap: BootstrapOptions = BootstrapOptions(),
+                  ) -> dict[str, Any]:
     """Embed, run the set's protocol, write `ualpr evaluate`'s three outputs into `out`;
     the metrics. `arguments` is what `config.json` records as the command's arguments."""
     from ualpr.cli.evaluate import print_summary, write_outputs
+    from ualpr.evaluation.bootstrap import summary_intervals
     from ualpr.evaluation.protocols import summarize
 
     emb, paths, matcher = method_source(method, cache)(s)
     table = protocol.run(s, emb, paths, matcher)
-    summary = summarize(table)
+    summary = {**summarize(table), **summary_intervals(table, bootstrap)}
     write_outputs(out, table, summary, arguments, s)
     if show:
         print_summary(s, table, summary)
@@ -112,16 +115,18 @@ def _record(protocol: ProtocolOptions, **arguments: Any) -> dict[str, Any]:
 
 def evaluate_method_on_sets(
     method: Method, sets: Sequence[EvaluationSet], out: str | Path, *,
-    cache_dir: str | Path | None = None, **protocol: Any,
+    cache_dir: str | Path | None = None, bootstrap: BootstrapOptions = BootstrapOptions(),
+    **protocol: Any,
 ) -> dict[str, dict[str, Any]]:
     """Evaluate a built method on each set; writes `out/<set>/{metrics.json, queries.csv,
     config.json}` and returns {set name: metrics}. `protocol`: k, exclude_seconds, revisit_m,
-    boundary, as for `ualpr evaluate` (`ProtocolOptions`)."""
+    boundary, as for `ualpr evaluate` (`ProtocolOptions`); `bootstrap`: the intervals."""
     out = Path(out)
     options = ProtocolOptions(**protocol)
-    arguments = _record(options, method=method.name, out=str(out))
+    arguments = _record(options, method=method.name, out=str(out), **asdict(bootstrap))
     cache = Path(cache_dir) if cache_dir else out / "descriptor_cache"
-    return {s.name: _evaluate_one(s, method, cache, out / s.name, options, arguments)
+    return {s.name: _evaluate_one(s, method, cache, out / s.name, options, arguments,
+                                  bootstrap=bootstrap)
             for s in sets}
 
 
@@ -138,6 +143,7 @@ def evaluate_method_on_folder(
     boundary: str = "paper",
     cache_dir: str | Path | None = None,
     device: str = "cpu",
+    bootstrap: BootstrapOptions = BootstrapOptions(),
 ) -> dict[str, dict[str, Any]]:
     """Evaluate method `method_spec` (name or YAML) from its runs on every set in `data`.
 
@@ -147,7 +153,7 @@ def evaluate_method_on_folder(
     protocol = ProtocolOptions(k, exclude_seconds, revisit_m, boundary)  # type: ignore[arg-type]
     return _run_on_folder(str(method_spec), [Path(r) for r in runs], Path(data), Path(out),
                           list(sets) if sets else None, protocol,
-                          Path(cache_dir) if cache_dir else None, device)
+                          Path(cache_dir) if cache_dir else None, device, bootstrap=bootstrap)
 
 
 def _load_method(spec: str, runs: Sequence[Path], device: str) -> Method:
@@ -159,13 +165,15 @@ def _load_method(spec: str, runs: Sequence[Path], device: str) -> Method:
 
 def _run_on_folder(spec: str, runs: list[Path], data: Path, out: Path, sets: list[str] | None,
                    protocol: ProtocolOptions, cache: Path | None, device: str,
-                   show: bool = False) -> dict[str, dict[str, Any]]:
+                   show: bool = False, bootstrap: BootstrapOptions = BootstrapOptions(),
+                   ) -> dict[str, dict[str, Any]]:
     method = _load_method(spec, runs, device)
     arguments = _record(protocol, method=spec, runs=runs, data=str(data), sets=sets,
                         out=str(out), cache=None if cache is None else str(cache),
-                        method_device=device)
+                        method_device=device, **asdict(bootstrap))
     cache = cache or out / "descriptor_cache"
-    results = {s.name: _evaluate_one(s, method, cache, out / s.name, protocol, arguments, show)
+    results = {s.name: _evaluate_one(s, method, cache, out / s.name, protocol, arguments, show,
+                                     bootstrap)
                for s in find_benchmark_sets(data, sets)}
     record = {"method": spec, "runs": [str(Path(r).resolve()) for r in runs],
               "sets": results}
@@ -175,19 +183,20 @@ def _run_on_folder(spec: str, runs: list[Path], data: Path, out: Path, sets: lis
 
 def run_evaluate_command(args: argparse.Namespace) -> int:
     """The handler of `ualpr evaluate --method ...` (sets from --data, or from the pickles)."""
-    from ualpr.cli.evaluate import load_set, protocol_options
+    from ualpr.cli.evaluate import bootstrap_options, load_set, protocol_options
 
     protocol = protocol_options(args)
+    bootstrap = bootstrap_options(args)
     if args.descriptors is not None:
         raise UalprError("give either --descriptors or --method, not both")
     runs = list(args.runs or [])
     if args.data is not None:
         _run_on_folder(str(args.method), runs, args.data, Path(args.out), args.sets, protocol,
-                       args.cache, args.method_device, show=True)
+                       args.cache, args.method_device, show=True, bootstrap=bootstrap)
         return 0
     s = load_set(args)
     method = _load_method(str(args.method), runs, args.method_device)
     arguments = {k: v for k, v in vars(args).items() if k != "func"}
     _evaluate_one(s, method, args.cache or Path(args.out) / "descriptor_cache", Path(args.out),
-                  protocol, _record(protocol, **arguments), show=True)
+                  protocol, _record(protocol, **arguments), show=True, bootstrap=bootstrap)
     return 0
