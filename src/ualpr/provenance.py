@@ -17,11 +17,15 @@ import ualpr
 
 @lru_cache(maxsize=1)
 def code_hash() -> str:
-    """A 16-hex-digit hash of every `.py` file of the installed `ualpr` package (paths and
-    bytes, in sorted order). Computed once per process (the package does not change under it)."""
-    root = Path(ualpr.__file__).resolve().parent
+    """A 16-hex-digit hash of every `.py` file of the installed `ualpr` package. Computed once
+    per process (the package does not change under a running process)."""
+    return tree_hash(Path(ualpr.__file__).resolve().parent)
+
+
+def tree_hash(root: Path) -> str:
+    """A hash of the `.py` files under `root`: their relative paths and bytes, sorted."""
     h = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
+    for path in sorted(Path(root).rglob("*.py")):
         h.update(path.relative_to(root).as_posix().encode())
         h.update(b"\0")
         h.update(path.read_bytes())

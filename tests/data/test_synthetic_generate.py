@@ -105,7 +105,7 @@ def test_insession_has_revisits_and_no_match_queries(small: Path) -> None:
     assert revisit.sum() >= 3 and (query & ~revisit).sum() >= 3
     pts = read_mulran_npy(s.root / s.scans[0].path)
     assert pts.shape == (4096, 4)
-    assert np.abs(pts[:, :3]).max() <= 0.026  # 25 m crop in km, centred
+    assert np.abs(pts[:, :3]).max() <= 0.050  # 25 m crop in km, centred on the centroid
     assert pts[:, 3].min() >= 0 and pts[:, 3].max() <= 1
     assert s.scans[0].path.startswith("t_oldtown_02/Ouster/")
     t = load_training_set(small / "training_queries_t_oldtown_insession.pickle")
@@ -234,3 +234,35 @@ def test_environments_differ_but_places_are_not_trivial(four: Path) -> None:
                     hits += best in set(pos.tolist())
         recalls.append(hits / total)
     assert max(recalls) < 0.95 and np.mean(recalls) < 0.85, recalls
+
+
+@pytest.mark.parametrize("share", [0.0, 0.5, 1.0])
+def test_revisits_drive_whole_earlier_stretches_with_the_configured_reverse_share(share):
+    from ualpr.data.synthetic import trajectories as traj
+    from ualpr.data.synthetic.styles import build_world
+
+    world = build_world("w", "oldtown", np.random.SeedSequence(1), (800.0, 800.0))
+    # revisits apart, so that each is one run of 'revisit' edges
+    pattern = ["new", "new", "revisit", "new", "revisit", "new", "revisit", "new", "revisit"]
+    rng = np.random.default_rng(5)
+    seq, kinds = traj.insession_route(world.roads, rng, pattern, 450.0, reverse_share=share)
+    assert len(kinds) == len(seq) - 1
+    # split the sequence into stretches of one kind; 'new' ones are the revisit targets
+    parts, current = [], [seq[0]]
+    for node, kind, prev in zip(seq[1:], kinds, [None, *kinds[:-1]]):
+        if kind != prev and prev is not None:
+            parts.append((prev, current))
+            current = [current[-1]]
+        current.append(node)
+    parts.append((kinds[-1], current))
+    new = [nodes for kind, nodes in parts if kind == "new"]
+    revisits = [nodes for kind, nodes in parts if kind == "revisit"]
+    assert len(revisits) == 4
+    directions = []
+    for nodes in revisits:
+        edges = list(zip(nodes[:-1], nodes[1:]))
+        target = next(n for n in new if set(edges) <= set(zip(n[:-1], n[1:]))
+                      or set(edges) <= set(zip(n[1:], n[:-1])))
+        same = set(edges) <= set(zip(target[:-1], target[1:]))
+        directions.append("same" if same else "reverse")
+    assert directions.count("reverse") == round(share * 4)

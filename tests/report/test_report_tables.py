@@ -1,6 +1,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from ualpr.report.document import Report, write_report
 from ualpr.report.figures import error_rejection_curves, rejection_map
@@ -11,6 +12,7 @@ from ualpr.report.tables import (
     main_table,
     runtime_table,
     to_csv,
+    to_html,
     to_latex,
     to_markdown,
 )
@@ -37,7 +39,7 @@ def test_main_table_averages_bold_and_novel_marks():
     row = t.rows[0]  # trained on a, standard
     by = {(c.train_env, c.method, c.test_set): c.metrics for c in cells}
     r1 = [by[("a", "standard", ts)]["recall@1"] for ts in ("a", "b", "c_loop")]
-    assert math.isclose(row[2 + 9], sum(r1) / 3)  # average R@1 column
+    assert math.isclose(row[2 + 9].value, sum(r1) / 3)  # average R@1 column
     # bold: per column within the training block, higher R@1 / lower AuER is better
     for col, key, better in ((2, "recall@1", max), (4, "auer", min)):
         vals = {m: by[("a", m, "a")][key] for m in ("standard", "ensemble")}
@@ -47,7 +49,7 @@ def test_main_table_averages_bold_and_novel_marks():
     # novel cells: trained on a, tested on b → marked; tested on a → not
     assert (0, 5) in t.marked and (0, 2) not in t.marked
     sim = main_table(cells, ["a", "b", "c_loop"], suffix="_similarity")
-    assert sim.rows[0][3] == by[("a", "standard", "a")]["auroc_similarity"]
+    assert sim.rows[0][3].value == by[("a", "standard", "a")]["auroc_similarity"]
     md, tex, csv = to_markdown(t), to_latex(t), to_csv(t)
     assert "**" in md and "†" in md and r"\textbf" in tex and csv.count("\n") == 5
 
@@ -59,7 +61,7 @@ def test_error_type_table_is_relative_to_standard():
     assert t.rows[0][1] == "standard" and t.rows[1][1] == "Δensemble"
     want = by[("a", "ensemble", "c_loop")]["auroc_no_match"] - by[("a", "standard", "c_loop")][
         "auroc_no_match"]
-    assert math.isclose(t.rows[1][4], want)
+    assert math.isclose(t.rows[1][4].value, want)
 
 
 def test_cost_benefit_table_shares_and_ratios():
@@ -73,7 +75,7 @@ def test_cost_benefit_table_shares_and_ratios():
                {"method": "ensemble5", "name": "ensemble", "ms_per_query": 70.0},
                {"method": "distilled5", "name": "distilled", "ms_per_query": 24.0}]
     t = cost_benefit_table(cells, runtime)
-    rows = {r[1]: r[2:] for r in t.rows}
+    rows = {r[1]: [getattr(v, "value", v) for v in r[2:]] for r in t.rows}
     assert rows["standard"] == [72.0, 0.0, 0.0, 20.0, 1.0]
     assert rows["ensemble5"] == [76.0, 4.0, 100.0, 70.0, 3.5]
     auroc, gain, share, ms, ratio = rows["distilled5"]
@@ -97,3 +99,67 @@ def test_write_report_embeds_figures(tmp_path):
     assert html.count("data:image/png;base64,") == 2
     assert (tmp_path / "tables" / "table1.tex").exists()
     assert "figures/er.png" in out["markdown"].read_text()
+
+
+def _replicated_cells(shift: float):
+    """Two methods on two sets whose bootstrap replicates differ by `shift` (paired)."""
+    rng = np.random.default_rng(1)
+    cells = []
+    for ts in ("x", "y"):
+        noise = {k: rng.normal(0, 2.0, 500) for k in ("recall@1", "auroc", "auer")}
+        for method, delta in (("standard", 0.0), ("ensemble", shift)):
+            point = {"recall@1": 60.0 + delta, "auroc": 70.0 + delta, "auer": 30.0 - delta}
+            reps = {k: point[k] + noise[k] + rng.normal(0, 0.1, 500) for k in point}
+            cells.append(CellResult("a", method, ts, ts == "y", point, reps))
+    return cells
+
+
+def test_intervals_and_verdicts_in_every_renderer():
+    t = main_table(_replicated_cells(5.0), ["x", "y"])
+    standard, ensemble = t.rows
+    # the cell's interval is the percentile interval of its replicates
+    cell = ensemble[2]
+    assert cell.lo < cell.value < cell.hi and 3 < cell.hi - cell.lo < 12
+    # paired: the difference interval is narrow, so every metric separates from Standard,
+    # AuER by being lower
+    assert all(e.verdict == +1 for e in ensemble[2:]) and all(e.verdict == 0 for e in standard[2:])
+    assert 4.5 < ensemble[2].diff_lo < 5.0 < ensemble[2].diff_hi < 5.5
+    # the average column resamples within every set, then averages: narrower than one set's
+    avg = ensemble[2 + 6]
+    assert avg.value == pytest.approx(65.0) and avg.hi - avg.lo < (cell.hi - cell.lo)
+    md, tex, csv_text, html = to_markdown(t), to_latex(t, "t1"), to_csv(t), to_html(t)
+    assert "▲" in md and "[" in md and "paired-bootstrap" in md
+    assert r"\blacktriangle" in tex and r"\toprule" in tex and r"\label{tab:t1}" in tex
+    assert "Table I:" not in tex.split("caption", 1)[1].split("\n")[0]
+    header = csv_text.splitlines()[0].split(",")
+    assert header[2:7] == ["x R@1", "x R@1_lo", "x R@1_hi", "x R@1_diff_lo", "x R@1_diff_hi"]
+    assert "class='better'" in html and "class='scroll'" in html
+    undecided = main_table(_replicated_cells(0.0), ["x", "y"])
+    assert all(e.verdict == 0 for e in undecided.rows[1][2:])
+
+
+def test_cost_benefit_share_needs_a_significant_reference_gain():
+    def with_gain(shift: float):
+        cells = _replicated_cells(shift)
+        runtime = [{"method": "standard", "name": "standard", "ms_per_query": 20.0},
+                   {"method": "ensemble5", "name": "ensemble", "ms_per_query": 70.0}]
+        return {r[1]: r[2:] for r in cost_benefit_table(cells, runtime).rows}
+
+    rows = with_gain(5.0)
+    auroc, gain, share = rows["ensemble5"][:3]
+    assert gain.value == pytest.approx(5.0) and gain.verdict == +1 and gain.lo > 4
+    assert share.value == pytest.approx(100.0)
+    rows = with_gain(0.0)  # a reference gain that may be zero: no share
+    assert math.isnan(rows["ensemble5"][2])
+    assert "–" in to_markdown(cost_benefit_table(_replicated_cells(0.0), [
+        {"method": "standard", "name": "standard", "ms_per_query": 20.0}]))
+
+
+def test_error_type_differences_are_not_bolded_when_nothing_improves():
+    cells = []
+    for method in ("standard", "ppe"):
+        m = dict.fromkeys(("auroc_incorrect_match", "auer_incorrect_match", "auroc_no_match",
+                           "auer_no_match"), 50.0)
+        cells.append(CellResult("a", method, "loop", False, m))
+    t = error_type_table(cells, ["loop"])
+    assert t.rows[1][2].value == 0.0 and not t.bold

@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ualpr.configfile import read_yaml, validate
 from ualpr.errors import ConfigError
+from ualpr.evaluation.bootstrap import BootstrapOptions
 
 
 class _Strict(BaseModel):
@@ -59,6 +60,18 @@ class RuntimeSection(_Strict):
     rounds: int = Field(3, ge=1)
 
 
+class IntervalsSection(_Strict):
+    """The paired bootstrap of every table cell (`ualpr.evaluation.bootstrap`)."""
+
+    resamples: int = Field(1000, ge=0, description="0: no intervals")
+    seed: int = Field(0, description="seed of the resamples (not of training)")
+    block_s: float = Field(30.0, gt=0, description="in-session resampling blocks, seconds")
+    level: float = Field(0.95, gt=0, lt=1)
+
+    def options(self) -> BootstrapOptions:
+        return BootstrapOptions(self.resamples, self.seed, self.block_s, self.level)
+
+
 class BenchmarkConfig(_Strict):
     name: str
     description: str = ""
@@ -74,6 +87,7 @@ class BenchmarkConfig(_Strict):
     ablation: AblationSection = Field(default_factory=AblationSection)
     architectures: ArchitecturesSection | None = None
     runtime: RuntimeSection = Field(default_factory=RuntimeSection)
+    intervals: IntervalsSection = Field(default_factory=IntervalsSection)
     workers: int = Field(2, ge=1, description="processes for world generation")
 
     # Set by `load_benchmark_config`: the folder relative paths start from.

@@ -13,14 +13,21 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ualpr.benchmark.cells import load_cells, read_query_table, set_summaries
+from ualpr.benchmark.results import results_document, write_results
 from ualpr.data.sets import CrossRunSet, InSessionSet
 from ualpr.evaluation.metrics import error_rejection_curve
 from ualpr.evaluation.table import QueryTable
+from ualpr.provenance import code_hash
 from ualpr.report import figures
 from ualpr.report.document import Report, environment_info, machine_name, write_report
 from ualpr.report.tables import (
+    TABLE1_METRICS,
+    CellIndex,
     CellResult,
     cost_benefit_table,
+    degeneracy_table,
+    difference_table,
     error_type_table,
     main_table,
     runtime_table,
@@ -30,24 +37,55 @@ if TYPE_CHECKING:
     from ualpr.benchmark.runner import BenchmarkRunner
 
 RECALL_KS = range(1, 26)
+BASELINE = "standard"
 
 
-def _cells(runner: BenchmarkRunner, results: dict) -> list[CellResult]:
-    cells = []
-    for train_set, by_method in results.items():
-        train_env = runner.environment_of(train_set)
-        for method, by_set in by_method.items():
-            for test_set, metrics in by_set.items():
-                novel = runner.environment_of(test_set) != train_env
-                clean = {k: (math.nan if v is None else v) for k, v in metrics.items()
-                         if isinstance(v, (int, float)) or v is None}
-                cells.append(CellResult(train_set, method, test_set, novel, clean))
-    return cells
+def _cells(runner: BenchmarkRunner, results: dict, sets: list,
+           ) -> tuple[list[CellResult], dict[tuple[str, str, str], dict]]:
+    """Every (training set, method, test set) cell with its paired bootstrap replicates, and
+    the degeneracy checks."""
+    def novel(train_set: str, test_set: str) -> bool:
+        return runner.environment_of(test_set) != runner.environment_of(train_set)
+
+    methods = {train: list(by_method) for train, by_method in results.items()}
+    return load_cells(runner.out, methods, [s.name for s in sets], novel,
+                      runner.cfg.intervals.options(), BASELINE)
+
+
+def _set_summaries(runner: BenchmarkRunner, results: dict, sets: list) -> dict[str, dict]:
+    train_set = next(iter(results))
+    method = BASELINE if BASELINE in results[train_set] else next(iter(results[train_set]))
+    return set_summaries(runner.out, train_set, method, [s.name for s in sets])
+
+
+def _verdicts(cells: list[CellResult], names: list[str], level: float,
+              reference: str = "ensemble") -> list[str]:
+    """Sentences for the report's introduction: does the benchmark separate the reference
+    ensemble from the baseline on the average AuROC, R@1 and AuER?"""
+    index = CellIndex(cells)
+    if BASELINE not in index.methods or reference not in index.methods:
+        return []
+    lines = []
+    for env in index.train_envs:
+        parts = []
+        for key, label, direction in TABLE1_METRICS:
+            value = (index.average(env, reference, names, key)
+                     - index.average(env, BASELINE, names, key))
+            diff = index.average_cell(env, reference, names, key, direction, BASELINE, level)
+            if not math.isfinite(diff.diff_lo):
+                parts.append(f"{label} {value:+.1f} (no interval)")
+                continue
+            verdict = {1: "better", -1: "worse", 0: "not separated"}[diff.verdict]
+            parts.append(f"{label} {value:+.1f} [{diff.diff_lo:+.1f}, {diff.diff_hi:+.1f}]: "
+                         f"{verdict}")
+        lines.append(f"Trained on {env}, {reference} minus {BASELINE} on the average over the "
+                     f"test sets (95% paired-bootstrap interval of the difference): "
+                     + "; ".join(parts) + ".")
+    return lines
 
 
 def _table(runner: BenchmarkRunner, train_set: str, method: str, test_set: str) -> QueryTable:
-    return QueryTable.from_csv(runner.out / "results" / train_set / method / test_set
-                               / "queries.csv")
+    return read_query_table(runner.out, train_set, method, test_set)
 
 
 def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict) -> list:
@@ -159,19 +197,22 @@ def _architectures(runner: BenchmarkRunner, results: dict, architectures: dict,
 def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet],
                  results: dict, ablation: dict, runtime: list[dict],
                  architectures: dict | None = None) -> Path:
-    cells = _cells(runner, results)
+    cells, checks = _cells(runner, results, sets)
+    level = runner.cfg.intervals.level
     names = [s.name for s in sets]
     insession = [s.name for s in sets if isinstance(s, InSessionSet)]
-    tables = [("table1_native", main_table(cells, names)),
+    tables = [("table1_native", main_table(cells, names, level=level)),
               ("table1_similarity", main_table(
-                  cells, names, suffix="_similarity",
-                  title="Table I (similarity-based uncertainty, as the released code scores "
-                        "every method)"))]
+                  cells, names, suffix="_similarity", level=level,
+                  title="Table I bis: similarity-based uncertainty, as the released code scores "
+                        "every method")),
+              ("differences", difference_table(cells, names, level=level))]
     if insession:
-        tables.append(("table2_error_types", error_type_table(cells, insession)))
+        tables.append(("table2_error_types", error_type_table(cells, insession, level=level)))
+    tables.append(("degeneracy", degeneracy_table(checks, names)))
     if runtime:
         tables.append(("table3_runtime", runtime_table(runtime, machine_name())))
-        tables.append(("cost_benefit", cost_benefit_table(cells, runtime)))
+        tables.append(("cost_benefit", cost_benefit_table(cells, runtime, level=level)))
     if ablation:
         from ualpr.report.tables import Table
 
@@ -198,7 +239,16 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
             path = runner.data_dir / p  # relative to the data folder (absolute stays absolute)
             if path.exists():
                 figs.append((f"Generated world: {path.stem}", path))
+    runtime_ms = {row.get("name", row["method"]): float(row["ms_per_query"])
+                  for row in runtime}
+    doc = results_document(cells, names, code=code_hash(), name=runner.cfg.name,
+                           seed=runner.cfg.seed, bootstrap=runner.cfg.intervals.options(),
+                           baseline=BASELINE, checks=checks,
+                           sets=_set_summaries(runner, results, sets), runtime_ms=runtime_ms)
+    write_results(runner.out / "results.json", doc)
+    flagged = sorted({f"{m} ({ts})" for (_, m, ts), c in checks.items() if c.get("degenerate")})
     provenance = {
+        "code": code_hash(),
         "environment": environment_info(),
         "config": runner.cfg.model_dump(mode="json"),
         "seed": runner.cfg.seed,
@@ -213,7 +263,18 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
         "comparison, the similarity-based score the released code used for every method. "
         "AuER is the exact, tie-aware area; metrics.json also holds the released code's "
         "101-percentile variant (auer_released). Standard is the ensemble's member 0 and the "
-        "PPE / STUN teacher."
+        "PPE / STUN teacher.\n\n"
+        "Every cell carries a 95% paired-bootstrap interval over queries "
+        f"({runner.cfg.intervals.resamples} resamples; cross-run: query submaps with all their "
+        f"database runs; in-session: blocks of {runner.cfg.intervals.block_s:g} s of scans), and "
+        f"▲ / ▼ where the interval of the difference to {BASELINE} excludes 0. "
+        f"Results: results.json (code {code_hash()})."
     )
+    verdicts = _verdicts(cells, names, level)
+    if verdicts:
+        intro += "\n\n" + "\n\n".join(verdicts)
+    intro += ("\n\nDegeneracy check of the native uncertainties (constant, or a near-monotone "
+              "function of the descriptor's norm): " + (
+                  "flagged " + ", ".join(flagged) + "." if flagged else "no method flagged."))
     report = Report(f"ualpr benchmark: {runner.cfg.name}", intro, tables, figs, provenance)
     return write_report(report, runner.out)["markdown"]

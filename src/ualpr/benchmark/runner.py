@@ -216,11 +216,13 @@ class BenchmarkRunner:
         options, _ = _method_config(self.cfg, method)
         out = self.out / "results" / train_set / label
         inputs = {"train": train_key, "runs": [str(r) for r in runs], "options": options,
-                  "sets": {s.name: self._set_digest(s) for s in sets}}
+                  "sets": {s.name: self._set_digest(s) for s in sets},
+                  "intervals": self.cfg.intervals.model_dump()}
 
         def run() -> dict:
             m = method_class(method).from_runs(runs, options, device=_device(self.cfg.device))
-            evaluate_method_on_sets(m, sets, out, cache_dir=self.out / "cache")
+            evaluate_method_on_sets(m, sets, out, cache_dir=self.out / "cache",
+                                    bootstrap=self.cfg.intervals.options())
             return {}
 
         self.steps.run(f"eval/{train_set}/{label}", inputs, run, self.log)

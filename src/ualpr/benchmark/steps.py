@@ -1,6 +1,8 @@
 """Resumable steps: each step's outputs are valid only for the inputs that made them.
 
-A step is keyed by a hash of its inputs (config, data, code version). Its outputs are written
+A step is keyed by a hash of its inputs (config, data) and of ualpr's source code
+(`ualpr.provenance.code_hash`), so a re-run after a code change redoes the work instead of
+skipping it over results the new code might not give. Its outputs are written
 under temporary names and renamed; a marker holding the key is written last, so a run killed at
 any point either finds a step done with the same key (and skips it) or redoes it from scratch.
 """
@@ -15,8 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import ualpr
 from ualpr.fileio import write_text_atomic
+from ualpr.provenance import code_hash
 
 
 def stable_hash(obj: Any) -> str:
@@ -52,7 +54,7 @@ class StepStore:
         return self.root / (name.replace("/", "__") + ".json")
 
     def key(self, inputs: dict) -> str:
-        return stable_hash({"inputs": inputs, "ualpr": ualpr.__version__})
+        return stable_hash({"inputs": inputs, "code": code_hash()})
 
     def record(self, name: str) -> StepRecord | None:
         path = self._marker(name)
@@ -78,7 +80,7 @@ class StepStore:
         info = fn() or {}
         seconds = time.perf_counter() - start
         write_text_atomic(self._marker(name), json.dumps(
-            {"key": key, "seconds": seconds, "inputs": inputs, "info": info},
+            {"key": key, "code": code_hash(), "seconds": seconds, "inputs": inputs, "info": info},
             indent=2, default=str))
         return StepRecord(name, key, seconds, info)
 

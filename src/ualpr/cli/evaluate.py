@@ -37,6 +37,7 @@ from ualpr.evaluation.bootstrap import BootstrapOptions, summary_intervals
 from ualpr.evaluation.protocols import Matcher, ProtocolOptions, summarize
 from ualpr.evaluation.table import QueryTable
 from ualpr.fileio import write_text_atomic
+from ualpr.provenance import code_hash
 
 EvaluationSet = CrossRunSet | InSessionSet
 
@@ -267,6 +268,7 @@ def write_outputs(out: Path, table: QueryTable, summary: dict, arguments: Mappin
     config = {
         "command": "evaluate",
         "ualpr_version": __version__,
+        "code": code_hash(),
         "arguments": {k: _json_value(v) for k, v in sorted(arguments.items()) if k != "func"},
     }
     table.to_csv(out / "queries.csv")

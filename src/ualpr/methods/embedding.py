@@ -6,9 +6,10 @@ Two things make an ensemble of 5 or 5 dropout passes cost less than 5 networks:
   building kernel maps (which voxel meets which under every kernel offset). Those depend on the
   cloud and the quantisation step, not on the weights, so members with the same
   `prepare_signature` get one `prepare(clouds)` per batch and each runs `forward_prepared(x)`.
-* **A descriptor cache.** Descriptors are stored per member checkpoint and set
-  (`<cache>/<checkpoint hash>/<set hash>.npz`), so re-evaluating a method, or evaluating a new
-  method that reuses a member (PPE and STUN start from a standard run), runs no network again.
+* **A descriptor cache.** Descriptors are stored per member checkpoint, set and ualpr code
+  (`<cache>/<checkpoint hash>/<set hash>-code<code hash>.npz`), so re-evaluating a method, or
+  evaluating a new method that reuses a member (PPE and STUN start from a standard run), runs
+  no network again.
 
 Stochastic passes (MC Dropout) draw their masks from a generator seeded by (seed, member, pass,
 batch), so the same call gives the same descriptors whether or not other members were cached.
@@ -297,8 +298,12 @@ class _NoPrepare(nn.Module):
 # --------------------------------------------------------------------------- sets, with a cache
 def _cache_file(cache_dir: Path, member_fp: str, set_fp: str, stochastic: bool, passes: int,
                 seed: int, batch_size: int) -> Path:
+    """Keyed by the weights, the clouds, the passes and the code that computes descriptors
+    (a change to a network's forward pass must not reuse descriptors of the old one)."""
+    from ualpr.provenance import code_hash
+
     suffix = f"-mc{passes}-seed{seed}-bs{batch_size}" if stochastic else ""
-    return cache_dir / member_fp[:24] / f"{set_fp[:24]}{suffix}.npz"
+    return cache_dir / member_fp[:24] / f"{set_fp[:24]}-code{code_hash()}{suffix}.npz"
 
 
 def _read_cache(path: Path, passes: int) -> tuple[list[torch.Tensor], list[Any]] | None:

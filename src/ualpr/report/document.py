@@ -28,7 +28,7 @@ def write_report(report: Report, out_dir: Path) -> dict[str, Path]:
     tables_dir = out_dir / "tables"
     for stem, table in report.tables:
         write_text_atomic(tables_dir / f"{stem}.csv", to_csv(table))
-        write_text_atomic(tables_dir / f"{stem}.tex", to_latex(table))
+        write_text_atomic(tables_dir / f"{stem}.tex", to_latex(table, label=stem))
         write_text_atomic(tables_dir / f"{stem}.md", to_markdown(table))
 
     md = [f"# {report.title}", ""]
@@ -50,7 +50,10 @@ def write_report(report: Report, out_dir: Path) -> dict[str, Path]:
         "table{border-collapse:collapse;margin:1em 0;font-size:0.85em}"
         "td,th{border:1px solid #ccc;padding:2px 6px}td.num{text-align:right}"
         "th{background:#f0f0f0}.note{color:#555;font-size:0.85em}img{max-width:100%}"
-        "pre{background:#f7f7f7;padding:1em;overflow:auto;font-size:0.8em}</style></head><body>",
+        "pre{background:#f7f7f7;padding:1em;overflow:auto;font-size:0.8em}"
+        ".scroll{overflow-x:auto;max-width:100%}.ci{color:#666;font-size:0.8em;margin-left:3px}"
+        ".better{color:#1a7f37;margin-left:2px}.worse{color:#b42318;margin-left:2px}"
+        "td{white-space:nowrap}</style></head><body>",
         f"<h1>{html.escape(report.title)}</h1>",
     ]
     if report.intro:
@@ -77,9 +80,11 @@ def environment_info() -> dict:
     import torch
 
     import ualpr
+    from ualpr.provenance import code_hash
 
     return {
         "ualpr": ualpr.__version__,
+        "code": code_hash(),
         "python": platform.python_version(),
         "torch": torch.__version__,
         "numpy": numpy.__version__,

@@ -9,19 +9,69 @@ from __future__ import annotations
 import csv
 import io
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+
+import numpy as np
+
+from ualpr.evaluation.bootstrap import difference_interval, mean_over_sets, percentile_interval
 
 
 @dataclass(frozen=True)
 class CellResult:
-    """The metrics of one method, trained on one environment, tested on one set."""
+    """The metrics of one method, trained on one environment, tested on one set.
+
+    `replicates[key]` holds the metric's bootstrap replicates (`ualpr.evaluation.bootstrap`),
+    paired with those of every other method on the same set; empty when none were computed.
+    """
 
     train_env: str
     method: str
     test_set: str
     novel: bool  # the test set comes from an environment the method was not trained on
     metrics: dict[str, float]
+    replicates: Mapping[str, np.ndarray] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """A table cell: a value, its 95% interval and, for a method compared with the baseline,
+    the interval of the difference and the verdict: +1 significantly better than the baseline,
+    -1 significantly worse, 0 not separated (or no comparison). `spread`: the std over seeds
+    where cells are pooled over seeds."""
+
+    value: float
+    lo: float = math.nan
+    hi: float = math.nan
+    diff_lo: float = math.nan
+    diff_hi: float = math.nan
+    verdict: int = 0
+    spread: float = math.nan
+
+    @property
+    def has_interval(self) -> bool:
+        return math.isfinite(self.lo) and math.isfinite(self.hi)
+
+
+def estimate(value: float, reps: np.ndarray | None = None, base: np.ndarray | None = None,
+             direction: int = +1, level: float = 0.95, spread: float = math.nan) -> Estimate:
+    """The cell of `value` with the percentile interval of its replicates and, given the
+    baseline's paired replicates `base`, of the difference; `direction` +1 when higher is
+    better."""
+    if reps is None or len(reps) == 0:
+        return Estimate(float(value), spread=spread)
+    lo, hi = percentile_interval(reps, level)
+    if base is None or len(base) == 0:
+        return Estimate(float(value), lo, hi, spread=spread)
+    dlo, dhi = difference_interval(reps, base, level)
+    verdict = 0
+    if dlo > 0 or dhi < 0:
+        verdict = direction if dlo > 0 else -direction
+    return Estimate(float(value), lo, hi, dlo, dhi, verdict, spread)
+
+
+def _value(cell: object) -> object:
+    return cell.value if isinstance(cell, Estimate) else cell
 
 
 @dataclass
@@ -36,9 +86,14 @@ class Table:
 
 # Direction of each metric: +1 higher is better, -1 lower is better.
 TABLE1_METRICS = (("recall@1", "R@1", +1), ("auroc", "AuROC", +1), ("auer", "AuER", -1))
+VERDICT_NOTE = ("[lo, hi]: 95% paired-bootstrap interval over queries (cross-run: query "
+                "submaps; in-session: blocks of scans). ▲ / ▼: better / worse than {baseline}, "
+                "the 95% interval of the paired difference excluding 0.")
 
 
 def _fmt(value: object, digits: int = 1) -> str:
+    if isinstance(value, Estimate):
+        value = value.value
     if isinstance(value, float):
         return "–" if math.isnan(value) else f"{value:.{digits}f}"
     return str(value)
@@ -49,54 +104,113 @@ def _mean(values: Sequence[float]) -> float:
     return sum(finite) / len(finite) if finite else float("nan")
 
 
-def _bold_best(table: Table, rows: range, col: int, direction: int) -> None:
-    values = [(r, table.rows[r][col]) for r in rows]
+def _bold_best(table: Table, rows: range, col: int, direction: int,
+               better_than: float | None = None) -> None:
+    """Bold the best value of column `col` among `rows`; with `better_than`, only if it beats
+    that value (a difference of 0 is no best)."""
+    values = [(r, _value(table.rows[r][col])) for r in rows]
     values = [(r, v) for r, v in values if isinstance(v, float) and not math.isnan(v)]
     if not values:
         return
     best = max(v * direction for _, v in values)
+    if better_than is not None and best <= better_than * direction:
+        return
     for r, v in values:
         if math.isclose(v * direction, best, rel_tol=0, abs_tol=1e-9):
             table.bold.add((r, col))
 
 
+class CellIndex:
+    """The cells by (training environment, method, test set), and their averages over sets,
+    as `Estimate`s compared with a baseline (the tables and results.json read them here)."""
+
+    def __init__(self, cells: Sequence[CellResult]) -> None:
+        self.cells = {(c.train_env, c.method, c.test_set): c for c in cells}
+        self.train_envs = list(dict.fromkeys(c.train_env for c in cells))
+        self.methods = list(dict.fromkeys(c.method for c in cells))
+
+    def get(self, env: str, method: str, test_set: str) -> CellResult | None:
+        return self.cells.get((env, method, test_set))
+
+    def value(self, env: str, method: str, test_set: str, key: str) -> float:
+        cell = self.get(env, method, test_set)
+        return float(cell.metrics.get(key, math.nan)) if cell else math.nan
+
+    def reps(self, env: str, method: str, test_set: str, key: str) -> np.ndarray | None:
+        cell = self.get(env, method, test_set)
+        return None if cell is None else cell.replicates.get(key)
+
+    def cell(self, env: str, method: str, test_set: str, key: str, direction: int,
+             baseline: str | None, level: float) -> Estimate:
+        base = (self.reps(env, baseline, test_set, key)
+                if baseline is not None and method != baseline else None)
+        return estimate(self.value(env, method, test_set, key),
+                        self.reps(env, method, test_set, key), base, direction, level)
+
+    def average(self, env: str, method: str, test_sets: Sequence[str], key: str) -> float:
+        return _mean([self.value(env, method, ts, key) for ts in test_sets])
+
+    def average_reps(self, env: str, method: str, test_sets: Sequence[str],
+                     key: str) -> np.ndarray | None:
+        per_set = {ts: self.reps(env, method, ts, key) for ts in test_sets}
+        if any(r is None or len(r) == 0 for r in per_set.values()):
+            return None
+        values = {ts: self.value(env, method, ts, key) for ts in test_sets}
+        return mean_over_sets(per_set, values)
+
+    def average_cell(self, env: str, method: str, test_sets: Sequence[str], key: str,
+                     direction: int, baseline: str | None, level: float) -> Estimate:
+        base = (self.average_reps(env, baseline, test_sets, key)
+                if baseline is not None and method != baseline else None)
+        return estimate(self.average(env, method, test_sets, key),
+                        self.average_reps(env, method, test_sets, key), base, direction, level)
+
+
 def main_table(
     cells: Sequence[CellResult], test_sets: Sequence[str], suffix: str = "",
     title: str = "Table I: place recognition and uncertainty per test set",
+    baseline: str = "standard", level: float = 0.95,
 ) -> Table:
     """Table I: for each training environment and method, R@1, AuROC, AuER per test set and
-    their average. `suffix` picks the uncertainty ('' native, '_similarity' the cosine score);
-    novel-environment cells are marked, the best value per column and training block is bold."""
-    index = {(c.train_env, c.method, c.test_set): c for c in cells}
-    train_envs = list(dict.fromkeys(c.train_env for c in cells))
-    methods = list(dict.fromkeys(c.method for c in cells))
+    their average (resampled within every set, then averaged), each with its interval and its
+    verdict against `baseline`. `suffix` picks the uncertainty ('' native, '_similarity' the
+    cosine score); novel-environment cells are marked, the best value per column and training
+    block is bold."""
+    index = CellIndex(cells)
     header = ["trained on", "method"]
     for name in [*test_sets, "average"]:
         header += [f"{name} {label}" for _, label, _ in TABLE1_METRICS]
     table = Table(title, header, [])
-    for env in train_envs:
+    compare = baseline if baseline in index.methods else None
+    for env in index.train_envs:
         start = len(table.rows)
-        for method in methods:
+        for method in index.methods:
             row: list[object] = [env, method]
-            per_metric: dict[str, list[float]] = {k: [] for k, _, _ in TABLE1_METRICS}
             for ts in test_sets:
-                cell = index.get((env, method, ts))
-                for key, _, _ in TABLE1_METRICS:
+                cell = index.get(env, method, ts)
+                for key, _, direction in TABLE1_METRICS:
                     name = key if key.startswith("recall") else key + suffix
-                    value = float(cell.metrics.get(name, math.nan)) if cell else math.nan
-                    per_metric[key].append(value)
                     if cell is not None and cell.novel:
                         table.marked.add((len(table.rows), len(row)))
-                    row.append(value)
-            row += [_mean(per_metric[k]) for k, _, _ in TABLE1_METRICS]
+                    row.append(index.cell(env, method, ts, name, direction, compare, level))
+            for key, _, direction in TABLE1_METRICS:
+                name = key if key.startswith("recall") else key + suffix
+                row.append(index.average_cell(env, method, test_sets, name, direction, compare,
+                                              level))
             table.rows.append(row)
         block = range(start, len(table.rows))
         for col in range(2, len(header)):
             _bold_best(table, block, col, TABLE1_METRICS[(col - 2) % 3][2])
     table.note = ("† marks a novel environment (trained elsewhere). Bold: best per column within a "
                   "training environment. Uncertainty: "
-                  + ("similarity-based (−cosine)." if suffix else "each method's native one."))
+                  + ("similarity-based (−cosine)." if suffix else "each method's native one.")
+                  + (" " + VERDICT_NOTE.format(baseline=baseline) if _has_intervals(table)
+                     else ""))
     return table
+
+
+def _has_intervals(table: Table) -> bool:
+    return any(isinstance(v, Estimate) and v.has_interval for row in table.rows for v in row)
 
 
 ERROR_TYPE_METRICS = (
@@ -109,41 +223,117 @@ ERROR_TYPE_METRICS = (
 
 def error_type_table(
     cells: Sequence[CellResult], test_sets: Sequence[str], baseline: str = "standard",
-    suffix: str = "",
+    suffix: str = "", level: float = 0.95,
 ) -> Table:
     """Table II: AuROC and AuER by error type, averaged over `test_sets` (the in-session ones,
-    where both error types occur): the baseline's values, then each method's difference."""
-    index = {(c.train_env, c.method, c.test_set): c for c in cells}
-    train_envs = list(dict.fromkeys(c.train_env for c in cells))
-    methods = list(dict.fromkeys(c.method for c in cells))
+    where both error types occur): the baseline's values, then each method's difference, with
+    the paired interval of that difference and its verdict."""
+    index = CellIndex(cells)
     header = ["trained on", "method"] + [label for _, label, _ in ERROR_TYPE_METRICS]
     table = Table("Table II: uncertainty by error type, relative to " + baseline, header, [])
-
-    def averaged(env: str, method: str) -> list[float]:
-        out = []
-        for key, _, _ in ERROR_TYPE_METRICS:
-            vals = [float(index[(env, method, ts)].metrics.get(key + suffix, math.nan))
-                    for ts in test_sets if (env, method, ts) in index]
-            out.append(_mean(vals))
-        return out
-
-    for env in train_envs:
-        if baseline not in methods:
+    for env in index.train_envs:
+        if baseline not in index.methods:
             continue
-        base = averaged(env, baseline)
         start = len(table.rows)
-        table.rows.append([env, baseline, *base])
-        for method in methods:
+        table.rows.append([env, baseline] + [
+            index.average_cell(env, baseline, test_sets, key + suffix, d, None, level)
+            for key, _, d in ERROR_TYPE_METRICS])
+        for method in index.methods:
             if method == baseline:
                 continue
-            diff = [v - b for v, b in zip(averaged(env, method), base)]
-            table.rows.append([env, f"Δ{method}", *diff])
+            row: list[object] = [env, f"Δ{method}"]
+            for key, _, direction in ERROR_TYPE_METRICS:
+                value = (index.average(env, method, test_sets, key + suffix)
+                         - index.average(env, baseline, test_sets, key + suffix))
+                reps = index.average_reps(env, method, test_sets, key + suffix)
+                base = index.average_reps(env, baseline, test_sets, key + suffix)
+                row.append(_difference(value, reps, base, direction, level))
+            table.rows.append(row)
         block = range(start + 1, len(table.rows))
         for col, (_, _, direction) in enumerate(ERROR_TYPE_METRICS, start=2):
-            _bold_best(table, block, col, direction)
+            _bold_best(table, block, col, direction, better_than=0.0)
     table.note = (f"Averaged over {', '.join(test_sets)}. Δ rows: method minus {baseline} "
-                  "(higher AuROC and lower AuER are better).")
+                  "(higher AuROC and lower AuER are better); bold: the best improvement.")
+    if _has_intervals(table):
+        table.note += (" [lo, hi]: 95% paired-bootstrap interval (of the difference in Δ rows);"
+                       f" ▲ / ▼: significantly better / worse than {baseline}.")
     return table
+
+
+def _difference(value: float, reps: np.ndarray | None, base: np.ndarray | None,
+                direction: int, level: float) -> Estimate:
+    """A cell that shows a difference to the baseline: its interval is the paired one."""
+    if reps is None or base is None or len(reps) == 0:
+        return Estimate(value)
+    lo, hi = difference_interval(reps, base, level)
+    verdict = 0 if not (lo > 0 or hi < 0) else (direction if lo > 0 else -direction)
+    return Estimate(value, lo, hi, lo, hi, verdict)
+
+
+def difference_table(
+    cells: Sequence[CellResult], test_sets: Sequence[str], baseline: str = "standard",
+    level: float = 0.95,
+) -> Table:
+    """The verdicts in one place: each method minus `baseline` on the average over all test sets
+    and over the novel ones (native uncertainty), with the paired interval of the difference."""
+    index = CellIndex(cells)
+    header = ["trained on", "method"]
+    groups = (("all", "all sets"), ("novel", "novel sets"))
+    for _, group in groups:
+        header += [f"Δ{label} ({group})" for _, label, _ in TABLE1_METRICS]
+    table = Table(f"Differences to {baseline} (mean over test sets, native uncertainty)",
+                  header, [])
+    for env in index.train_envs:
+        if baseline not in index.methods:
+            continue
+        novel = [ts for ts in test_sets if (c := index.get(env, baseline, ts)) and c.novel]
+        for method in index.methods:
+            if method == baseline:
+                continue
+            row: list[object] = [env, method]
+            for which, _ in groups:
+                sets = list(test_sets) if which == "all" else novel
+                for key, _, direction in TABLE1_METRICS:
+                    value = (index.average(env, method, sets, key)
+                             - index.average(env, baseline, sets, key)) if sets else math.nan
+                    row.append(_difference(value, index.average_reps(env, method, sets, key),
+                                           index.average_reps(env, baseline, sets, key),
+                                           direction, level) if sets else Estimate(math.nan))
+            table.rows.append(row)
+    table.note = (f"Each cell: method minus {baseline}, [lo, hi] the 95% paired-bootstrap "
+                  f"interval of the difference; ▲ / ▼: significantly better / worse (higher R@1 "
+                  "and AuROC, lower AuER, are better); no mark: this benchmark cannot separate "
+                  f"the method from {baseline} on that metric.")
+    return table
+
+
+def degeneracy_table(checks: Mapping[tuple[str, str, str], Mapping[str, object]],
+                     test_sets: Sequence[str]) -> Table:
+    """The degeneracy check of every checked method's native uncertainty on every test set:
+    the Spearman correlation with the descriptor's L1 norm, 'constant', and a ✗ where flagged."""
+    header = ["trained on", "method", *test_sets]
+    rows: list[list[object]] = []
+    keys = list(dict.fromkeys((env, method) for env, method, _ in checks))
+    for env, method in keys:
+        results = [checks.get((env, method, ts)) for ts in test_sets]
+        if not any(r and r.get("checked") for r in results):
+            continue
+        row: list[object] = [env, method]
+        for r in results:
+            if not r or not r.get("checked"):
+                row.append("–")
+                continue
+            rho = r.get("spearman_l1")
+            text = "constant" if "constant" in str(r.get("reason")) else (
+                "ρ n/a" if rho is None else f"ρ {rho:+.2f}")
+            row.append(text + (" ✗" if r.get("degenerate") else ""))
+        rows.append(row)
+    return Table("Degeneracy check of the native uncertainties", header, rows,
+                 note="ρ: Spearman rank correlation of the method's native uncertainty with the "
+                      "L1 norm of its (mean) query descriptor. ✗: degenerate on that set, i.e. "
+                      "nearly constant (std below 1e-3 of its mean) or |ρ| > 0.9, a near-monotone "
+                      "function of the norm rather than of the match. Methods whose native "
+                      "uncertainty is their similarity are not checked.")
 
 
 def runtime_table(runtimes: Sequence[dict], machine: str) -> Table:
@@ -156,46 +346,90 @@ def runtime_table(runtimes: Sequence[dict], machine: str) -> Table:
 
 def cost_benefit_table(
     cells: Sequence[CellResult], runtimes: Sequence[dict], baseline: str = "standard",
-    reference: str = "ensemble",
+    reference: str = "ensemble", level: float = 0.95,
 ) -> Table:
     """Uncertainty per cost: each method's native AuROC averaged over the test sets, its gain
     over `baseline`, that gain as a share of `reference`'s gain, and its cost per query as a
-    multiple of the baseline's (the issue's goal for a sampling-free method: >= 80% of
-    Ensembles' gain at <= 1.3x Standard's cost)."""
+    multiple of the baseline's (the goal for a sampling-free method: >= 80% of Ensembles'
+    gain at <= 1.3x Standard's cost). The first three carry paired intervals; the share is
+    left out ('–') where the reference's own gain is not significant, since a share of a gain
+    that may be zero means nothing."""
     ms = {r.get("name", r["method"]): float(r["ms_per_query"]) for r in runtimes}
     labels = {r.get("name", r["method"]): r["method"] for r in runtimes}
-    train_envs = list(dict.fromkeys(c.train_env for c in cells))
-    methods = list(dict.fromkeys(c.method for c in cells))
+    index = CellIndex(cells)
     header = ["trained on", "method", "mean AuROC", "gain", f"share of {reference}'s gain",
               "ms/query", f"cost vs {baseline}"]
     table = Table("Uncertainty gain per cost", header, [])
 
-    def mean_auroc(env: str, method: str) -> float:
-        return _mean([float(c.metrics.get("auroc", math.nan)) for c in cells
-                      if c.train_env == env and c.method == method])
-
-    for env in train_envs:
-        base = mean_auroc(env, baseline)
-        ref_gain = mean_auroc(env, reference) - base
-        for method in methods:
-            auroc = mean_auroc(env, method)
-            gain = auroc - base
-            share = 100 * gain / ref_gain if ref_gain and not math.isnan(ref_gain) else math.nan
+    for env in index.train_envs:
+        sets = list(dict.fromkeys(c.test_set for c in cells if c.train_env == env))
+        base = index.average(env, baseline, sets, "auroc")
+        base_reps = index.average_reps(env, baseline, sets, "auroc")
+        ref_gain = index.average(env, reference, sets, "auroc") - base
+        ref_reps = index.average_reps(env, reference, sets, "auroc")
+        ref_gain_reps = None if ref_reps is None or base_reps is None else ref_reps - base_reps
+        ref_separated = ref_gain_reps is None or not _includes_zero(ref_gain_reps, level)
+        for method in index.methods:
+            auroc = index.average_cell(env, method, sets, "auroc", +1, None, level)
+            reps = index.average_reps(env, method, sets, "auroc")
+            gain = auroc.value - base
+            gain_cell = (Estimate(0.0) if method == baseline
+                         else _difference(gain, reps, base_reps, +1, level))
+            share = math.nan
+            share_cell: object = math.nan
+            if ref_gain and not math.isnan(ref_gain) and ref_separated:
+                share = 100 * gain / ref_gain
+                share_cell = share
+                if reps is not None and ref_gain_reps is not None and method != baseline:
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        ratio = 100 * (reps - base_reps) / ref_gain_reps
+                    share_cell = estimate(share, ratio, level=level)
             cost = ms.get(method, math.nan)
-            ratio = cost / ms[baseline] if baseline in ms else math.nan
-            table.rows.append([env, labels.get(method, method), auroc, gain, share, cost, ratio])
+            ratio_cost = cost / ms[baseline] if baseline in ms else math.nan
+            table.rows.append([env, labels.get(method, method), auroc, gain_cell, share_cell,
+                               cost, ratio_cost])
     table.note = (f"Mean over the test sets of each method's native AuROC; gain and share relative "
-                  f"to {baseline} and {reference}; cost from Table III.")
+                  f"to {baseline} and {reference} (share '–' where {reference}'s gain is not "
+                  "significant); cost from Table III.")
+    if _has_intervals(table):
+        table.note += (" [lo, hi]: 95% paired-bootstrap intervals; ▲ / ▼: gain significantly "
+                       "above / below 0.")
     return table
 
 
+def _includes_zero(reps: np.ndarray, level: float) -> bool:
+    lo, hi = percentile_interval(reps, level)
+    return not (lo > 0 or hi < 0)
+
+
 # --------------------------------------------------------------------------- renderers
+MARKS = {1: "▲", -1: "▼", 0: ""}
+
+
+def _interval_text(e: Estimate) -> str:
+    if not e.has_interval:
+        return ""
+    spread = "" if math.isnan(e.spread) else f" ±{e.spread:.1f}"
+    return f"{spread} [{e.lo:.1f}, {e.hi:.1f}]"
+
+
+def _cell_text(value: object) -> str:
+    """A cell as plain text: `82.6 [79.1, 85.3]▲` (value, interval, verdict)."""
+    text = _fmt(value)
+    if isinstance(value, Estimate) and not math.isnan(value.value):
+        text += _interval_text(value) + MARKS[value.verdict]
+    return text
+
+
 def to_markdown(table: Table) -> str:
     def cell(r: int, c: int, v: object) -> str:
         text = _fmt(v)
         if (r, c) in table.marked:
             text += "†"
-        return f"**{text}**" if (r, c) in table.bold else text
+        text = f"**{text}**" if (r, c) in table.bold else text
+        if isinstance(v, Estimate) and not math.isnan(v.value):
+            text += _interval_text(v) + MARKS[v.verdict]
+        return text
 
     lines = [f"**{table.title}**", "", "| " + " | ".join(table.header) + " |",
              "|" + "|".join("---" if i < 2 else "---:" for i in range(len(table.header))) + "|"]
@@ -208,34 +442,72 @@ def to_markdown(table: Table) -> str:
 
 def _latex_escape(text: str) -> str:
     for a, b in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("_", r"\_"),
-                 ("#", r"\#"), ("Δ", r"$\Delta$"), ("†", r"$^\dagger$"), ("@", "@")):
+                 ("#", r"\#"), ("Δ", r"$\Delta$"), ("†", r"$^\dagger$"), ("@", "@"),
+                 ("▲", r"$^{\blacktriangle}$"), ("▼", r"$^{\blacktriangledown}$"),
+                 ("±", r"$\pm$"), ("–", "--"), ("−", "$-$")):
         text = text.replace(a, b)
     return text
 
 
-def to_latex(table: Table) -> str:
+def to_latex(table: Table, label: str = "") -> str:
+    """A booktabs table (needs `\\usepackage{booktabs,amssymb}`), intervals in small type."""
     def cell(r: int, c: int, v: object) -> str:
         text = _latex_escape(_fmt(v))
         if (r, c) in table.marked:
             text += r"$^\dagger$"
-        return rf"\textbf{{{text}}}" if (r, c) in table.bold else text
+        text = rf"\textbf{{{text}}}" if (r, c) in table.bold else text
+        if isinstance(v, Estimate) and not math.isnan(v.value):
+            if v.has_interval:
+                text += rf"\,{{\scriptsize{_latex_escape(_interval_text(v))}}}"
+            text += _latex_escape(MARKS[v.verdict])
+        return text
 
     cols = "ll" + "r" * (len(table.header) - 2)
-    lines = [r"\begin{table}[t]", r"\centering", rf"\caption{{{_latex_escape(table.title)}}}",
-             rf"\begin{{tabular}}{{{cols}}}", r"\hline",
-             " & ".join(_latex_escape(h) for h in table.header) + r" \\ \hline"]
+    caption = table.title.split(": ", 1)[1] if table.title.startswith("Table ") and ": " in \
+        table.title else table.title
+    lines = ["% needs \\usepackage{booktabs,amssymb}", r"\begin{table}[t]", r"\centering",
+             rf"\caption{{{_latex_escape(caption)}}}"]
+    if label:
+        lines.append(rf"\label{{tab:{label}}}")
+    lines += [rf"\begin{{tabular}}{{{cols}}}", r"\toprule",
+              " & ".join(_latex_escape(h) for h in table.header) + r" \\", r"\midrule"]
     for r, row in enumerate(table.rows):
         lines.append(" & ".join(cell(r, c, v) for c, v in enumerate(row)) + r" \\")
-    lines += [r"\hline", r"\end{tabular}", r"\end{table}"]
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    if table.note:
+        lines.append(rf"\par\smallskip{{\footnotesize {_latex_escape(table.note)}}}")
+    lines.append(r"\end{table}")
     return "\n".join(lines) + "\n"
 
 
 def to_csv(table: Table) -> str:
+    """Values, and for cells with intervals `<column>_lo` / `_hi` (and `_diff_lo` / `_diff_hi`
+    for the paired difference to the baseline, `_std` over seeds) right after the column."""
+    def has(col: int, attr: str) -> bool:
+        return any(isinstance(row[col], Estimate) and math.isfinite(getattr(row[col], attr))
+                   for row in table.rows)
+
+    extras = {c: [a for a in ("lo", "hi", "diff_lo", "diff_hi", "spread") if has(c, a)]
+              for c in range(len(table.header))}
+    names = {"lo": "_lo", "hi": "_hi", "diff_lo": "_diff_lo", "diff_hi": "_diff_hi",
+             "spread": "_std"}
+
+    def number(v: object) -> object:
+        v = _value(v)
+        return f"{v:.4f}" if isinstance(v, float) else v
+
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(table.header)
+    header = []
+    for c, h in enumerate(table.header):
+        header += [h] + [h + names[a] for a in extras[c]]
+    writer.writerow(header)
     for row in table.rows:
-        writer.writerow([f"{v:.4f}" if isinstance(v, float) else v for v in row])
+        out = []
+        for c, v in enumerate(row):
+            out.append(number(v))
+            out += [number(getattr(v, a)) if isinstance(v, Estimate) else "" for a in extras[c]]
+        writer.writerow(out)
     return buf.getvalue()
 
 
@@ -248,6 +520,12 @@ def to_html(table: Table) -> str:
             text += "&dagger;"
         if (r, c) in table.bold:
             text = f"<b>{text}</b>"
+        if isinstance(v, Estimate) and not math.isnan(v.value):
+            if v.has_interval:
+                text += f"<span class='ci'>{html.escape(_interval_text(v))}</span>"
+            if v.verdict:
+                kind = "better" if v.verdict > 0 else "worse"
+                text += f"<span class='{kind}'>{MARKS[v.verdict]}</span>"
         align = ' class="num"' if c >= 2 else ""
         return f"<td{align}>{text}</td>"
 
@@ -257,5 +535,6 @@ def to_html(table: Table) -> str:
         for r, row in enumerate(table.rows)
     )
     note = f"<p class='note'>{html.escape(table.note)}</p>" if table.note else ""
-    return (f"<h3>{html.escape(table.title)}</h3>\n<table>\n<thead><tr>{head}</tr></thead>\n"
-            f"<tbody>\n{body}\n</tbody></table>\n{note}\n")
+    return (f"<h3>{html.escape(table.title)}</h3>\n<div class='scroll'><table>\n"
+            f"<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n</tbody></table></div>\n"
+            f"{note}\n")

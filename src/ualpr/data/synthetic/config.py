@@ -82,6 +82,8 @@ class InSessionSpec(_Strict):
     train_sequences: int = Field(2, ge=0)
     test_sequences: int = Field(1, ge=1)
     pattern: list[Literal["new", "revisit"]] = ["new", "new", "revisit", "new", "revisit"]
+    reverse_share: float = Field(0.5, ge=0, le=1, description="share of the revisit stretches "
+                                 "driven in the opposite direction")
     segment_m: float = Field(600.0, gt=0)
     spacing_m: float = Field(4.0, gt=0)
     train_positive_m: float = Field(10.0, gt=0)

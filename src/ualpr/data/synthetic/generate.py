@@ -225,7 +225,8 @@ def _plan_insession(config: WorldsConfig, plan: EnvPlan, ek: int) -> None:
     total = ins.train_sequences + ins.test_sequences
     for k in range(total):
         rng = np.random.default_rng(seed_for(config.seed, ek, 2, k))
-        seq, _ = traj.insession_route(world.roads, rng, list(ins.pattern), ins.segment_m)
+        seq, _ = traj.insession_route(world.roads, rng, list(ins.pattern), ins.segment_m,
+                                      ins.reverse_share)
         route = traj.polyline_from_nodes(world.roads, seq)
         cond = _conditions(config, rng)
         cond["reversed"] = False
@@ -426,6 +427,7 @@ def write_sets(config: WorldsConfig, plans: list[EnvPlan], out: Path) -> dict:
                              "exclude_s": ins.exclude_s, "revisit_m": ins.revisit_m,
                              "scans": len(scans), "queries": int((tt > 0).sum()),
                              "revisits": int(revisit.sum()),
+                             "reverse_revisits": reverse_revisits(r, tt, revisit, ins.revisit_m),
                              "no_match_queries": int(((tt > 0) & ~revisit).sum())})
             if plan.train_sequences:
                 train = [sm for r in plan.train_sequences for sm in
@@ -463,6 +465,22 @@ def write_sets(config: WorldsConfig, plans: list[EnvPlan], out: Path) -> dict:
     write_text_atomic(out / "benchmark.json", json.dumps(summary, indent=1, sort_keys=False)
                       + "\n")
     return summary
+
+
+def reverse_revisits(run: RunPlan, tt: np.ndarray, revisit: np.ndarray,
+                     revisit_m: float) -> int:
+    """How many revisit queries of an in-session run are driven in the reverse direction: the
+    nearest scan of the query's database heads more than 90 degrees away."""
+    from scipy.spatial import cKDTree
+
+    xy = np.array([[p.x, p.y] for p in run.poses]).reshape(-1, 2)
+    yaw = np.array([p.yaw for p in run.poses])
+    count = 0
+    for i in np.flatnonzero(revisit):
+        _, j = cKDTree(xy[: tt[i]]).query(xy[i], distance_upper_bound=revisit_m)
+        if j < tt[i] and abs(np.angle(np.exp(1j * (yaw[i] - yaw[j])))) > np.pi / 2:
+            count += 1
+    return count
 
 
 def default_workers() -> int:

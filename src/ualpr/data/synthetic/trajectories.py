@@ -77,25 +77,40 @@ def shortest_path(roads: RoadGraph, start: int, goals: set[int]) -> list[int]:
 
 def insession_route(
     roads: RoadGraph, rng: np.random.Generator, pattern: list[str], segment_m: float,
+    reverse_share: float = 0.5,
 ) -> tuple[list[int], list[str]]:
     """Node sequence following `pattern` ('new' / 'revisit' stretches of about `segment_m`)
-    and, per edge of the sequence, the kind of stretch it belongs to ('link' for connections)."""
+    and, per edge of the sequence, the kind of stretch it belongs to ('link' for connections).
+
+    A revisit drives a whole earlier 'new' stretch again: the oldest one not yet revisited
+    that is not the stretch just driven (whose end would be too recent to count), entered at
+    its start to drive it the same way or at its end to drive it in reverse. Exactly
+    round(`reverse_share` x number of revisits) of the revisits, chosen at random, are reversed.
+    """
     used: set[int] = set()
     seq: list[int] = []
     kinds: list[str] = []
-    first: list[int] = []
+    stretches: list[list[int]] = []  # the 'new' walks, in driving order
+    revisited: set[int] = set()
+    num_revisits = sum(1 for part in pattern[1:] if part == "revisit")
+    num_reversed = int(round(reverse_share * num_revisits))
+    reversed_at = set(rng.choice(num_revisits, size=num_reversed, replace=False).tolist()) \
+        if num_revisits else set()
+    revisit_index = 0
     for k, part in enumerate(pattern):
         start = seq[-1] if seq else None
-        if part == "revisit" and first:
-            link = shortest_path(roads, seq[-1], set(first))
+        eligible = [i for i in range(len(stretches))
+                    if not (i == len(stretches) - 1 and pattern[k - 1] == "new")]
+        if part == "revisit" and eligible:
+            fresh = [i for i in eligible if i not in revisited]
+            target = fresh[0] if fresh else int(rng.choice(eligible))
+            revisited.add(target)
+            stretch = stretches[target]
+            order = stretch[::-1] if revisit_index in reversed_at else stretch
+            revisit_index += 1
+            link = shortest_path(roads, seq[-1], {order[0]})
             seq += link[1:]
             kinds += ["link"] * (len(link) - 1)
-            i = first.index(seq[-1])
-            # follow the first stretch from there, forwards or backwards, for segment_m
-            fwd, bwd = first[i:], first[i::-1]
-            order = fwd if rng.random() < 0.5 else bwd
-            if len(order) < 3:
-                order = bwd if order is fwd else fwd
             nodes = roads.nodes
             total, j = 0.0, 1
             while j < len(order) and total < segment_m:
@@ -106,8 +121,7 @@ def insession_route(
         else:
             walk = random_walk(roads, rng, segment_m, start=start, used=used,
                                avoid_nodes=set(seq))
-            if k == 0:
-                first = walk
+            stretches.append(walk)
             seq += walk if not seq else walk[1:]
             kinds += ["new"] * (len(walk) - 1)
     return seq, kinds
