@@ -14,10 +14,11 @@ import copy
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from ualpr.embeddings import Embeddings, Matches
@@ -41,14 +42,23 @@ from ualpr.methods.runs import (
 
 
 class STUNStudent(OnDescriptor):
-    """The network plus a sigmoid variance head: `forward(clouds) -> (descriptor, variance)`."""
+    """The network plus a sigmoid variance head: `forward(clouds) -> (descriptor, variance)`.
 
-    def __init__(self, net: nn.Module, dim: int = 256) -> None:
+    `normalized_head`: the head sees the unit-length descriptor. A GeM descriptor is
+    non-negative, so a head on the raw descriptor can lower every variance at once by making
+    its weights negative, and its variance then follows the descriptor's norm; on the unit
+    descriptor the overall level is the bias's, and the weights must find the directions
+    where the student misses the teacher.
+    """
+
+    def __init__(self, net: nn.Module, dim: int = 256, normalized_head: bool = False) -> None:
         super().__init__(net)
         self.head = nn.Linear(dim, dim)
+        self.normalized_head = normalized_head
 
     def from_descriptor(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return d, torch.sigmoid(self.head(d))
+        x = F.normalize(d, dim=-1) if self.normalized_head else d
+        return d, torch.sigmoid(self.head(x))
 
 
 def stun_loss(teacher: torch.Tensor, student: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
@@ -64,11 +74,21 @@ class STUNOptions:
 
 @dataclass
 class STUNTrainOptions:
+    """The paper's settings by default. `init`: the student starts as the teacher ('teacher',
+    the released code) or from fresh weights ('scratch', the STUN paper's self-teaching);
+    `normalized_head`: the variance head sees the unit descriptor (see `STUNStudent`)."""
+
     lr: float = 1e-5
     epochs: int = 60
     batch_size: int = 32
     weight_decay: float = 0.0
     augment: bool = True  # the teacher run's augmentation, the same clouds to teacher and student
+    init: Literal["teacher", "scratch"] = "teacher"
+    normalized_head: bool = False
+
+    def __post_init__(self) -> None:
+        if self.init not in ("teacher", "scratch"):
+            raise ValueError(f"init must be 'teacher' or 'scratch', got {self.init!r}")
 
 
 class STUN(Method):
@@ -116,7 +136,8 @@ def load_student(run: Path) -> STUNStudent:
     if not record.get("complete"):
         raise UalprError(f"{run}: STUN training has not finished; re-run it with --resume")
     net = load_network(record["teacher"])  # the architecture; weights come from the student
-    return load_student_weights(run, STUNStudent(net, record["dim"]))
+    normalized = bool(record.get("train", {}).get("normalized_head", False))
+    return load_student_weights(run, STUNStudent(net, record["dim"], normalized))
 
 
 def train_stun(request: TrainRequest, opts: STUNTrainOptions) -> None:
@@ -143,7 +164,14 @@ def train_stun(request: TrainRequest, opts: STUNTrainOptions) -> None:
     dataset = CloudDataset(training, cache=True)
     torch.manual_seed(seed)
     dim = descriptor_dim(teacher, dataset[0][0][None].to(device))
-    student = STUNStudent(copy.deepcopy(teacher), dim).to(device)
+    if opts.init == "scratch":
+        from ualpr.models import build_model
+
+        model = load_config(teacher_run / CONFIG_NAME).model
+        net = build_model(model.name, **model.kwargs)  # fresh weights from the seed above
+    else:
+        net = copy.deepcopy(teacher)
+    student = STUNStudent(net, dim, opts.normalized_head).to(device)
     for p in student.parameters():
         p.requires_grad_(True)
     optim = torch.optim.Adam(student.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
