@@ -4,7 +4,7 @@ VENV ?= .venv
 TORCH_VERSION ?= 2.13.0
 BIN := $(VENV)/bin
 
-.PHONY: venv test test-slow lint bench demo clean
+.PHONY: venv test test-slow lint bench demo readme clean
 DEMO_OUT ?= runs/demo
 
 venv:
@@ -15,7 +15,7 @@ venv:
 	$(BIN)/pip install -q -e '.[test]'
 
 test: venv
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks tools
 	$(BIN)/pytest
 
 # Slow end-to-end checks; `.ci/run` runs them after `make test`, reusing its environment.
@@ -34,7 +34,12 @@ bench:
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
 
 lint:
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks tools
+
+# The README's and docs' result sections, from the committed demo results (docs/results/demo.json,
+# a copy of a demo run's OUT/results.json: `cp runs/demo/results.json docs/results/demo.json`).
+readme:
+	$(BIN)/python tools/render_docs.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

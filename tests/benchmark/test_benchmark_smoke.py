@@ -104,6 +104,6 @@ def test_a_second_seed_combines_with_the_first(finished, tmp_path):
     for r0, r1, r in zip(seed0, seed1, rows, strict=True):
         a, b = float(r0["smoke_river AuROC"]), float(r1["smoke_river AuROC"])
         assert float(r["smoke_river AuROC"]) == pytest.approx((a + b) / 2, abs=1e-3)
-        assert float(r["smoke_river AuROC std"]) == pytest.approx(abs(a - b) / math.sqrt(2),
+        assert float(r["smoke_river AuROC_std"]) == pytest.approx(abs(a - b) / math.sqrt(2),
                                                                   abs=1e-3)
     assert "± " in (combined / "summary.md").read_text()

@@ -58,6 +58,15 @@ def _set_summaries(runner: BenchmarkRunner, results: dict, sets: list) -> dict[s
     return set_summaries(runner.out, train_set, method, [s.name for s in sets])
 
 
+def _step_seconds(runner: BenchmarkRunner) -> dict[str, float]:
+    """Seconds spent per kind of step (generate, train, eval, runtime), as last run."""
+    out: dict[str, float] = {}
+    for record in runner.steps.all_records():
+        kind = record.name.split("/", 1)[0]
+        out[kind] = round(out.get(kind, 0.0) + record.seconds, 1)
+    return out
+
+
 def _verdicts(cells: list[CellResult], names: list[str], level: float,
               reference: str = "ensemble") -> list[str]:
     """Sentences for the report's introduction: does the benchmark separate the reference
@@ -244,7 +253,8 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
     doc = results_document(cells, names, code=code_hash(), name=runner.cfg.name,
                            seed=runner.cfg.seed, bootstrap=runner.cfg.intervals.options(),
                            baseline=BASELINE, checks=checks,
-                           sets=_set_summaries(runner, results, sets), runtime_ms=runtime_ms)
+                           sets=_set_summaries(runner, results, sets), runtime_ms=runtime_ms,
+                           machine=machine_name(), step_seconds=_step_seconds(runner))
     write_results(runner.out / "results.json", doc)
     flagged = sorted({f"{m} ({ts})" for (_, m, ts), c in checks.items() if c.get("degenerate")})
     provenance = {

@@ -10,7 +10,8 @@ Layout (format 1):
          "recall@1_ci": [lo, hi], ..., "auroc_vs_standard_ci": [lo, hi], "auroc_verdict": +1|0|-1,
          "degeneracy": {"checked": bool, "degenerate": bool, "reason": str, ...}}}}},
      "averages": {TRAIN_SET: {METHOD: {"all" | "novel": {"recall@1": x, "recall@1_ci": ...}}}},
-     "runtime_ms": {METHOD: ms per query}}
+     "runtime_ms": {METHOD: ms per query}, "machine": "...",
+     "step_seconds": {"generate": s, "train": s, "evaluate": s, "runtime": s}}
 
 Undefined numbers are `null`. The demo's file is committed as `docs/results/demo.json`; the README
 is rendered from it (`make readme`), and the slow CI run compares a fresh file with it
@@ -35,7 +36,7 @@ from ualpr.report.tables import TABLE1_METRICS, CellIndex, CellResult, Estimate
 FORMAT = 1
 DIRECTION = {key: d for key, _, d in TABLE1_METRICS}
 # Everything that may differ between two correct runs of the same code and config.
-MACHINE_DEPENDENT = ("code", "runtime_ms")
+MACHINE_DEPENDENT = ("code", "runtime_ms", "machine", "step_seconds")
 # Metrics of metrics.json kept per cell (beside the interval metrics and their variants).
 CELL_METRICS = ("recall@1", "recall@5", "recall@1%", "auroc", "auer", "auer_released", "aupr",
                 "fpr@95tpr", "auroc_incorrect_match", "auer_incorrect_match", "auroc_no_match",
@@ -105,7 +106,8 @@ def results_document(
     bootstrap: BootstrapOptions, baseline: str = "standard",
     checks: Mapping[tuple[str, str, str], Mapping[str, Any]] | None = None,
     sets: Mapping[str, Mapping[str, Any]] | None = None,
-    runtime_ms: Mapping[str, float] | None = None,
+    runtime_ms: Mapping[str, float] | None = None, machine: str = "",
+    step_seconds: Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
     """The results.json document of a benchmark's cells (see the module docstring)."""
     checks = checks or {}
@@ -116,7 +118,8 @@ def results_document(
         "bootstrap": {"resamples": bootstrap.resamples, "seed": bootstrap.seed,
                       "block_s": bootstrap.block_s, "level": bootstrap.level},
         "sets": dict(sets or {}), "cells": {}, "averages": {},
-        "runtime_ms": dict(runtime_ms or {}),
+        "runtime_ms": dict(runtime_ms or {}), "machine": machine,
+        "step_seconds": dict(step_seconds or {}),
     }
     for c in cells:
         entry = _cell_entry(index, c, compare, bootstrap.level)

@@ -1,4 +1,4 @@
-"""`ualpr combine OUT... --out DIR`: the benchmark's tables as mean ± std over seeds."""
+"""`ualpr combine OUT... --out DIR`: the benchmark's tables over seeds, with intervals."""
 
 from __future__ import annotations
 
@@ -7,17 +7,20 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "combine", help="mean ± std of the tables of benchmark runs of different seeds",
-        description="Average the tables of benchmark output folders that differ only in their "
+        "combine", help="the tables of benchmark runs of different seeds, pooled",
+        description="Pool the tables of benchmark output folders that differ only in their "
                     "seed (`ualpr benchmark --seed S --out OUT_S`): every cell becomes the "
-                    "mean and the sample standard deviation over the runs.")
+                    "mean and the sample standard deviation over the runs; Tables I, I bis, "
+                    "II, the differences and the cost-benefit table also get a 95%% interval "
+                    "that resamples seeds, then queries (so it includes the variation between "
+                    "seeds), and ▲ / ▼ against Standard.")
     p.add_argument("runs", nargs="+", metavar="OUT", help="benchmark output folders")
     p.add_argument("--out", required=True, help="folder for the combined tables")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ualpr.report.combine import combine_runs
+    from ualpr.benchmark.combine import combine_runs
 
     written = combine_runs(args.runs, args.out)
     print(f"combined {len(written)} tables of {len(args.runs)} runs into {args.out} "

@@ -23,6 +23,7 @@ class CellResult:
 
     `replicates[key]` holds the metric's bootstrap replicates (`ualpr.evaluation.bootstrap`),
     paired with those of every other method on the same set; empty when none were computed.
+    `seed_values[key]`: the metric of each seed, where the cell pools runs of several seeds.
     """
 
     train_env: str
@@ -31,6 +32,7 @@ class CellResult:
     novel: bool  # the test set comes from an environment the method was not trained on
     metrics: dict[str, float]
     replicates: Mapping[str, np.ndarray] = field(default_factory=dict)
+    seed_values: Mapping[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -68,6 +70,15 @@ def estimate(value: float, reps: np.ndarray | None = None, base: np.ndarray | No
     if dlo > 0 or dhi < 0:
         verdict = direction if dlo > 0 else -direction
     return Estimate(float(value), lo, hi, dlo, dhi, verdict, spread)
+
+
+def _std(values: np.ndarray | None) -> float:
+    """The sample standard deviation over seeds; NaN for fewer than two finite values."""
+    if values is None:
+        return math.nan
+    finite = np.asarray(values, np.float64)
+    finite = finite[np.isfinite(finite)]
+    return float(np.std(finite, ddof=1)) if finite.size >= 2 else math.nan
 
 
 def _value(cell: object) -> object:
@@ -140,12 +151,17 @@ class CellIndex:
         cell = self.get(env, method, test_set)
         return None if cell is None else cell.replicates.get(key)
 
+    def seeds(self, env: str, method: str, test_set: str, key: str) -> np.ndarray | None:
+        cell = self.get(env, method, test_set)
+        return None if cell is None else cell.seed_values.get(key)
+
     def cell(self, env: str, method: str, test_set: str, key: str, direction: int,
              baseline: str | None, level: float) -> Estimate:
         base = (self.reps(env, baseline, test_set, key)
                 if baseline is not None and method != baseline else None)
         return estimate(self.value(env, method, test_set, key),
-                        self.reps(env, method, test_set, key), base, direction, level)
+                        self.reps(env, method, test_set, key), base, direction, level,
+                        _std(self.seeds(env, method, test_set, key)))
 
     def average(self, env: str, method: str, test_sets: Sequence[str], key: str) -> float:
         return _mean([self.value(env, method, ts, key) for ts in test_sets])
@@ -162,8 +178,14 @@ class CellIndex:
                      direction: int, baseline: str | None, level: float) -> Estimate:
         base = (self.average_reps(env, baseline, test_sets, key)
                 if baseline is not None and method != baseline else None)
+        per_seed = [self.seeds(env, method, ts, key) for ts in test_sets]
+        spread = math.nan
+        if per_seed and all(v is not None and len(v) for v in per_seed):
+            with np.errstate(all="ignore"):
+                spread = _std(np.nanmean(np.stack(per_seed), axis=0))
         return estimate(self.average(env, method, test_sets, key),
-                        self.average_reps(env, method, test_sets, key), base, direction, level)
+                        self.average_reps(env, method, test_sets, key), base, direction, level,
+                        spread)
 
 
 def main_table(
@@ -407,10 +429,9 @@ MARKS = {1: "▲", -1: "▼", 0: ""}
 
 
 def _interval_text(e: Estimate) -> str:
-    if not e.has_interval:
-        return ""
+    """` ±std [lo, hi]`, each part where known."""
     spread = "" if math.isnan(e.spread) else f" ±{e.spread:.1f}"
-    return f"{spread} [{e.lo:.1f}, {e.hi:.1f}]"
+    return spread + (f" [{e.lo:.1f}, {e.hi:.1f}]" if e.has_interval else "")
 
 
 def _cell_text(value: object) -> str:
@@ -457,7 +478,7 @@ def to_latex(table: Table, label: str = "") -> str:
             text += r"$^\dagger$"
         text = rf"\textbf{{{text}}}" if (r, c) in table.bold else text
         if isinstance(v, Estimate) and not math.isnan(v.value):
-            if v.has_interval:
+            if _interval_text(v):
                 text += rf"\,{{\scriptsize{_latex_escape(_interval_text(v))}}}"
             text += _latex_escape(MARKS[v.verdict])
         return text
@@ -521,7 +542,7 @@ def to_html(table: Table) -> str:
         if (r, c) in table.bold:
             text = f"<b>{text}</b>"
         if isinstance(v, Estimate) and not math.isnan(v.value):
-            if v.has_interval:
+            if _interval_text(v):
                 text += f"<span class='ci'>{html.escape(_interval_text(v))}</span>"
             if v.verdict:
                 kind = "better" if v.verdict > 0 else "worse"

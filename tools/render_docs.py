@@ -1,0 +1,239 @@
+"""Render the README's result sections from the committed results file (`make readme`).
+
+Every number the README quotes about the demo comes from `docs/results/demo.json`, which the
+demo benchmark wrote (`OUT/results.json`). A section of a Markdown file between
+
+    <!-- results:NAME -->  ...  <!-- /results:NAME -->
+
+is replaced by `BLOCKS[NAME](doc)`. `python tools/render_docs.py` rewrites the files;
+`--check` exits 1 naming every section that differs (a test runs it), so a changed results file
+and a stale README cannot land together.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "docs" / "results" / "demo.json"
+FILES = [REPO / "README.md", REPO / "docs" / "methods.md", REPO / "docs" / "benchmark.md",
+         REPO / "docs" / "worlds.md"]
+
+# How the README names methods (presentation only; results.json keys are the method names).
+DISPLAY = {
+    "standard": "Standard", "ppe": "PPE", "stun": "STUN", "dropout": "MC Dropout ×5",
+    "ensemble": "Ensemble ×5", "distilled": "Distilled (5 heads)",
+    "packed": "Packed ×4 (1.5× wide)", "standard+spread": "Standard + spread",
+    "standard+margin": "Standard + margin", "standard+ratio": "Standard + ratio",
+    "standard+zscore": "Standard + z-score",
+}
+PAPER = ("standard", "ppe", "stun", "dropout", "ensemble")
+METRICS = (("recall@1", "R@1", +1), ("auroc", "AuROC", +1), ("auer", "AuER", -1))
+MARK = {1: "▲", -1: "▼", 0: ""}
+
+
+def _num(v: Any, digits: int = 1) -> str:
+    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def _signed(v: Any) -> str:
+    return "–" if v is None else f"{v:+.1f}"
+
+
+def _train(doc: dict) -> str:
+    return next(iter(doc["cells"]))
+
+
+def _sets(doc: dict) -> list[str]:
+    cells = doc["cells"][_train(doc)]
+    return list(next(iter(cells.values())))
+
+
+def _name(method: str) -> str:
+    return DISPLAY.get(method, method)
+
+
+def demo_table(doc: dict) -> str:
+    """Table I in brief: R@1 / AuROC / AuER per test set and on average, best of the paper's
+    five methods in bold."""
+    train = _train(doc)
+    cells, averages = doc["cells"][train], doc["averages"][train]
+    sets = _sets(doc)
+    methods = list(cells)
+    first = cells[methods[0]]
+    head = []
+    for s in sets:
+        label = s + ("†" if first[s]["novel"] else "")
+        if doc["sets"].get(s, {}).get("protocol") == "in-session":
+            label += " (in-session)"
+        head.append(label)
+    lines = ["| method | " + " | ".join(head) + " | average |",
+             "|---|" + "---|" * (len(sets) + 1)]
+    best: dict[tuple[str, str], float] = {}
+    for column in [*sets, "average"]:
+        for key, _, direction in METRICS:
+            values = [(averages[m]["all"] if column == "average" else cells[m][column]).get(key)
+                      for m in PAPER if m in cells]
+            finite = [v for v in values if v is not None]
+            if finite:
+                best[(column, key)] = max(v * direction for v in finite) * direction
+    for m in methods:
+        row = []
+        for column in [*sets, "average"]:
+            entry = averages[m]["all"] if column == "average" else cells[m][column]
+            parts = []
+            for key, _, _ in METRICS:
+                text = _num(entry.get(key))
+                if m in PAPER and entry.get(key) is not None and \
+                        abs(entry[key] - best.get((column, key), math.inf)) < 1e-9:
+                    text = f"**{text}**"
+                parts.append(text)
+            row.append(" / ".join(parts))
+        lines.append(f"| {_name(m)} | " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def demo_differences(doc: dict) -> str:
+    """Each method minus Standard on the average over the test sets, with the interval."""
+    train = _train(doc)
+    base = doc["baseline"]
+    averages = doc["averages"][train]
+    groups = (("all", "all test sets"), ("novel", "novel test sets"))
+    head = [f"Δ{label} ({name})" for _, name in groups for _, label, _ in METRICS]
+    lines = ["| method | " + " | ".join(head) + " |", "|---|" + "---:|" * len(head)]
+    for m, entry in averages.items():
+        if m == base:
+            continue
+        cells = []
+        for group, _ in groups:
+            e, b = entry[group], averages[base][group]
+            for key, _, _ in METRICS:
+                ci = e.get(f"{key}_vs_{base}_ci")
+                if e.get(key) is None or b.get(key) is None:
+                    cells.append("–")
+                    continue
+                text = _signed(e[key] - b[key])
+                if ci and None not in ci:
+                    text += f" [{ci[0]:+.1f}, {ci[1]:+.1f}]{MARK[e.get(f'{key}_verdict', 0)]}"
+                cells.append(text)
+        lines.append(f"| {_name(m)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _verdict_phrase(doc: dict, method: str, key: str, group: str = "all") -> str:
+    train, base = _train(doc), doc["baseline"]
+    e, b = doc["averages"][train][method][group], doc["averages"][train][base][group]
+    ci = e.get(f"{key}_vs_{base}_ci")
+    diff = e[key] - b[key]
+    if not ci or None in ci:
+        return f"{diff:+.1f} (no interval)"
+    word = {1: "better", -1: "worse", 0: "not separated"}[e.get(f"{key}_verdict", 0)]
+    return f"{diff:+.1f} [{ci[0]:+.1f}, {ci[1]:+.1f}], {word}"
+
+
+def demo_verdict(doc: dict) -> str:
+    """What the demo decides about the paper's claim, in one paragraph of numbers."""
+    train = _train(doc)
+    averages = doc["averages"][train]
+    ens, std = averages["ensemble"]["all"], averages["standard"]["all"]
+    flagged = sorted({m for m, by_set in doc["cells"][train].items()
+                      for e in by_set.values() if (e.get("degeneracy") or {}).get("degenerate")})
+    sets = doc["sets"]
+    loops = [f"{s}: {v['queries']} queries, {v['with_true_match']} revisits"
+             for s, v in sets.items() if v.get("protocol") == "in-session"]
+    text = (
+        f"On average over the {len(_sets(doc))} test sets, Ensembles reach R@1 "
+        f"{_num(ens['recall@1'])} / AuROC {_num(ens['auroc'])} / AuER {_num(ens['auer'])} "
+        f"against Standard's {_num(std['recall@1'])} / {_num(std['auroc'])} / "
+        f"{_num(std['auer'])}. Ensemble minus Standard: R@1 "
+        f"{_verdict_phrase(doc, 'ensemble', 'recall@1')}; AuROC "
+        f"{_verdict_phrase(doc, 'ensemble', 'auroc')}; AuER "
+        f"{_verdict_phrase(doc, 'ensemble', 'auer')} (95% paired-bootstrap intervals of the "
+        f"difference; \"not separated\": the demo cannot tell the two apart on that metric). "
+        f"In-session loops: {'; '.join(loops)}. "
+    )
+    text += ("Degeneracy check of the native uncertainties: "
+             + (f"flagged {', '.join(flagged)}." if flagged else "no method is flagged."))
+    return text
+
+
+def demo_runtime(doc: dict) -> str:
+    ms = doc.get("runtime_ms", {})
+    if "standard" not in ms:
+        return "Run times were not measured."
+    base = ms["standard"]
+    parts = [f"{_name(m)} {v:.1f}" + ("" if m == "standard" else f" ({v / base:.1f}×)")
+             for m, v in ms.items()]
+    return (f"Run time per query at batch 1 on {doc.get('machine') or 'the demo machine'} (ms): "
+            + ", ".join(parts) + ".")
+
+
+def demo_time(doc: dict) -> str:
+    steps = doc.get("step_seconds", {})
+    total = sum(steps.values())
+    parts = ", ".join(f"{v / 60:.1f} min {k}" for k, v in steps.items() if v >= 1)
+    return (f"On {doc.get('machine') or 'the demo machine'} (no GPU, otherwise idle) the whole "
+            f"demo took {total / 60:.1f} minutes: {parts}.")
+
+
+def demo_loops(doc: dict) -> str:
+    loops = [f"`{s}`: {v['queries']} queries, {v['with_true_match']} revisits, "
+             f"{100 * v['no_match'] / max(v['queries'], 1):.0f}% without a true match"
+             for s, v in doc["sets"].items() if v.get("protocol") == "in-session"]
+    return "; ".join(loops) + "."
+
+
+BLOCKS: dict[str, Callable[[dict], str]] = {
+    "demo-loops": demo_loops,
+    "demo-table": demo_table, "demo-differences": demo_differences,
+    "demo-verdict": demo_verdict, "demo-runtime": demo_runtime, "demo-time": demo_time,
+}
+_BLOCK = re.compile(r"(<!-- results:([\w-]+) -->\n)(.*?)(<!-- /results:\2 -->)", re.S)
+
+
+def render_text(text: str, doc: dict) -> str:
+    def replace(match: re.Match) -> str:
+        name = match.group(2)
+        if name not in BLOCKS:
+            raise KeyError(f"unknown results block {name!r}")
+        return f"{match.group(1)}{BLOCKS[name](doc).rstrip()}\n{match.group(4)}"
+
+    return _BLOCK.sub(replace, text)
+
+
+def stale(files: list[Path], doc: dict) -> list[str]:
+    """The files whose results blocks differ from what the results file renders."""
+    return [str(p) for p in files if p.is_file()
+            and render_text(p.read_text(encoding="utf-8"), doc) != p.read_text(encoding="utf-8")]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--results", type=Path, default=RESULTS)
+    parser.add_argument("--check", action="store_true", help="only report stale sections")
+    args = parser.parse_args(argv)
+    doc = json.loads(args.results.read_text(encoding="utf-8"))
+    if args.check:
+        bad = stale(FILES, doc)
+        for path in bad:
+            print(f"{path}: results sections differ from {args.results}; run `make readme`")
+        return 1 if bad else 0
+    for path in FILES:
+        if path.is_file():
+            text = path.read_text(encoding="utf-8")
+            new = render_text(text, doc)
+            if new != text:
+                path.write_text(new, encoding="utf-8")
+                print(f"updated {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
