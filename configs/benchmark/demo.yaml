@@ -15,7 +15,7 @@ test_on: [oldtown, suburb, campus, riverside, oldtown_02, riverside_02]
 methods:
   standard: {}
   ppe: {}
-  stun: {train: {epochs: 10}}
+  stun: {train: {epochs: 10, init: scratch, normalized_head: true, lr: 1.0e-3}}  # docs/methods.md
   dropout: {}
   ensemble: {}
   # beyond the paper: two ensembles at about one network's cost, and training-free scores

@@ -11,7 +11,7 @@ test_on: [smoke_town, smoke_river, smoke_town_01]
 methods:
   standard: {}
   ppe: {train: {epochs: 3}}
-  stun: {train: {epochs: 2, lr: 1.0e-4}}
+  stun: {train: {epochs: 2, init: scratch, normalized_head: true, lr: 1.0e-3}}
   dropout: {options: {passes: 3}}
   ensemble: {train: {members: 3}}
   distilled: {train: {heads: 3, epochs: 2}}   # beyond the paper: the ensemble in one network

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 from methods_toy import TinyNet, clouds
 
@@ -93,3 +94,24 @@ def test_stun_student_outputs_descriptor_and_sigmoid_variance() -> None:
     mu, var = student(x)
     assert torch.equal(mu, base(x))
     assert bool(((var > 0) & (var < 1)).all())
+
+
+def test_stun_unit_head_ignores_the_descriptor_norm() -> None:
+    head = STUNStudent(TinyNet(), 16, normalized_head=True).head
+    raw = STUNStudent(TinyNet(), 16)
+    raw.head = head
+    unit = STUNStudent(TinyNet(), 16, normalized_head=True)
+    unit.head = head
+    d = torch.rand(4, 16) + 0.1  # non-negative, like GeM
+    assert torch.allclose(unit.from_descriptor(d)[1], unit.from_descriptor(3 * d)[1])
+    assert not torch.allclose(raw.from_descriptor(d)[1], raw.from_descriptor(3 * d)[1])
+
+
+def test_stun_options_are_checked() -> None:
+    from ualpr.errors import ConfigError
+    from ualpr.methods.base import parse_options
+    from ualpr.methods.stun import STUNTrainOptions
+
+    assert parse_options(STUNTrainOptions, {"init": "scratch"}, "t").init == "scratch"
+    with pytest.raises(ConfigError, match="init"):
+        parse_options(STUNTrainOptions, {"init": "random"}, "t")
