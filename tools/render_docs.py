@@ -143,8 +143,9 @@ def demo_verdict(doc: dict) -> str:
     train = _train(doc)
     averages = doc["averages"][train]
     ens, std = averages["ensemble"]["all"], averages["standard"]["all"]
-    flagged = sorted({m for m, by_set in doc["cells"][train].items()
-                      for e in by_set.values() if (e.get("degeneracy") or {}).get("degenerate")})
+    flagged = [f"{_name(m)} on {ts} ({e['degeneracy']['reason']})"
+               for m, by_set in doc["cells"][train].items() for ts, e in by_set.items()
+               if (e.get("degeneracy") or {}).get("degenerate")]
     sets = doc["sets"]
     loops = [f"{s}: {v['queries']} queries, {v['with_true_match']} revisits"
              for s, v in sets.items() if v.get("protocol") == "in-session"]
@@ -159,8 +160,9 @@ def demo_verdict(doc: dict) -> str:
         f"difference; \"not separated\": the demo cannot tell the two apart on that metric). "
         f"In-session loops: {'; '.join(loops)}. "
     )
-    text += ("Degeneracy check of the native uncertainties: "
-             + (f"flagged {', '.join(flagged)}." if flagged else "no method is flagged."))
+    text += ("Degeneracy check of the native uncertainties "
+             "([what it checks](docs/benchmark.md#degenerate-uncertainties)): "
+             + (f"flagged {'; '.join(flagged)}." if flagged else "no method is flagged."))
     return text
 
 
@@ -183,6 +185,23 @@ def demo_time(doc: dict) -> str:
             f"demo took {total / 60:.1f} minutes: {parts}.")
 
 
+def demo_one_pass(doc: dict) -> str:
+    """The one-pass ensembles against Standard and Ensembles: mean native AuROC, cost."""
+    train = _train(doc)
+    averages, ms = doc["averages"][train], doc.get("runtime_ms", {})
+    parts = []
+    for m in ("standard", "ensemble", "distilled", "packed"):
+        if m not in averages:
+            continue
+        text = f"{_name(m)} {_num(averages[m]['all']['auroc'])}"
+        if m != "standard":
+            text += f" ({_verdict_phrase(doc, m, 'auroc')})"
+        if m in ms and "standard" in ms:
+            text += f", {ms[m] / ms['standard']:.1f}× Standard's time per query"
+        parts.append(text)
+    return "mean native AuROC over the test sets: " + "; ".join(parts) + "."
+
+
 def demo_loops(doc: dict) -> str:
     loops = [f"`{s}`: {v['queries']} queries, {v['with_true_match']} revisits, "
              f"{100 * v['no_match'] / max(v['queries'], 1):.0f}% without a true match"
@@ -191,7 +210,7 @@ def demo_loops(doc: dict) -> str:
 
 
 BLOCKS: dict[str, Callable[[dict], str]] = {
-    "demo-loops": demo_loops,
+    "demo-loops": demo_loops, "demo-one-pass": demo_one_pass,
     "demo-table": demo_table, "demo-differences": demo_differences,
     "demo-verdict": demo_verdict, "demo-runtime": demo_runtime, "demo-time": demo_time,
 }

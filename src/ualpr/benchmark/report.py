@@ -256,7 +256,8 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
                            sets=_set_summaries(runner, results, sets), runtime_ms=runtime_ms,
                            machine=machine_name(), step_seconds=_step_seconds(runner))
     write_results(runner.out / "results.json", doc)
-    flagged = sorted({f"{m} ({ts})" for (_, m, ts), c in checks.items() if c.get("degenerate")})
+    flagged = [f"{m} on {ts} ({c['reason']})" for (_, m, ts), c in checks.items()
+               if c.get("degenerate")]
     provenance = {
         "code": code_hash(),
         "environment": environment_info(),
@@ -285,6 +286,6 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
         intro += "\n\n" + "\n\n".join(verdicts)
     intro += ("\n\nDegeneracy check of the native uncertainties (constant, or a near-monotone "
               "function of the descriptor's norm): " + (
-                  "flagged " + ", ".join(flagged) + "." if flagged else "no method flagged."))
+                  "flagged " + "; ".join(flagged) + "." if flagged else "no method flagged."))
     report = Report(f"ualpr benchmark: {runner.cfg.name}", intro, tables, figs, provenance)
     return write_report(report, runner.out)["markdown"]

@@ -52,13 +52,13 @@ def check_uncertainty(table: QueryTable) -> DegeneracyCheck:
     spread = float(np.std(u))
     relative = spread / mean if mean > 0 else (0.0 if spread == 0 else math.inf)
     if spread == 0 or relative < CONSTANT_RELATIVE_SPREAD:
-        return DegeneracyCheck(True, True, f"nearly constant (std {relative:.1e} of its mean)",
+        return DegeneracyCheck(True, True, f"nearly constant, std {relative:.1e} of its mean",
                                relative)
     norm = table.query_descriptor_l1
     rho = math.nan
     if np.isfinite(norm).all() and np.ptp(norm) > 0:
         rho = float(spearmanr(u, norm).statistic)
     if math.isfinite(rho) and abs(rho) > NORM_SPEARMAN:
-        return DegeneracyCheck(True, True, f"a near-monotone function of the descriptor's L1 norm "
-                               f"(Spearman {rho:+.2f})", relative, rho)
+        return DegeneracyCheck(True, True, f"a near-monotone function of the descriptor's L1 norm, "
+                               f"Spearman {rho:+.2f}", relative, rho)
     return DegeneracyCheck(True, False, "", relative, rho)

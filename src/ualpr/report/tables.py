@@ -49,6 +49,7 @@ class Estimate:
     diff_hi: float = math.nan
     verdict: int = 0
     spread: float = math.nan
+    signed: bool = False  # a difference: shown with its sign
 
     @property
     def has_interval(self) -> bool:
@@ -104,6 +105,8 @@ VERDICT_NOTE = ("[lo, hi]: 95% paired-bootstrap interval over queries (cross-run
 
 def _fmt(value: object, digits: int = 1) -> str:
     if isinstance(value, Estimate):
+        if value.signed and not math.isnan(value.value):
+            return f"{value.value:+.{digits}f}"
         value = value.value
     if isinstance(value, float):
         return "–" if math.isnan(value) else f"{value:.{digits}f}"
@@ -286,10 +289,10 @@ def _difference(value: float, reps: np.ndarray | None, base: np.ndarray | None,
                 direction: int, level: float) -> Estimate:
     """A cell that shows a difference to the baseline: its interval is the paired one."""
     if reps is None or base is None or len(reps) == 0:
-        return Estimate(value)
+        return Estimate(value, signed=True)
     lo, hi = difference_interval(reps, base, level)
     verdict = 0 if not (lo > 0 or hi < 0) else (direction if lo > 0 else -direction)
-    return Estimate(value, lo, hi, lo, hi, verdict)
+    return Estimate(value, lo, hi, lo, hi, verdict, signed=True)
 
 
 def difference_table(
@@ -320,7 +323,8 @@ def difference_table(
                              - index.average(env, baseline, sets, key)) if sets else math.nan
                     row.append(_difference(value, index.average_reps(env, method, sets, key),
                                            index.average_reps(env, baseline, sets, key),
-                                           direction, level) if sets else Estimate(math.nan))
+                                           direction, level) if sets
+                               else Estimate(math.nan, signed=True))
             table.rows.append(row)
     table.note = (f"Each cell: method minus {baseline}, [lo, hi] the 95% paired-bootstrap "
                   f"interval of the difference; ▲ / ▼: significantly better / worse (higher R@1 "
@@ -395,7 +399,7 @@ def cost_benefit_table(
             auroc = index.average_cell(env, method, sets, "auroc", +1, None, level)
             reps = index.average_reps(env, method, sets, "auroc")
             gain = auroc.value - base
-            gain_cell = (Estimate(0.0) if method == baseline
+            gain_cell = (Estimate(0.0, signed=True) if method == baseline
                          else _difference(gain, reps, base_reps, +1, level))
             share = math.nan
             share_cell: object = math.nan
@@ -429,9 +433,10 @@ MARKS = {1: "▲", -1: "▼", 0: ""}
 
 
 def _interval_text(e: Estimate) -> str:
-    """` ±std [lo, hi]`, each part where known."""
+    """` ±std [lo, hi]`, each part where known (a difference's bounds signed)."""
     spread = "" if math.isnan(e.spread) else f" ±{e.spread:.1f}"
-    return spread + (f" [{e.lo:.1f}, {e.hi:.1f}]" if e.has_interval else "")
+    f = "+.1f" if e.signed else ".1f"
+    return spread + (f" [{e.lo:{f}}, {e.hi:{f}}]" if e.has_interval else "")
 
 
 def _cell_text(value: object) -> str:
