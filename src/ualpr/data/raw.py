@@ -23,11 +23,14 @@ from typing import Literal
 
 import numpy as np
 
+from ualpr.data.formats import MAX_ARRAY_BYTES, MAX_COORDINATE_M, parse_int64, read_npy
 from ualpr.errors import DataFormatError
+from ualpr.fileio import read_regular_file, read_text_checked, regular_file_size
 
 RawFormat = Literal["kitti", "mulran", "generic"]
 FORMATS: tuple[str, ...] = ("kitti", "mulran", "generic")
 SCAN_SUFFIXES = (".bin", ".npy", ".pcd")
+MAX_SECONDS = 9e9  # timestamps in seconds; nanoseconds of larger ones overflow int64
 
 
 # --------------------------------------------------------------------------- recordings
@@ -121,40 +124,25 @@ def load_scan(path: str | Path) -> np.ndarray:
     raise DataFormatError(f"{path}: unknown scan format (expected .bin, .npy or .pcd)")
 
 
-def _read_bytes(path: Path) -> bytes:
-    try:
-        return path.read_bytes()
-    except FileNotFoundError:
-        raise DataFormatError(f"{path}: scan file not found") from None
-    except OSError as exc:
-        raise DataFormatError(f"{path}: cannot read scan: {exc.strerror}") from None
-
-
 def load_bin(path: str | Path) -> np.ndarray:
     """KITTI / MulRan `.bin`: little-endian float32 x, y, z, intensity, 16 bytes a point."""
     path = Path(path)
-    data = _read_bytes(path)
-    if len(data) % 16:
+    size = regular_file_size(path, "scan file", MAX_ARRAY_BYTES)
+    if size % 16:
         raise DataFormatError(
-            f"{path}: {len(data)} bytes is not a multiple of 16 (float32 x, y, z, intensity per "
+            f"{path}: {size} bytes is not a multiple of 16 (float32 x, y, z, intensity per "
             "point); the file is truncated or not a KITTI/MulRan scan"
         )
+    data = read_regular_file(path, MAX_ARRAY_BYTES, "scan file", exact=size)
     return np.frombuffer(data, dtype="<f4").reshape(-1, 4).astype(np.float32)
 
 
 def load_npy(path: str | Path) -> np.ndarray:
     """`.npy` float array N x 3 (intensity 0) or N x >=4 (the first four columns)."""
     path = Path(path)
-    try:
-        a = np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        raise DataFormatError(f"{path}: scan file not found") from None
-    except (OSError, ValueError) as exc:
-        raise DataFormatError(f"{path}: not a readable .npy array: {exc}") from None
+    a = read_npy(path, "scan file", kinds="biuf")
     if a.ndim != 2 or a.shape[1] < 3:
         raise DataFormatError(f"{path}: expected an N x 3 or N x 4 array, found {a.shape}")
-    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
-        raise DataFormatError(f"{path}: expected a numeric array, found {a.dtype}")
     out = np.zeros((a.shape[0], 4), np.float32)
     out[:, : min(4, a.shape[1])] = a[:, :4]
     return out
@@ -165,14 +153,19 @@ _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("
 _INTENSITY_FIELDS = ("intensity", "reflectance", "remission", "i")
 
 
+_PCD_HEADER_BYTES = 1 << 20
+
+
 def load_pcd(path: str | Path) -> np.ndarray:
-    """PCD v0.7 (ascii or binary): fields x, y, z and, when present, intensity (or reflectance)."""
+    """PCD v0.7 (ascii or binary): fields x, y, z and, when present, intensity (or reflectance).
+
+    The header's counts are checked against the file's size before anything is allocated."""
     path = Path(path)
-    data = _read_bytes(path)
+    data = read_regular_file(path, MAX_ARRAY_BYTES, "scan file")
     header: dict[str, list[str]] = {}
     pos = 0
     while True:
-        end = data.find(b"\n", pos)
+        end = data.find(b"\n", pos, _PCD_HEADER_BYTES)
         if end < 0:
             raise DataFormatError(f"{path}: PCD header has no DATA line")
         line = data[pos:end].decode("ascii", errors="replace").strip()
@@ -183,27 +176,33 @@ def load_pcd(path: str | Path) -> np.ndarray:
         header[key.upper()] = values
         if key.upper() == "DATA":
             break
+    shown = _clip(" ".join(f"{k} {' '.join(v)}" for k, v in header.items()), 200)
     try:
         fields = header["FIELDS"]
         n = len(fields)
-        sizes = [int(s) for s in header.get("SIZE", ["4"] * n)]
+        sizes = [_pcd_int(s) for s in header.get("SIZE", ["4"] * n)]
         types = header.get("TYPE", ["F"] * n)
-        counts = [int(c) for c in header.get("COUNT", ["1"] * n)]
-        width = int(header.get("WIDTH", ["0"])[0])
-        height = int(header.get("HEIGHT", ["1"])[0])
-        points = int(header.get("POINTS", [str(width * height)])[0])
+        counts = [_pcd_int(c) for c in header.get("COUNT", ["1"] * n)]
+        width = _pcd_int(header.get("WIDTH", ["0"])[0])
+        height = _pcd_int(header.get("HEIGHT", ["1"])[0])
+        points = _pcd_int(header.get("POINTS", [str(width * height)])[0])
         kind = header["DATA"][0].lower()
     except (KeyError, ValueError, IndexError):
-        raise DataFormatError(f"{path}: malformed PCD header {header}") from None
-    if not (len(sizes) == len(types) == len(counts) == n):
+        raise DataFormatError(f"{path}: malformed PCD header ({shown})") from None
+    if not (len(sizes) == len(types) == len(counts) == n) or n == 0:
         raise DataFormatError(f"{path}: PCD FIELDS, SIZE, TYPE and COUNT differ in length")
     if not {"x", "y", "z"} <= set(fields):
-        raise DataFormatError(f"{path}: PCD has no x, y, z fields (fields {fields})")
+        raise DataFormatError(f"{path}: PCD has no x, y, z fields (fields {_clip(str(fields))})")
+    if min(counts) < 1:
+        raise DataFormatError(f"{path}: PCD COUNT values must be >= 1")
     intensity = next((f for f in _INTENSITY_FIELDS if f in fields), None)
-    out = np.zeros((points, 4), np.float32)
+    remaining = len(data) - pos
     if kind == "ascii":
-        text = data[pos:].decode("ascii", errors="replace")
         width_cols = sum(counts)
+        if points * width_cols > remaining:  # every value takes at least one byte
+            raise DataFormatError(f"{path}: PCD ascii data has {remaining} bytes, header "
+                                  f"promises {points} points x {width_cols}; truncated")
+        text = data[pos:].decode("ascii", errors="replace")
         try:
             values = np.array(text.split(), dtype=np.float64)
         except ValueError:
@@ -213,31 +212,50 @@ def load_pcd(path: str | Path) -> np.ndarray:
                                   f"promises {points} points x {width_cols}; truncated")
         table = values[: points * width_cols].reshape(points, width_cols)
         offsets = np.concatenate([[0], np.cumsum(counts)])
+        out = np.zeros((points, 4), np.float32)
         for col, name in enumerate(("x", "y", "z", intensity)):
             if name is not None:
                 out[:, col] = table[:, offsets[fields.index(name)]]
         return out
     if kind != "binary":
-        raise DataFormatError(f"{path}: PCD DATA {kind} is not supported (ascii or binary; "
-                              "convert binary_compressed files with pcl_convert_pcd_ascii_binary)")
+        raise DataFormatError(f"{path}: PCD DATA {_clip(kind)} is not supported (ascii or "
+                              "binary; convert binary_compressed files with "
+                              "pcl_convert_pcd_ascii_binary)")
     dtype_fields = []
     for k, (name, size, typ, count) in enumerate(zip(fields, sizes, types, counts)):
         code = _PCD_TYPES.get((typ.upper(), size))
         if code is None:
             raise DataFormatError(
-                f"{path}: PCD field {name} has unsupported TYPE {typ} SIZE {size}"
+                f"{path}: PCD field {_clip(name)} has unsupported TYPE {_clip(typ)} SIZE {size}"
             )
         dtype_fields.append((f"{name}__{k}", "<" + code, (count,) if count > 1 else ()))
-    dtype = np.dtype(dtype_fields)
-    need = points * dtype.itemsize
-    if len(data) - pos < need:
-        raise DataFormatError(f"{path}: PCD binary data has {len(data) - pos} bytes, header "
-                              f"promises {points} points x {dtype.itemsize} bytes; truncated")
+    itemsize = sum(size * count for size, count in zip(sizes, counts))
+    if points * itemsize > remaining:
+        raise DataFormatError(f"{path}: PCD binary data has {remaining} bytes, header "
+                              f"promises {points} points x {itemsize} bytes; truncated")
+    try:
+        dtype = np.dtype(dtype_fields)
+    except (TypeError, ValueError) as exc:  # e.g. two fields of one name
+        raise DataFormatError(f"{path}: PCD fields cannot be read together ({exc})") from None
     records = np.frombuffer(data, dtype=dtype, count=points, offset=pos)
+    out = np.zeros((points, 4), np.float32)
     for col, name in enumerate(("x", "y", "z", intensity)):
         if name is not None:
             out[:, col] = records[f"{name}__{fields.index(name)}"]
     return out
+
+
+def _pcd_int(text: str) -> int:
+    """A PCD header count: a non-negative integer of at most 12 digits (else ValueError)."""
+    if not (text.isascii() and text.isdigit() and len(text) <= 12):
+        raise ValueError(text)
+    return int(text)
+
+
+def _clip(text: str, limit: int = 80) -> str:
+    text = text.encode("ascii", "backslashreplace").decode("ascii")
+    text = "".join(c if c.isprintable() else " " for c in text)
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 # --------------------------------------------------------------------------- pose files
@@ -245,10 +263,7 @@ def _numeric_rows(
     path: Path, min_cols: int
 ) -> tuple[list[str] | None, list[tuple[int, list[str]]]]:
     """A CSV / whitespace table's optional header and its (line number, fields) rows."""
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DataFormatError(f"{path}: pose file not found") from None
+    text = read_text_checked(path, "pose file")
     header = None
     rows = []
     for line_no, line in enumerate(text.splitlines(), start=1):
@@ -271,12 +286,35 @@ def _numeric_rows(
 
 def _floats(path: Path, line_no: int, cells: list[str]) -> np.ndarray:
     try:
-        values = np.array([float(c) for c in cells], np.float64)
+        values = np.array([float(c) if len(c) <= 64 else "x" for c in cells], np.float64)
     except ValueError:
-        raise DataFormatError(f"{path}: line {line_no}: cannot parse {cells}") from None
+        raise DataFormatError(f"{path}: line {line_no}: cannot parse "
+                              f"{_clip(' '.join(cells))}") from None
     if not np.isfinite(values).all():
         raise DataFormatError(f"{path}: line {line_no}: NaN or infinite value")
     return values
+
+
+def _seconds(path: Path, line_no: int, value: float) -> float:
+    if abs(value) > MAX_SECONDS:
+        raise DataFormatError(f"{path}: line {line_no}: timestamp {value!r} s is out of range "
+                              f"(|t| <= {MAX_SECONDS:g} s)")
+    return value
+
+
+def checked_pose(path: Path, line_no: int, pose: np.ndarray, what: str = "pose") -> np.ndarray:
+    """A 4 x 4 pose that is a usable rigid transform: its rotation block invertible and of
+    sane scale (|det| in [1e-3, 1e3]), its translation within 1e9 m; else one line naming it."""
+    rot = pose[:3, :3]
+    det = float(np.linalg.det(rot)) if np.abs(rot).max() <= 1e3 else np.inf
+    if not 1e-3 <= abs(det) <= 1e3:
+        raise DataFormatError(f"{path}: line {line_no}: the {what}'s rotation is singular or "
+                              f"not a rotation (determinant {det:.3g}); expected a rigid "
+                              "transform")
+    if np.abs(pose[:3, 3]).max() > MAX_COORDINATE_M:
+        raise DataFormatError(f"{path}: line {line_no}: the {what}'s translation is beyond "
+                              f"{MAX_COORDINATE_M:g} m")
+    return pose
 
 
 def pose_from_3x4(values: np.ndarray) -> np.ndarray:
@@ -336,11 +374,17 @@ def _scan_files(folder: Path, suffixes: tuple[str, ...] = SCAN_SUFFIXES) -> list
 
 # --------------------------------------------------------------------------- KITTI
 def _kitti_calib_tr(path: Path) -> np.ndarray | None:
-    if not path.is_file():
+    if not path.exists():
         return None
-    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
+    for line_no, line in enumerate(read_text_checked(path, "calibration file").splitlines(),
+                                   start=1):
         if line.startswith("Tr:") or line.startswith("Tr_velo_to_cam:"):
-            return pose_from_3x4(_floats(path, line_no, line.split(":", 1)[1].split()))
+            values = line.split(":", 1)[1].split()
+            if len(values) != 12:
+                raise DataFormatError(f"{path}: line {line_no}: Tr has {len(values)} values, "
+                                      "expected the 12 of a 3 x 4 matrix")
+            return checked_pose(path, line_no, pose_from_3x4(_floats(path, line_no, values)),
+                                "calibration Tr")
     return None
 
 
@@ -360,7 +404,7 @@ def read_kitti(sequence: str | Path, poses_path: str | Path | None = None) -> Re
     files = _scan_files(velodyne, (".bin",))
     if not files:
         raise DataFormatError(f"{velodyne}: no .bin scans")
-    bad = [p for p in files if not p.stem.isdigit()]
+    bad = [p for p in files if not (p.stem.isascii() and p.stem.isdigit() and len(p.stem) <= 9)]
     if bad:
         raise DataFormatError(f"{bad[0]}: KITTI scan names are frame numbers (000000.bin)")
     frames = np.array([int(p.stem) for p in files])
@@ -373,7 +417,8 @@ def read_kitti(sequence: str | Path, poses_path: str | Path | None = None) -> Re
     if len(rows) < need:
         raise DataFormatError(f"{poses_path}: {len(rows)} poses, but {velodyne} has scans up to "
                               f"frame {need - 1} (fewer pose rows than scans)")
-    raw = np.stack([pose_from_3x4(_floats(poses_path, n, c[:12])) for n, c in rows])
+    raw = np.stack([checked_pose(poses_path, n, pose_from_3x4(_floats(poses_path, n, c[:12])))
+                    for n, c in rows[:need]])
     tr = _kitti_calib_tr(seq / "calib.txt")
     if tr is not None:
         raw = np.linalg.inv(tr)[None] @ raw @ tr[None]
@@ -382,7 +427,8 @@ def read_kitti(sequence: str | Path, poses_path: str | Path | None = None) -> Re
     if len(trows) < need:
         raise DataFormatError(f"{times_path}: {len(trows)} timestamps, but {velodyne} has scans "
                               f"up to frame {need - 1}")
-    times = np.array([_floats(times_path, n, c[:1])[0] for n, c in trows])
+    times = np.array([_seconds(times_path, n, _floats(times_path, n, c[:1])[0])
+                      for n, c in trows[:need]])
     return _checked(f"kitti_{seq.name}", seq, "kitti", times[frames], files, raw[frames],
                     Counter(), times_path)
 
@@ -403,9 +449,11 @@ def read_mulran(run: str | Path, tolerance_s: float = 0.05) -> Recording:
     files = _scan_files(ouster, (".bin",))
     if not files:
         raise DataFormatError(f"{ouster}: no .bin scans")
-    bad = [p for p in files if not p.stem.isdigit()]
+    bad = [p for p in files if not (p.stem.isascii() and p.stem.isdigit()
+                                    and parse_int64(p.stem) is not None)]
     if bad:
-        raise DataFormatError(f"{bad[0]}: MulRan scan names are nanosecond timestamps")
+        raise DataFormatError(f"{bad[0]}: MulRan scan names are nanosecond timestamps "
+                              "(integers within int64)")
     poses_path = next((p for p in (run / "scan_poses.csv", run / "global_pose.csv")
                        if p.is_file()), run / "scan_poses.csv")
     _, rows = _numeric_rows(poses_path, 13)
@@ -413,16 +461,18 @@ def read_mulran(run: str | Path, tolerance_s: float = 0.05) -> Recording:
         raise DataFormatError(f"{poses_path}: no pose rows")
     pose_ns = []
     for n, c in rows:
-        try:
-            pose_ns.append(int(c[0]) if c[0].isdigit() else int(float(c[0])))
-        except ValueError:
-            raise DataFormatError(f"{poses_path}: line {n}: bad timestamp {c[0]!r}") from None
+        ns = parse_int64(c[0])
+        if ns is None:
+            raise DataFormatError(f"{poses_path}: line {n}: bad timestamp {_clip(c[0])!r} "
+                                  "(nanoseconds, an integer within int64)")
+        pose_ns.append(ns)
     pose_ns_a = np.array(pose_ns, np.int64)
     bad_order = np.flatnonzero(np.diff(pose_ns_a) <= 0)
     if len(bad_order):
         n = rows[int(bad_order[0]) + 1][0]
         raise DataFormatError(f"{poses_path}: line {n}: timestamps out of order")
-    poses = np.stack([pose_from_3x4(_floats(poses_path, n, c[1:13])) for n, c in rows])
+    poses = np.stack([checked_pose(poses_path, n, pose_from_3x4(_floats(poses_path, n, c[1:13])))
+                      for n, c in rows])
     scan_ns = np.array([int(p.stem) for p in files], np.int64)
     j = np.clip(np.searchsorted(pose_ns_a, scan_ns), 1, len(pose_ns_a) - 1) if len(
         pose_ns_a) > 1 else np.zeros(len(scan_ns), np.int64)
@@ -470,7 +520,15 @@ def read_generic(folder: str | Path, poses_path: str | Path | None = None) -> Re
             file_col = header.index("file" if "file" in header else "path")
         if "timestamp_ns" in header:
             scale = 1e-9
-    cols = list(range(len(rows[0][1]))) if rows else []
+    width = len(rows[0][1]) if rows else 0
+    ragged = next(((n, len(c)) for n, c in rows if len(c) != width), None)
+    if ragged is not None:
+        raise DataFormatError(f"{poses_path}: line {ragged[0]}: {ragged[1]} values, the first "
+                              f"row has {width} (every row needs the same columns)")
+    if header is not None and len(header) != width and rows:
+        raise DataFormatError(f"{poses_path}: the header names {len(header)} columns, the rows "
+                              f"have {width}")
+    cols = list(range(width))
     if file_col is not None:
         cols.remove(file_col)
     if header is not None and all(c in header for c in _QUAT_COLUMNS):
@@ -480,6 +538,8 @@ def read_generic(folder: str | Path, poses_path: str | Path | None = None) -> Re
             raise DataFormatError(f"{poses_path}: header {header} has no timestamp column")
         layout, value_cols = "quat", [header.index(c) for c in _QUAT_COLUMNS]
     else:
+        if not cols:
+            raise DataFormatError(f"{poses_path}: no pose rows")
         tcol, value_cols = cols[0], cols[1:]
         if len(value_cols) not in (7, 12):
             raise DataFormatError(f"{poses_path}: rows must be timestamp + 7 values (x y z qx qy "
@@ -488,14 +548,17 @@ def read_generic(folder: str | Path, poses_path: str | Path | None = None) -> Re
     times, poses, names = [], [], []
     for n, cells in rows:
         v = _floats(poses_path, n, [cells[tcol]] + [cells[c] for c in value_cols])
-        times.append(v[0] * scale)
+        times.append(_seconds(poses_path, n, v[0] * scale))
         if layout == "quat":
+            if np.abs(v[4:8]).max() > 1e6:
+                raise DataFormatError(f"{poses_path}: line {n}: quaternion out of range")
             try:
-                poses.append(pose_from_quaternion(v[1:4], v[4:8]))
+                pose = pose_from_quaternion(v[1:4], v[4:8])
             except ValueError:
                 raise DataFormatError(f"{poses_path}: line {n}: zero quaternion") from None
         else:
-            poses.append(pose_from_3x4(v[1:13]))
+            pose = pose_from_3x4(v[1:13])
+        poses.append(checked_pose(poses_path, n, pose))
         if file_col is not None:
             names.append(cells[file_col])
     if file_col is not None:
@@ -540,7 +603,12 @@ def discover_recordings(fmt: str, paths: list[str | Path]) -> list[Path]:
             out.append(p)
             continue
         base = p / "sequences" if fmt == "kitti" and (p / "sequences").is_dir() else p
-        found = sorted(c for c in base.iterdir() if c.is_dir() and is_recording(fmt, c))
+        if not base.is_dir():
+            raise DataFormatError(f"{p}: neither a {fmt} recording nor a folder of them")
+        try:
+            found = sorted(c for c in base.iterdir() if c.is_dir() and is_recording(fmt, c))
+        except OSError as exc:
+            raise DataFormatError(f"{p}: cannot list: {exc.strerror or exc}") from None
         if not found:
             raise DataFormatError(f"{p}: neither a {fmt} recording nor a folder of them")
         out.extend(found)

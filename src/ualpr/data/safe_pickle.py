@@ -26,10 +26,8 @@ from __future__ import annotations
 
 import codecs
 import io
-import os
 import pickle
 import re
-import stat
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from ualpr.errors import DataFormatError
-from ualpr.fileio import write_bytes_atomic
+from ualpr.fileio import read_regular_file, write_bytes_atomic
 
 MAX_PICKLE_BYTES = 2 << 30  # 2 GiB: real benchmark pickles are a few MB
 MAX_DEPTH = 100  # containers within containers; the benchmarks' pickles nest 4 deep
@@ -964,27 +962,6 @@ def safe_load(path: str | Path) -> Any:
     before anything is read (a FIFO or /dev/zero would never end)."""
     path = Path(path)
     return safe_loads(read_regular_file(path, MAX_PICKLE_BYTES, "pickle"), str(path))
-
-
-def read_regular_file(path: Path, max_bytes: int, what: str) -> bytes:
-    """The bytes of `path`, refused before reading unless it is a regular file of at most
-    `max_bytes` (DataFormatError naming the file)."""
-    try:
-        st = os.stat(path)
-        if not stat.S_ISREG(st.st_mode):
-            kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
-            raise DataFormatError(f"{path}: {what} is {kind}")
-        if st.st_size > max_bytes:
-            raise DataFormatError(f"{path}: {what} of {st.st_size} bytes, more than the "
-                                  f"{max_bytes} a {what} may have")
-        with open(path, "rb") as f:
-            return f.read(max_bytes + 1)[:max_bytes]
-    except FileNotFoundError:
-        raise DataFormatError(f"{path}: {what} not found") from None
-    except OSError as exc:
-        raise DataFormatError(f"{path}: cannot read {what}: {exc.strerror or exc}") from None
-    except ValueError as exc:  # an embedded NUL, a path the file system cannot encode
-        raise DataFormatError(f"{_clip(str(path))}: not a usable path ({exc})") from None
 
 
 class _CompatiblePickler(pickle._Pickler):  # the pure-Python pickler lets us name globals

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ualpr.errors import DataFormatError
-from ualpr.fileio import write_text_atomic
+from ualpr.fileio import read_csv_rows, write_text_atomic
 
 ERROR_TYPES = ("correct", "incorrect_match", "no_match")
 
@@ -109,11 +109,7 @@ class QueryTable:
     def from_csv(cls, path: str | Path) -> QueryTable:
         """Read a table written by `to_csv`; a missing column or a bad value: DataFormatError."""
         path = Path(path)
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise DataFormatError(f"{path}: cannot read: {exc.strerror}") from None
-        rows = list(csv.reader(io.StringIO(text)))
+        rows = read_csv_rows(path, "per-query table")  # refused before reading if not a file
         if not rows:
             raise DataFormatError(f"{path}: empty file, expected a header")
         header, body = rows[0], [r for r in rows[1:] if r]
@@ -135,7 +131,7 @@ class QueryTable:
                     data[name] = np.array(raw, dtype=str)
                 else:
                     data[name] = np.array(raw if raw else [], dtype=_DTYPES[kind])
-            except (ValueError, IndexError) as exc:
+            except (ValueError, IndexError, OverflowError) as exc:
                 raise DataFormatError(f"{path}: column {name}: bad value ({exc})") from None
         try:
             return cls(**data)

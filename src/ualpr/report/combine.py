@@ -18,10 +18,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import yaml
-
+from ualpr.configfile import read_yaml
 from ualpr.errors import UalprError
-from ualpr.fileio import write_text_atomic
+from ualpr.fileio import read_csv_rows, write_text_atomic
 from ualpr.report.tables import Table, to_markdown
 
 CONFIG_NAME = "benchmark_config.yaml"
@@ -56,8 +55,7 @@ def _number(text: str) -> float | None:
 
 
 def read_csv_table(path: Path) -> CsvTable:
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
+    rows = read_csv_rows(path, "table")
     if not rows:
         raise UalprError(f"{path}: empty table")
     if any(len(r) != len(rows[0]) for r in rows):
@@ -117,8 +115,13 @@ def _seed_and_config(run: Path) -> tuple[int, dict]:
     path = run / CONFIG_NAME
     if not path.is_file():
         raise UalprError(f"{run}: not a benchmark output folder (no {CONFIG_NAME})")
-    config = yaml.safe_load(path.read_text()) or {}
-    return int(config.pop("seed", 0)), config
+    config = read_yaml(path, "saved benchmark config") or {}
+    if not isinstance(config, dict):
+        raise UalprError(f"{path}: not a benchmark config (a mapping)")
+    seed = config.pop("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise UalprError(f"{path}: seed {seed!r} is not an integer")
+    return seed, config
 
 
 def combine_runs(runs: Sequence[str | Path], out: str | Path) -> list[Path]:
