@@ -12,19 +12,55 @@ from typing import Any, TypeVar
 import yaml
 from pydantic import BaseModel, ValidationError
 
-from ualpr.errors import ConfigError
+from ualpr.errors import ConfigError, DataFormatError
+from ualpr.fileio import MAX_CONFIG_BYTES, read_text_checked
 
 Model = TypeVar("Model", bound=BaseModel)
+MAX_DEPTH = 32  # mappings and lists within each other; real configs nest 4 deep
+MAX_NODES = 1_000_000  # values, counting every use of a YAML alias (a "billion laughs" file)
 
 
 def read_yaml(path: str | Path, what: str = "config file") -> Any:
+    """A YAML file's data: UTF-8, at most 16 MiB, nested at most 32 deep and of at most a
+    million values once aliases are expanded; anything else is one ConfigError naming the file."""
     path = Path(path)
     try:
-        return yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: {what} not found") from None
+        text = read_text_checked(path, what, MAX_CONFIG_BYTES)
+    except DataFormatError as exc:
+        raise ConfigError(str(exc)) from None
+    try:
+        data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {str(exc).splitlines()[0]}") from None
+        raise ConfigError(f"{path}: not valid YAML: {_first_line(exc)}") from None
+    except (ValueError, TypeError, OverflowError, RecursionError, MemoryError) as exc:
+        # PyYAML's constructors raise these for e.g. `2020-13-45` (a date) or deep nesting
+        raise ConfigError(f"{path}: not valid YAML ({type(exc).__name__}: "
+                          f"{_first_line(exc)})") from None
+    check_structure(data, str(path))
+    return data
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return (text.splitlines()[0] if text else type(exc).__name__)[:200]
+
+
+def check_structure(data: Any, source: str) -> None:
+    """Refuse data nested deeper than MAX_DEPTH or of more than MAX_NODES values (aliases
+    counted at every use), before anything walks it recursively."""
+    todo = [(data, 0)]
+    nodes = 0
+    while todo:
+        item, depth = todo.pop()
+        nodes += 1
+        if nodes > MAX_NODES:
+            raise ConfigError(f"{source}: more than {MAX_NODES} values (aliases expanded)")
+        if depth > MAX_DEPTH:
+            raise ConfigError(f"{source}: nested more than {MAX_DEPTH} levels deep")
+        if isinstance(item, dict):
+            todo.extend((v, depth + 1) for kv in item.items() for v in kv)
+        elif isinstance(item, (list, tuple, set)):
+            todo.extend((v, depth + 1) for v in item)
 
 
 def first_error(exc: ValidationError) -> str:

@@ -17,7 +17,7 @@ from ualpr.errors import ConfigError
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class DataSection(_Strict):
@@ -54,15 +54,15 @@ class ArchitecturesSection(_Strict):
 
 class RuntimeSection(_Strict):
     enabled: bool = True
-    database: int = Field(1000, ge=1)
-    queries: int = Field(10, ge=1)
-    rounds: int = Field(3, ge=1)
+    database: int = Field(1000, ge=1, le=10_000_000)
+    queries: int = Field(10, ge=1, le=100_000)
+    rounds: int = Field(3, ge=1, le=1000)
 
 
 class BenchmarkConfig(_Strict):
     name: str
     description: str = ""
-    seed: int = 0
+    seed: int = Field(0, ge=0, lt=2 ** 63)
     device: Literal["auto", "cpu", "cuda"] = "auto"
     data: DataSection
     network: str = Field(description="training config of the base network (configs/train/)")
@@ -74,7 +74,7 @@ class BenchmarkConfig(_Strict):
     ablation: AblationSection = Field(default_factory=AblationSection)
     architectures: ArchitecturesSection | None = None
     runtime: RuntimeSection = Field(default_factory=RuntimeSection)
-    workers: int = Field(2, ge=1, description="processes for world generation")
+    workers: int = Field(2, ge=1, le=256, description="processes for world generation")
 
     # Set by `load_benchmark_config`: the folder relative paths start from.
     base_dir: Path = Field(Path("."), exclude=True)

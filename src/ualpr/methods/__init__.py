@@ -14,8 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
+from ualpr.configfile import read_yaml
 from ualpr.errors import ConfigError
 from ualpr.methods.base import Method, TrainRequest, method_class, method_names, parse_options
 
@@ -43,15 +42,10 @@ def load_method_config(spec: str | Path) -> MethodConfig:
     if path.suffix not in (".yaml", ".yml"):
         method_class(str(spec))  # an unknown name fails here, naming the known ones
         return MethodConfig(str(spec))
-    if not path.is_file():
-        raise ConfigError(f"{path}: method config not found")
-    try:
-        raw = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    raw = read_yaml(path, "method config") or {}
     if not isinstance(raw, dict) or "method" not in raw:
         raise ConfigError(f"{path}: a method config is a mapping with a `method:` name")
-    unknown = sorted(set(raw) - {"method", "options", "train", "description"})
+    unknown = sorted(set(map(str, raw)) - {"method", "options", "train", "description"})
     if unknown:
         raise ConfigError(f"{path}: unknown section(s) {', '.join(unknown)} "
                           "(known: method, options, train, description)")

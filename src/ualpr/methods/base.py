@@ -11,6 +11,9 @@ config under `configs/methods/`, with no list to edit and no `if method == ...` 
 from __future__ import annotations
 
 import dataclasses
+import math
+import types
+import typing
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -28,22 +31,74 @@ NetworkFactory = Callable[..., nn.Module]
 
 
 def parse_options(cls: type, values: Mapping[str, Any] | None, where: str) -> Any:
-    """Build dataclass `cls` from a config mapping; unknown keys are an error that names them.
+    """Build dataclass `cls` from a config mapping; unknown keys, and values of the wrong type
+    for their field (a string for an int, a negative or non-finite number), are an error that
+    names them.
 
     Typos in a config must not silently fall back to a default (a dropout rate of 0.5 that was
-    meant to be 0.1 would still 'work').
+    meant to be 0.1 would still 'work'), nor fail as a traceback deep inside training.
     """
+    if values is not None and not isinstance(values, Mapping):
+        raise ConfigError(f"{where}: expected a mapping of options, found "
+                          f"{type(values).__name__}")
     values = dict(values or {})
     known = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - set(known))
+    unknown = sorted(set(map(str, values)) - set(known))
     if unknown:
         raise ConfigError(
             f"{where}: unknown option(s) {', '.join(unknown)} (known: {', '.join(sorted(known))})"
         )
+    hints = typing.get_type_hints(cls)
+    for name, value in values.items():
+        tp = hints.get(name, Any)
+        if typing.get_origin(tp) is typing.Literal and value not in typing.get_args(tp):
+            choices = " or ".join(repr(a) for a in typing.get_args(tp))
+            raise ConfigError(f"{where}: {name} must be {choices}, got {_shown(value)}")
+        if not _fits(value, tp):
+            raise ConfigError(f"{where}: {name}: {_shown(value)} is not a valid "
+                              f"{_type_name(tp)}")
     try:
         return cls(**values)
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{where}: {exc}") from None
+
+
+def _fits(value: Any, tp: Any) -> bool:
+    """Whether a config value fits a field's annotation; numbers must be finite and >= 0 (every
+    numeric method option is a size, a count, a rate or a seed)."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if tp is Any:
+        return True
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits(value, a) for a in args)
+    if tp is type(None):
+        return value is None
+    if origin is typing.Literal:
+        return any(value == a and type(value) is type(a) for a in args)
+    if tp is bool:
+        return isinstance(value, bool)
+    if tp is int:
+        return type(value) is int and 0 <= value < 1 << 63
+    if tp is float:
+        return type(value) in (int, float) and math.isfinite(value) and 0 <= value <= 1e300
+    if tp is str:
+        return isinstance(value, str)
+    if origin in (list, tuple):
+        return isinstance(value, (list, tuple)) and all(
+            _fits(v, args[0] if args else Any) for v in value)
+    if origin is dict or tp is dict:
+        return isinstance(value, dict)
+    return True
+
+
+def _type_name(tp: Any) -> str:
+    text = getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+    return {"int": "integer >= 0", "float": "finite number >= 0"}.get(text, text)
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:60] + "..."
 
 
 @dataclass

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ualpr.embeddings import Embeddings, Matches
-from ualpr.errors import ConfigError, UalprError
+from ualpr.errors import ConfigError, DataFormatError, UalprError
 from ualpr.evaluation.retrieval import mean_cosine_match
 from ualpr.methods.agreement import AgreementOptions, checked_uncertainty
 from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
@@ -179,12 +179,18 @@ def _teacher_members(teacher: Path, heads: int) -> list[Path]:
 
 def load_student(run: Path) -> MultiHeadNetwork:
     """The trained student of a distilled run (its architecture from the teacher's member 0)."""
-    record = read_method_json(run, "distilled")
+    record = read_method_json(run, "distilled", {"members": list, "dim": int, "heads": int,
+                                                  "train": dict})
     if not record.get("complete"):
         raise UalprError(f"{run}: distillation has not finished; re-run it with --resume")
+    hidden = record["train"].get("hidden")
+    if not (record["members"] and isinstance(record["members"][0], str)
+            and type(hidden) is int and hidden > 0):
+        raise DataFormatError(f"{Path(run) / 'method.json'}: 'members' or 'train.hidden' is "
+                              "not what a distilled run records")
     net = load_network(record["members"][0])
     return load_student_weights(
-        run, MultiHeadNetwork(net, record["dim"], record["heads"], record["train"]["hidden"]))
+        run, MultiHeadNetwork(net, record["dim"], record["heads"], hidden))
 
 
 def train_distilled(request: TrainRequest, opts: DistilledTrainOptions) -> None:

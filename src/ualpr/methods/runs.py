@@ -16,8 +16,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from ualpr.errors import ConfigError, UalprError
-from ualpr.fileio import atomic_path, write_text_atomic
+from ualpr.errors import ConfigError, DataFormatError, UalprError
+from ualpr.fileio import atomic_path, read_json, write_text_atomic
 
 METHOD_JSON = "method.json"
 STUDENT_WEIGHTS = "student.safetensors"
@@ -79,16 +79,32 @@ def write_method_json(run: Path, record: Mapping[str, Any]) -> None:
     write_text_atomic(run / METHOD_JSON, json.dumps(dict(record), indent=2, sort_keys=True) + "\n")
 
 
-def read_method_json(run: Path, expected: str) -> dict[str, Any]:
-    """The record of a PPE / STUN run; an error that says what the folder is when it is not one."""
+def read_method_json(run: Path, expected: str,
+                     fields: Mapping[str, type | tuple[type, ...]] | None = None) -> dict[str, Any]:
+    """The record of a PPE / STUN / distilled run; an error that says what the folder is when
+    it is not one, and one line naming the file when a field of `fields` ({name: type}) is
+    missing or of another type (a record edited by hand, or a stranger's)."""
     path = Path(run) / METHOD_JSON
-    if not path.is_file():
+    if not path.is_file() and not path.is_dir():
         raise UalprError(f"{run}: not a {expected!r} run (no {METHOD_JSON}); train one with "
                          f"`ualpr train --method {expected} --teacher RUN ...`")
-    record = json.loads(path.read_text())
+    record = read_json(path, "method record")
     if record.get("method") != expected:
-        raise UalprError(f"{run}: a {record.get('method')!r} run, not a {expected!r} run")
+        raise UalprError(f"{run}: a {_shown(record.get('method'))} run, not a {expected!r} run")
+    for name, kind in (fields or {}).items():
+        value = record.get(name)
+        ok = isinstance(value, kind) and not (isinstance(value, bool) and kind in (int, float))
+        if isinstance(value, int) and not isinstance(value, bool) and kind is int:
+            ok = 0 < value < 1 << 31
+        if not ok:
+            raise DataFormatError(f"{path}: field {name!r} is {_shown(value)}, not a valid "
+                                  f"{getattr(kind, '__name__', kind)}")
     return record
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:60] + "..."
 
 
 def find_training_set(data: str | Path, teacher: str | Path | None = None) -> Any:
@@ -135,12 +151,17 @@ def resume_student(
 ) -> list[float]:
     """The per-epoch losses of the epochs already trained, with the student and the optimiser
     restored to the end of the last one; [] for a fresh start."""
-    if not (resume and state_path.is_file()):
+    from ualpr.training.checkpoints import apply_state, load_checkpoint
+
+    if not (resume and state_path.exists()):
         return []
-    state = torch.load(state_path, weights_only=True, map_location=device)
-    student.load_state_dict(state["student"])
-    optim.load_state_dict(state["optim"])
-    return [float(v) for v in state["log"].reshape(-1)]
+    state = load_checkpoint(state_path, device, keys=("student", "optim", "log"))
+    apply_state(student, state["student"], state_path, "the student's weights")
+    apply_state(optim, state["optim"], state_path, "the optimiser's state")
+    log = state["log"]
+    if not (isinstance(log, torch.Tensor) and log.dtype.is_floating_point and log.dim() <= 1):
+        raise DataFormatError(f"{state_path}: 'log' is not a tensor of epoch losses")
+    return [float(v) for v in log.reshape(-1)]
 
 
 def save_student_state(state_path: Path, student: nn.Module, optim: torch.optim.Optimizer,
@@ -165,11 +186,9 @@ def finish_student(out: Path, student: nn.Module, record: dict[str, Any],
 
 def load_student_weights(run: Path, student: nn.Module) -> nn.Module:
     """`student` with the weights of the finished run `run`, in eval mode."""
-    from safetensors.torch import load_file
+    from ualpr.training.checkpoints import apply_state, load_safetensors
 
     path = Path(run) / STUDENT_WEIGHTS
-    try:
-        student.load_state_dict(load_file(str(path)))
-    except (RuntimeError, OSError) as exc:
-        raise UalprError(f"{path}: not this run's student weights ({exc})") from None
+    apply_state(student, load_safetensors(path, "student weights"), path,
+                "not this run's student weights: they")
     return student.eval()

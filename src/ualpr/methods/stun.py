@@ -61,6 +61,10 @@ def stun_loss(teacher: torch.Tensor, student: torch.Tensor, var: torch.Tensor) -
 class STUNOptions:
     batch_size: int = 16
 
+    def __post_init__(self) -> None:
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+
 
 @dataclass
 class STUNTrainOptions:
@@ -69,6 +73,10 @@ class STUNTrainOptions:
     batch_size: int = 32
     weight_decay: float = 0.0
     augment: bool = True  # the teacher run's augmentation, the same clouds to teacher and student
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 2 or not self.lr > 0:
+            raise ValueError("epochs must be >= 1, batch_size >= 2 and lr > 0")
 
 
 class STUN(Method):
@@ -112,7 +120,7 @@ class STUN(Method):
 
 
 def load_student(run: Path) -> STUNStudent:
-    record = read_method_json(run, "stun")
+    record = read_method_json(run, "stun", {"teacher": str, "dim": int})
     if not record.get("complete"):
         raise UalprError(f"{run}: STUN training has not finished; re-run it with --resume")
     net = load_network(record["teacher"])  # the architecture; weights come from the student

@@ -31,5 +31,8 @@ def build_model(name: str, **kwargs: Any) -> nn.Module:
     cls = getattr(importlib.import_module(module_name), cls_name)
     try:
         return cls(**kwargs)
-    except TypeError as exc:
-        raise ConfigError(f"model {name!r}: {exc}") from None
+    except (TypeError, ValueError, RuntimeError, IndexError, ZeroDivisionError,
+            OverflowError) as exc:  # a kwarg of the wrong type or size, from a config
+        detail = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ""
+        raise ConfigError(f"model {name!r}: bad kwargs ({detail or type(exc).__name__})"
+                          ) from None

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from ualpr.errors import ConfigError, DataFormatError
-from ualpr.fileio import atomic_path
+from ualpr.fileio import atomic_path, regular_file_size
 from ualpr.models import build_model
 from ualpr.training.config import TrainConfig, load_config
 
@@ -24,6 +24,7 @@ CHECKPOINT_DIR = "checkpoints"
 CONFIG_NAME = "config.yaml"
 MODEL_NAME = "model.pt"
 FORMAT_VERSION = 1
+MAX_CHECKPOINT_BYTES = 64 << 30
 _EPOCH_RE = re.compile(r"epoch_(\d{3,})\.pt$")
 
 
@@ -45,18 +46,67 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> None:
         torch.save({"format": FORMAT_VERSION, **state}, tmp)
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Open a checkpoint without unpickling arbitrary objects."""
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu",
+                    keys: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Open a checkpoint without unpickling arbitrary objects (torch's weights-only loader);
+    a file that is not one, or lacks one of `keys`, is one DataFormatError line naming it."""
     path = Path(path)
+    regular_file_size(path, "checkpoint", MAX_CHECKPOINT_BYTES)  # not a FIFO, a folder, ...
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
-    except FileNotFoundError:
-        raise DataFormatError(f"{path}: checkpoint not found") from None
-    except Exception as exc:  # torch raises UnpicklingError, RuntimeError, ... for bad files
-        raise DataFormatError(f"{path}: not a loadable weights-only checkpoint: {exc}") from None
+    except Exception as exc:  # noqa: BLE001 - torch raises UnpicklingError, RuntimeError, ...
+        raise DataFormatError(f"{path}: refused: {torch_load_reason(exc)}") from None
     if not isinstance(state, dict):
         raise DataFormatError(f"{path}: expected a dict of tensors, found {type(state).__name__}")
+    missing = [k for k in keys if k not in state]
+    if missing:
+        raise DataFormatError(f"{path}: not a ualpr state file (lacks {', '.join(missing)})")
     return state
+
+
+def torch_load_reason(exc: BaseException) -> str:
+    """Why torch's weights-only loader refused a file, in a few words: not its six lines of
+    advice to load the file with `weights_only=False` (which would run the file's code)."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(exc))
+    found = re.search(r"GLOBAL ([\w.]+)", text)
+    if found:
+        return f"it asks for {found.group(1)}, which a weights-only checkpoint may not hold"
+    found = re.search(r"Unsupported operand (\d+)", text)
+    if found:
+        return f"not a torch checkpoint (pickle opcode {found.group(1)} is refused)"
+    if isinstance(exc, EOFError) or not text.strip():
+        return "empty or truncated file"
+    if "zip archive" in text or "central directory" in text:
+        return "corrupt or truncated checkpoint (its zip archive cannot be read)"
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    useful = [ln for ln in lines if "weights_only" not in ln and "documentation" not in ln
+              and "trust" not in ln]
+    return (useful[0] if useful else "not a loadable weights-only checkpoint")[:200]
+
+
+def load_safetensors(path: str | Path, what: str = "weights") -> dict[str, torch.Tensor]:
+    """A safetensors file's tensors; a missing, corrupt or truncated file is one line."""
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    regular_file_size(path, what, MAX_CHECKPOINT_BYTES)
+    try:
+        return load_file(str(path))
+    except Exception as exc:  # noqa: BLE001 - safetensors' own error type, OSError, ...
+        detail = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ""
+        detail = detail or type(exc).__name__
+        raise DataFormatError(f"{path}: not a readable safetensors file ({detail})") from None
+
+
+def apply_state(target: Any, state: Any, path: str | Path, what: str = "weights") -> None:
+    """`target.load_state_dict(state)` for a module, optimiser or scheduler; a state that does
+    not fit (other shapes, missing keys, wrong types) is one DataFormatError naming the file."""
+    try:
+        target.load_state_dict(state)
+    except (RuntimeError, ValueError, KeyError, TypeError, IndexError, AttributeError) as exc:
+        detail = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ""
+        raise DataFormatError(f"{path}: {what} do not fit ({detail or type(exc).__name__})"
+                              ) from None
 
 
 def prune_checkpoints(run_dir: str | Path, keep: int | None) -> None:
@@ -84,10 +134,5 @@ def load_trained_model(
             raise DataFormatError(f"{run_dir}: no {MODEL_NAME} and no epoch checkpoints")
         weights = done[-1][1]
     state = load_checkpoint(weights, map_location=device)
-    state = state.get("model", state)
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as exc:
-        raise DataFormatError(f"{weights}: weights do not fit {cfg.model.name!r}: "
-                              f"{str(exc).splitlines()[0]}") from None
+    apply_state(model, state.get("model", state), weights, f"weights for {cfg.model.name!r}")
     return model.to(device).eval()

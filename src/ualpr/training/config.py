@@ -17,7 +17,7 @@ from ualpr.configfile import read_yaml, validate
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class DataConfig(_Strict):
@@ -28,7 +28,7 @@ class DataConfig(_Strict):
     )
     root: str | None = Field(None, description="folder the tuples' paths start from (rel. to DIR)")
     cache: bool = True
-    num_workers: int = Field(0, ge=0)
+    num_workers: int = Field(0, ge=0, le=256)
 
 
 class ModelConfig(_Strict):
@@ -37,10 +37,11 @@ class ModelConfig(_Strict):
 
 
 class OptimConfig(_Strict):
-    epochs: int = Field(ge=1)
-    batch_size: int = Field(16, ge=4)
-    batch_size_limit: int | None = Field(None, ge=4, description="None: no batch expansion")
-    batch_expansion_rate: float = Field(1.4, gt=1.0)
+    epochs: int = Field(ge=1, le=100_000)
+    batch_size: int = Field(16, ge=4, le=65536)
+    batch_size_limit: int | None = Field(None, ge=4, le=65536,
+                                         description="None: no batch expansion")
+    batch_expansion_rate: float = Field(1.4, gt=1.0, le=100.0)
     batch_expansion_threshold: float = Field(0.7, ge=0.0, le=1.0)
     lr: float = Field(gt=0.0)
     weight_decay: float = Field(0.0, ge=0.0)
@@ -72,7 +73,7 @@ class AugmentationConfig(_Strict):
 
 
 class TrainConfig(_Strict):
-    seed: int = 0
+    seed: int = Field(0, ge=0, lt=2 ** 63)
     device: Literal["auto", "cpu", "cuda"] = "auto"
     data: DataConfig
     model: ModelConfig

@@ -106,5 +106,8 @@ class PairBatchSampler(Sampler[list[int]]):
         return {"batch_size": self.batch_size}
 
     def load_state_dict(self, state: dict[str, int]) -> None:
-        self.batch_size = int(state["batch_size"])
+        size = state["batch_size"]
+        if type(size) is not int or size < 4:
+            raise ValueError(f"batch_size {size!r} is not a batch size")
+        self.batch_size = size
         self._batches = None

@@ -11,61 +11,92 @@ from ualpr.configfile import read_yaml, validate
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # inf / nan are refused: `route_m: .inf` would make the route planner loop for ever. The
+    # upper bounds below keep a typo (a kilometre for a metre) from asking for days of work.
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+def _ordered_range(v: tuple[float, float], low: float, high: float) -> tuple[float, float]:
+    if not low <= v[0] <= v[1] <= high:
+        raise ValueError(f"must be [low, high] with {low:g} <= low <= high <= {high:g}")
+    return v
 
 
 class SensorSpec(_Strict):
     """The simulated lidar (see `lidar.LidarConfig`); defaults resemble a 64-beam Ouster."""
 
-    beams: int = Field(64, ge=1)
+    beams: int = Field(64, ge=1, le=1024)
     vfov_deg: tuple[float, float] = (-22.5, 22.5)
-    columns: int = Field(1024, ge=8)
-    max_range_m: float = Field(120.0, gt=0)
-    min_range_m: float = Field(0.3, ge=0)
-    mount_height_m: float = Field(1.9, gt=0)
-    range_noise_m: float = Field(0.015, ge=0)
+    columns: int = Field(1024, ge=8, le=16384)
+    max_range_m: float = Field(120.0, gt=0, le=1000)
+    min_range_m: float = Field(0.3, ge=0, le=100)
+    mount_height_m: float = Field(1.9, gt=0, le=100)
+    range_noise_m: float = Field(0.015, ge=0, le=10)
     dropout: float = Field(0.02, ge=0, le=1)
     dropout_far: float = Field(0.25, ge=0, le=1)
+
+
+    @field_validator("vfov_deg")
+    @classmethod
+    def _vfov(cls, v: tuple[float, float]) -> tuple[float, float]:
+        return _ordered_range(v, -90.0, 90.0)
 
 
 class SubmapSpec(_Strict):
     """How scans become submaps (see `preprocess.SubmapConfig`)."""
 
-    crop_m: float = Field(25.0, gt=0)
-    min_range_m: float = Field(0.1, ge=0)
-    max_range_m: float = Field(80.0, gt=0)
+    crop_m: float = Field(25.0, gt=0, le=1000)
+    min_range_m: float = Field(0.1, ge=0, le=100)
+    max_range_m: float = Field(80.0, gt=0, le=1000)
     ground: Literal["ransac", "height"] = "ransac"
-    ground_threshold_m: float = Field(0.2, gt=0)
+    ground_threshold_m: float = Field(0.2, gt=0, le=100)
 
 
 class VariationSpec(_Strict):
     """How repeated drives of one place differ."""
 
-    lane_offset_sd_m: float = Field(0.8, ge=0)
-    lateral_noise_m: float = Field(0.3, ge=0)
-    heading_noise_deg: float = Field(2.0, ge=0)
+    lane_offset_sd_m: float = Field(0.8, ge=0, le=100)
+    lateral_noise_m: float = Field(0.3, ge=0, le=100)
+    heading_noise_deg: float = Field(2.0, ge=0, le=180)
     tilt_deg: float = Field(0.6, ge=0, le=2.5)
     foliage_scale: tuple[float, float] = (0.55, 1.1)
-    construction_per_km: float = Field(0.4, ge=0)
+    construction_per_km: float = Field(0.4, ge=0, le=1000)
     weather: dict[Literal["clear", "rain", "fog"], float] = {"clear": 0.6, "rain": 0.25,
                                                              "fog": 0.15}
     speed_mps: tuple[float, float] = (6.0, 10.0)
+
+    @field_validator("foliage_scale")
+    @classmethod
+    def _foliage(cls, v: tuple[float, float]) -> tuple[float, float]:
+        return _ordered_range(v, 0.0, 10.0)
+
+    @field_validator("speed_mps")
+    @classmethod
+    def _speed(cls, v: tuple[float, float]) -> tuple[float, float]:
+        return _ordered_range(v, 0.5, 100.0)  # timestamps are distances over speeds
+
+    @field_validator("weather")
+    @classmethod
+    def _weights(cls, v: dict[str, float]) -> dict[str, float]:
+        if any(w < 0 for w in v.values()):
+            raise ValueError("weather weights must be >= 0")
+        return v
 
 
 class CrossRunSpec(_Strict):
     """Oxford-style repeated runs of one route; test regions held out from training."""
 
-    runs: int = Field(5, ge=2)
+    runs: int = Field(5, ge=2, le=100)
     reverse_runs: int = Field(1, ge=0)
-    route_m: float = Field(1200.0, gt=0)
-    test_regions: int = Field(2, ge=1)
-    test_region_m: float = Field(150.0, gt=0)
-    buffer_m: float = Field(25.0, ge=0)
-    train_spacing_m: float = Field(5.0, gt=0)
-    test_spacing_m: float = Field(10.0, gt=0)
-    positive_m: float = Field(25.0, gt=0)
-    train_positive_m: float = Field(10.0, gt=0)
-    train_non_negative_m: float = Field(50.0, gt=0)
+    route_m: float = Field(1200.0, gt=0, le=100_000)
+    test_regions: int = Field(2, ge=1, le=100)
+    test_region_m: float = Field(150.0, gt=0, le=10_000)
+    buffer_m: float = Field(25.0, ge=0, le=10_000)
+    train_spacing_m: float = Field(5.0, ge=0.5, le=1000)
+    test_spacing_m: float = Field(10.0, ge=0.5, le=1000)
+    positive_m: float = Field(25.0, gt=0, le=1000)
+    train_positive_m: float = Field(10.0, gt=0, le=1000)
+    train_non_negative_m: float = Field(50.0, gt=0, le=10_000)
 
     @field_validator("reverse_runs")
     @classmethod
@@ -79,15 +110,16 @@ class CrossRunSpec(_Strict):
 class InSessionSpec(_Strict):
     """MulRan-style sequences that revisit earlier stretches after a time gap."""
 
-    train_sequences: int = Field(2, ge=0)
-    test_sequences: int = Field(1, ge=1)
-    pattern: list[Literal["new", "revisit"]] = ["new", "new", "revisit", "new", "revisit"]
-    segment_m: float = Field(600.0, gt=0)
-    spacing_m: float = Field(4.0, gt=0)
-    train_positive_m: float = Field(10.0, gt=0)
-    train_non_negative_m: float = Field(20.0, gt=0)
-    exclude_s: float = Field(90.0, ge=0)
-    revisit_m: float = Field(10.0, gt=0)
+    train_sequences: int = Field(2, ge=0, le=100)
+    test_sequences: int = Field(1, ge=1, le=100)
+    pattern: list[Literal["new", "revisit"]] = Field(
+        ["new", "new", "revisit", "new", "revisit"], max_length=100)
+    segment_m: float = Field(600.0, gt=0, le=100_000)
+    spacing_m: float = Field(4.0, ge=0.5, le=1000)
+    train_positive_m: float = Field(10.0, gt=0, le=1000)
+    train_non_negative_m: float = Field(20.0, gt=0, le=10_000)
+    exclude_s: float = Field(90.0, ge=0, le=1e6)
+    revisit_m: float = Field(10.0, gt=0, le=1000)
 
     @field_validator("pattern")
     @classmethod
@@ -104,13 +136,20 @@ class EnvironmentSpec(_Strict):
     cross_run: CrossRunSpec | None = CrossRunSpec()
     insession: InSessionSpec | None = None
 
+    @field_validator("size_m")
+    @classmethod
+    def _size(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not all(50.0 <= x <= 50_000.0 for x in v):
+            raise ValueError("each side must be between 50 and 50000 m")
+        return v
+
 
 class WorldsConfig(_Strict):
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, lt=2 ** 63)
     sensor: SensorSpec = SensorSpec()
     submap: SubmapSpec = SubmapSpec()
     variation: VariationSpec = VariationSpec()
-    environments: list[EnvironmentSpec] = Field(min_length=1)
+    environments: list[EnvironmentSpec] = Field(min_length=1, max_length=100)
 
     @field_validator("environments")
     @classmethod
