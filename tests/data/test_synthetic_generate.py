@@ -130,7 +130,10 @@ def test_resume_regenerates_only_what_is_missing(tmp_path: Path) -> None:
     for p in bins[::3]:
         p.unlink()
     (out / "t_oldtown_evaluation_query.pickle").unlink()
-    (bins[1].parent / ".tmp-123-half.bin").write_bytes(b"partial")
+    dead = 9_999_999  # beyond any pid_max: a process killed mid-write
+    (bins[1].parent / f".tmp-{dead}-half.bin").write_bytes(b"partial")
+    (bins[1].parent.parent / f".tmp-{dead}-pointcloud_locations_20m.csv").write_text("t")
+    (out / f".tmp-{dead}-t_oldtown_evaluation_query.pickle").write_bytes(b"\x80")
     kept = bins[1].stat().st_mtime_ns
     generate(cfg, out, workers=2, progress=False)
     assert _files(out) == before

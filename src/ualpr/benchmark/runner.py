@@ -21,9 +21,10 @@ import yaml
 
 from ualpr.benchmark.config import BenchmarkConfig
 from ualpr.benchmark.steps import StepStore, file_digest
+from ualpr.configfile import read_yaml
 from ualpr.data.sets import CrossRunSet, InSessionSet
 from ualpr.errors import ConfigError
-from ualpr.fileio import write_text_atomic
+from ualpr.fileio import check_output_dir, remove_stale_temps, write_text_atomic
 
 BASELINE = "standard"
 
@@ -364,9 +365,12 @@ def run_benchmark(config_path: str | Path, out: str | Path, progress: bool = Tru
     cfg = load_benchmark_config(config_path)
     if seed is not None:
         cfg = cfg.model_copy(update={"seed": seed})
+    check_output_dir(out)
+    remove_stale_temps(out)  # what a killed run was writing when it died
     saved = Path(out) / "benchmark_config.yaml"
     if saved.is_file():
-        old = (yaml.safe_load(saved.read_text()) or {}).get("seed")
+        old = read_yaml(saved, "saved benchmark config")
+        old = old.get("seed") if isinstance(old, dict) else None
         if old is not None and old != cfg.seed:
             raise ConfigError(f"--out {out}: holds the run of seed {old}, not {cfg.seed}; give "
                               "each seed its own folder (`ualpr combine` averages them)")

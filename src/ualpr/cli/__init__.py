@@ -2,6 +2,7 @@
 
 A sub-command module defines `register(subparsers)`, which adds its parser and sets
 `func=handler`; the handler takes the parsed arguments and returns an exit code (or None for 0).
+Every user error, a bad option included, is one line on stderr and exit code 2.
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from typing import NoReturn
 
 from ualpr import __version__
 from ualpr.errors import UalprError
@@ -17,8 +19,25 @@ _COMMANDS = ("generate", "prepare", "train", "evaluate", "benchmark", "runtime",
              "combine")
 
 
+class _UsageError(Exception):
+    """A command line argparse refused: reported by `main` on one line, exit code 2."""
+
+    def __init__(self, prog: str, message: str) -> None:
+        super().__init__(message)
+        self.prog = prog
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, except that a bad command line raises instead of printing the usage block and
+    exiting: `main` reports it on one line like any other user error (sub-parsers are made by
+    the same class)."""
+
+    def error(self, message: str) -> NoReturn:
+        raise _UsageError(self.prog, message)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="ualpr",
         description="Uncertainty-aware lidar place recognition: toolkit and benchmark.",
     )
@@ -35,17 +54,31 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def one_line(text: str) -> str:
+    """A message as one printable line whatever it holds (newlines, control characters, lone
+    surrogates from a file name), so that it can always be written to stderr."""
+    text = " ".join(str(text).split("\n"))
+    text = text.encode("utf-8", "backslashreplace").decode("utf-8")
+    return "".join(c if c.isprintable() else "?" for c in text)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; a `UalprError` becomes one line on stderr and exit code 2, no traceback."""
+    """Run the CLI; a `UalprError` or a bad command line becomes one line on stderr and exit
+    code 2, no traceback."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except _UsageError as exc:
+        print(f"{exc.prog}: error: {one_line(str(exc))} (see {exc.prog} --help)",
+              file=sys.stderr)
+        return 2
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
     try:
         return int(args.func(args) or 0)
     except UalprError as exc:
-        print(f"ualpr: error: {exc}", file=sys.stderr)
+        print(f"ualpr: error: {one_line(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("ualpr: interrupted; finished outputs are kept, re-run to resume", file=sys.stderr)

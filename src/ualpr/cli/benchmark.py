@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from ualpr.cli.options import seed
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -13,7 +15,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--config", default="configs/benchmark/demo.yaml",
                    help="benchmark config (default: %(default)s)")
     p.add_argument("--out", required=True, help="output folder (data, runs, results, report)")
-    p.add_argument("--seed", type=int, default=None,
+    p.add_argument("--seed", type=seed, default=None,
                    help="train with this seed instead of the config's (one --out per seed; "
                         "`ualpr combine` averages them)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
@@ -22,7 +24,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from ualpr.benchmark.runner import run_benchmark
+    from ualpr.fileio import check_output_dir
 
+    check_output_dir(args.out)
     report = run_benchmark(args.config, args.out, progress=not args.quiet, seed=args.seed)
     print(f"report: {report} (and {report.with_suffix('.html')})")
     return 0

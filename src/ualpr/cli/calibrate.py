@@ -27,9 +27,10 @@ from ualpr.calibration import (
     evaluate_threshold,
     min_accepted,
 )
-from ualpr.errors import UalprError
+from ualpr.cli.options import non_negative, probability, seed
+from ualpr.errors import DataFormatError, UalprError
 from ualpr.evaluation.table import QueryTable
-from ualpr.fileio import write_text_atomic
+from ualpr.fileio import check_output_dir, read_json, remove_stale_temps, write_text_atomic
 
 THRESHOLD_JSON = "threshold.json"
 COLUMNS = {"native": "uncertainty", "similarity": "uncertainty_similarity"}
@@ -43,16 +44,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("tables", nargs="+", type=Path, metavar="QUERIES",
                    help="queries.csv files written by `ualpr evaluate`, or folders holding one")
-    p.add_argument("--target", type=float, default=0.99,
+    p.add_argument("--target", type=probability, default=0.99,
                    help="precision to guarantee among accepted matches (default 0.99)")
-    p.add_argument("--delta", type=float, default=0.1,
+    p.add_argument("--delta", type=probability, default=0.1,
                    help="the guarantee fails with probability at most delta (default 0.1)")
     p.add_argument("--score", choices=tuple(COLUMNS), default="native",
                    help="native: the method's own uncertainty (column `uncertainty`); "
                         "similarity: -cosine of the top-1 (`uncertainty_similarity`)")
-    p.add_argument("--holdout", type=float, default=0.0,
+    p.add_argument("--holdout", type=non_negative, default=0.0,
                    help="share of distinct queries kept out of calibration to check it (0..0.9)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the --holdout split")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the --holdout split")
     p.add_argument("--method", default=None,
                    help="method name to record (default: from config.json beside the table)")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
@@ -66,9 +67,11 @@ def _csv(path: Path) -> Path:
 
 def _method_of(csv: Path) -> str | None:
     config = csv.parent / "config.json"
+    if not config.is_file():
+        return None
     try:
-        args = json.loads(config.read_text()).get("arguments", {})
-    except (OSError, ValueError, AttributeError):
+        args = read_json(config, "evaluation config").get("arguments", {})
+    except DataFormatError:
         return None
     method = args.get("method") if isinstance(args, dict) else None
     return None if method is None else str(method)
@@ -108,10 +111,13 @@ def refusal(cal: Calibration) -> str:
 def handler(args: argparse.Namespace) -> int:
     if not 0.0 <= args.holdout <= 0.9:
         raise UalprError(f"--holdout must be in [0, 0.9], got {args.holdout}")
+    csvs = [_csv(p) for p in args.tables]
+    out = args.out if args.out is not None else csvs[0].parent
+    check_output_dir(out)
+    remove_stale_temps(out, recursive=False, of=THRESHOLD_JSON)
     column = COLUMNS[args.score]
     correct, u, groups = [], [], []
     methods: set[str] = set()
-    csvs = [_csv(p) for p in args.tables]
     for i, csv in enumerate(csvs):
         table = QueryTable.from_csv(csv)
         correct.append(table.correct)
@@ -138,7 +144,6 @@ def handler(args: argparse.Namespace) -> int:
         record["holdout"] = {"num_queries": int(held.sum()), "num_accepted": accepted,
                              "precision": _finite(precision), "coverage": coverage,
                              "seed": args.seed, "share": args.holdout}
-    out = args.out if args.out is not None else csvs[0].parent
     write_text_atomic(out / THRESHOLD_JSON, json.dumps(record, indent=2) + "\n")
     print(f"{method} ({args.score} uncertainty): accept U <= {cal.threshold:.6g}")
     print(f"  calibration: {cal.num_accepted} of {cal.num_queries} queries accepted "

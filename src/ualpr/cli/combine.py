@@ -17,8 +17,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from ualpr.fileio import check_output_dir, remove_stale_temps
     from ualpr.report.combine import combine_runs
 
+    check_output_dir(args.out)
+    remove_stale_temps(args.out)
     written = combine_runs(args.runs, args.out)
     print(f"combined {len(written)} tables of {len(args.runs)} runs into {args.out} "
           f"(summary: {args.out}/summary.md)")

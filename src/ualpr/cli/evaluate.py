@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import zipfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -35,7 +34,7 @@ from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import DataFormatError, UalprError
 from ualpr.evaluation.protocols import Matcher, ProtocolOptions, summarize
 from ualpr.evaluation.table import QueryTable
-from ualpr.fileio import write_text_atomic
+from ualpr.fileio import check_output_dir, remove_stale_temps, write_text_atomic
 
 EvaluationSet = CrossRunSet | InSessionSet
 
@@ -78,6 +77,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def handler(args: argparse.Namespace) -> int:
+    protocol_options(args)  # options and output place first, before anything is loaded
+    check_output_dir(args.out)
+    if args.cache is not None:
+        check_output_dir(args.cache, "--cache")
+    remove_stale_temps(args.out)
     if args.method is not None:
         from ualpr.methods.evaluate import run_evaluate_command
 
@@ -127,54 +131,42 @@ def descriptor_source(path: Path) -> EmbeddingSource:
         file_paths, emb = read_descriptor_file(path)
         wanted = s.paths()
         emb = align_to_paths(path, file_paths, emb, wanted)
+        check_informative(path, emb)
         return emb, wanted, (None if emb.variance is None else variance_matcher)
 
     return source
 
 
 def read_descriptor_file(path: Path) -> tuple[list[str], Embeddings]:
-    """`paths` and `descriptors` (and `variance`) of a D.npz, validated, never unpickled."""
-    try:
-        archive = np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        raise DataFormatError(f"{path}: descriptor file not found") from None
-    except (OSError, ValueError, zipfile.BadZipFile) as exc:
-        raise DataFormatError(f"{path}: not a readable .npz archive ({exc})") from None
-    if not isinstance(archive, np.lib.npyio.NpzFile):
-        raise DataFormatError(f"{path}: expected an .npz archive with 'paths' and 'descriptors', "
-                              "found a single array")
-    with archive:
-        missing = [key for key in ("paths", "descriptors") if key not in archive.files]
-        if missing:
-            raise DataFormatError(f"{path}: lacks array(s) {', '.join(missing)} "
-                                  f"(holds {', '.join(archive.files) or 'nothing'})")
-        arrays = {}
-        for key in ("paths", "descriptors", "variance"):
-            if key not in archive.files:
-                continue
-            try:
-                arrays[key] = archive[key]
-            except ValueError:
-                raise DataFormatError(f"{path}: '{key}' holds Python objects; store paths as a "
-                                      "numpy string array (np.array(paths, dtype=str))") from None
-            except (OSError, zipfile.BadZipFile) as exc:
-                raise DataFormatError(f"{path}: cannot read '{key}': {exc}") from None
+    """`paths` and `descriptors` (and `variance`) of a D.npz, validated, never unpickled; every
+    array's size is checked from the archive's directory and header before it is read."""
+    from ualpr.data.formats import read_npz
+
+    arrays = read_npz(path, {"paths": "US", "descriptors": "f", "variance": "f"})
+    held = arrays.pop("__files__").tolist()
+    missing = [key for key in ("paths", "descriptors") if key not in arrays]
+    if missing:
+        raise DataFormatError(f"{path}: lacks array(s) {', '.join(missing)} "
+                              f"(holds {', '.join(held) or 'nothing'})")
     names, desc = arrays["paths"], arrays["descriptors"]
-    if names.ndim != 1 or names.dtype.kind not in "US":
+    if names.ndim != 1:
         raise DataFormatError(f"{path}: 'paths' must be a 1-D string array, "
                               f"found {names.dtype} {names.shape}")
-    file_paths = [p.decode() if isinstance(p, bytes) else str(p) for p in names.tolist()]
-    if desc.ndim not in (2, 3) or not np.issubdtype(desc.dtype, np.floating):
+    file_paths = [p.decode("utf-8", "replace") if isinstance(p, bytes) else str(p)
+                  for p in names.tolist()]
+    if desc.ndim not in (2, 3):
         raise DataFormatError(f"{path}: 'descriptors' must be float (M, N, L) or (N, L), "
                               f"found {desc.dtype} {desc.shape}")
     desc = desc[None] if desc.ndim == 2 else desc
     if desc.shape[1] != len(file_paths):
         raise DataFormatError(f"{path}: {len(file_paths)} paths but {desc.shape[1]} descriptors")
+    if desc.shape[0] == 0 or desc.shape[2] == 0:
+        raise DataFormatError(f"{path}: 'descriptors' of shape {desc.shape} hold no values")
     _check_finite(path, "descriptors", desc, file_paths)
     variance = arrays.get("variance")
     if variance is not None:
         variance = variance[None] if variance.ndim == 2 else variance
-        if variance.shape != desc.shape or not np.issubdtype(variance.dtype, np.floating):
+        if variance.shape != desc.shape:
             raise DataFormatError(f"{path}: 'variance' must be float of the descriptors' shape "
                                   f"{desc.shape}, found {variance.dtype} {variance.shape}")
         _check_finite(path, "variance", variance, file_paths)
@@ -190,6 +182,23 @@ def read_descriptor_file(path: Path) -> tuple[list[str], Embeddings]:
                      None if variance is None
                      else torch.from_numpy(np.ascontiguousarray(variance, np.float32)))
     return file_paths, emb
+
+
+def check_informative(path: Path, emb: Embeddings) -> None:
+    """Refuse descriptors that cannot rank anything: when, in every member, all the set's
+    descriptors are zero or point the same way (constant vectors, one descriptor repeated),
+    every cosine similarity ties and R@1 / AuROC come out as meaningless 50%."""
+    mean = emb.mean.double()
+    for member in mean:
+        norms = member.norm(dim=1)
+        nonzero = member[norms > 1e-12] / norms[norms > 1e-12, None]
+        if len(nonzero) and (nonzero @ nonzero[0]).abs().min() < 1 - 1e-9:
+            return
+    zero = bool((mean == 0).all())
+    raise DataFormatError(
+        f"{path}: the descriptors of all {mean.shape[1]} submaps of the set are "
+        + ("zero" if zero else "parallel (constant or repeated)")
+        + "; every cosine similarity would tie, so no metric would mean anything")
 
 
 def _check_finite(path: Path, key: str, values: np.ndarray, file_paths: list[str]) -> None:

@@ -7,6 +7,8 @@ import sys
 import time
 from pathlib import Path
 
+from ualpr.cli.options import count
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -19,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, help="output benchmark folder")
     p.add_argument("--preview", action="store_true",
                    help="also write PNG maps and submap views to DIR/preview/")
-    p.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    p.add_argument("--workers", type=count, default=2, help="processes (default 2)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -27,10 +29,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from ualpr.data.synthetic.config import load_config
     from ualpr.data.synthetic.generate import generate
-    from ualpr.errors import ConfigError
+    from ualpr.fileio import check_output_dir
 
-    if args.workers < 1:
-        raise ConfigError(f"--workers: must be at least 1, got {args.workers}")
+    check_output_dir(args.out)
     config = load_config(args.config)
     start = time.perf_counter()
     summary = generate(config, args.out, workers=args.workers,

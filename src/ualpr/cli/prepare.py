@@ -7,6 +7,7 @@ import os
 import sys
 from pathlib import Path
 
+from ualpr.cli.options import count, seed
 from ualpr.data.raw import FORMATS
 
 
@@ -26,7 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--name", help="set name (default: the first input's folder name)")
     p.add_argument("--poses", type=Path, help="pose file (KITTI poses.txt or generic CSV) when "
                    "not in its default place; one recording only")
-    p.add_argument("--workers", type=int, default=2, help="processes (output does not depend "
+    p.add_argument("--workers", type=count, default=2, help="processes (output does not depend "
                    "on it; default 2)")
     g = p.add_argument_group("protocol thresholds")
     g.add_argument("--exclude-seconds", type=float, default=90.0,
@@ -50,7 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--ground-threshold-m", type=float, default=0.2)
     s.add_argument("--sensor-height-m", type=float,
                    help="propose ground planes only from points below half this height")
-    s.add_argument("--min-points", type=int, default=1024,
+    s.add_argument("--min-points", type=count, default=1024,
                    help="skip a submap with fewer points after ground removal and crop (1024)")
     s.add_argument("--scale", choices=("pointnetvlad", "mulran"),
                    help="in-session .npy scale (default mulran); cross-run is always pointnetvlad")
@@ -58,17 +59,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="MulRan: the largest scan-to-pose time gap matched (0.05 s)")
     s.add_argument("--on-bad-scan", choices=("error", "skip"), default="error",
                    help="an unreadable scan file stops the run (error) or is skipped and counted")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=seed, default=0)
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from ualpr.data.prepare import PrepareOptions, prepare
-    from ualpr.errors import ConfigError
+    from ualpr.fileio import check_output_dir
 
-    if args.workers < 1:
-        raise ConfigError("--workers must be >= 1")
+    check_output_dir(args.out)
     name = args.name or Path(os.path.normpath(args.inputs[0])).name
     options = PrepareOptions(
         protocol=args.protocol, name=name, exclude_s=args.exclude_seconds,

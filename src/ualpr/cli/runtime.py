@@ -10,12 +10,40 @@ from __future__ import annotations
 import argparse
 import json
 
+from ualpr.cli.options import count
+
 
 def _row(text: str) -> tuple[str, str, int]:
-    """`NAME` or `NAME:SIZE` (members / passes), e.g. `ensemble:10`."""
+    """`NAME` or `NAME:SIZE` (members / passes), e.g. `ensemble:10`; the name must be a method."""
+    from ualpr.errors import ConfigError
+    from ualpr.methods import method_class
+
     name, _, size = text.partition(":")
-    n = int(size) if size else (5 if name in ("dropout", "ensemble") else 1)
+    try:
+        method_class(name)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    n = count(size) if size else (5 if name in ("dropout", "ensemble") else 1)
+    if n > 1000:
+        raise argparse.ArgumentTypeError(f"{text!r}: at most 1000 members or passes")
     return (f"{name}{n}" if n > 1 else name, name, n)
+
+
+def _model(text: str) -> str:
+    from ualpr.models import MODELS
+
+    if text not in MODELS:
+        raise argparse.ArgumentTypeError(f"unknown model {text!r} (known: "
+                                         f"{', '.join(sorted(MODELS))})")
+    return text
+
+
+def _device(text: str) -> str:
+    if text != "cpu":
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: ualpr runtime times on the CPU only (cpu); GPU timings are not "
+            "implemented, so any other device would report CPU numbers under its name")
+    return text
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -26,21 +54,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--methods", nargs="+", type=_row, metavar="NAME[:SIZE]",
                    help="rows to time (default: standard ppe stun dropout:5 ensemble:5)")
-    p.add_argument("--model", default="minkloc3d", help="base network (default: minkloc3d)")
-    p.add_argument("--database-size", type=int, default=1000)
-    p.add_argument("--queries", type=int, default=10, help="queries per round and method")
-    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds over the methods")
-    p.add_argument("--points", type=int, default=4096, help="points per synthetic cloud")
-    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
-    p.add_argument("--device", default="cpu", help="cpu (the paper's numbers are GPU)")
+    p.add_argument("--model", type=_model, default="minkloc3d",
+                   help="base network (default: minkloc3d)")
+    p.add_argument("--database-size", type=count, default=1000)
+    p.add_argument("--queries", type=count, default=10, help="queries per round and method")
+    p.add_argument("--rounds", type=count, default=3, help="interleaved rounds over the methods")
+    p.add_argument("--points", type=count, default=4096, help="points per synthetic cloud")
+    p.add_argument("--threads", type=count, default=None, help="torch intra-op threads")
+    p.add_argument("--device", type=_device, default="cpu",
+                   help="cpu, the only device timed (the paper's numbers are GPU)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the rows as JSON")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     import torch
 
-    from ualpr.fileio import write_text_atomic
+    from ualpr.fileio import check_output_file, remove_stale_temps, write_text_atomic
     from ualpr.methods.runtime import (
         DEFAULT_ROWS,
         format_table,
@@ -49,6 +81,9 @@ def _run(args: argparse.Namespace) -> int:
         synthetic_clouds,
     )
 
+    if args.json:  # before the minutes of timing, not after them
+        check_output_file(args.json, "--json")
+        remove_stale_temps(Path(args.json).parent, recursive=False, of=Path(args.json).name)
     if args.threads:
         torch.set_num_threads(args.threads)
     rows = args.methods or list(DEFAULT_ROWS)

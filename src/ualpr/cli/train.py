@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 
+from ualpr.cli.options import seed
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -20,7 +22,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, metavar="DIR",
                    help="benchmark folder holding training_queries_<name>.pickle")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder to write")
-    p.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    p.add_argument("--seed", type=seed, default=None, help="override the config's seed")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None,
                    help="override the config's device (auto: CUDA when available)")
     p.add_argument("--resume", action="store_true",
@@ -34,8 +36,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from ualpr.errors import ConfigError
+    from ualpr.fileio import check_output_dir
     from ualpr.training.trainer import train_from_files
 
+    check_output_dir(args.out)
     if args.method is not None:
         from ualpr.methods.train import run_train_command
 

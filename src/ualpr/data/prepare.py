@@ -25,6 +25,7 @@ Submap files are written atomically and skipped when present (resume); pickles a
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing
 import os
 import re
@@ -32,7 +33,7 @@ import time
 from collections import Counter, OrderedDict
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Literal
 
@@ -63,7 +64,7 @@ from ualpr.data.raw import (
 )
 from ualpr.data.sets import Submap
 from ualpr.errors import ConfigError, DataFormatError, UalprError
-from ualpr.fileio import write_text_atomic
+from ualpr.fileio import check_output_dir, remove_stale_temps, write_text_atomic
 
 Protocol = Literal["in-session", "cross-run"]
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -101,6 +102,13 @@ class PrepareOptions:
     def resolved(self) -> PrepareOptions:
         """A copy with the protocol defaults filled in and every value checked."""
         insession = self.protocol == "in-session"
+        for f in fields(self):  # nan / inf pass comparisons like `>= 0` or make them all fail
+            value = getattr(self, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                option = "exclude-seconds" if f.name == "exclude_s" else f.name.replace("_", "-")
+                raise ConfigError(f"--{option} must be a finite number, got {value!r}")
+        if not (isinstance(self.seed, int) and 0 <= self.seed < 1 << 63):
+            raise ConfigError(f"--seed must be an integer in [0, 2**63), got {self.seed!r}")
         if self.protocol not in ("in-session", "cross-run"):
             raise ConfigError(f"--protocol must be in-session or cross-run, not {self.protocol!r}")
         if not _NAME.match(self.name):
@@ -122,7 +130,11 @@ class PrepareOptions:
             (out.accumulate_m >= 0, "--accumulate-m must be >= 0"),
             (0 <= out.min_range_m < out.max_range_m, "need 0 <= --min-range-m < --max-range-m"),
             (out.crop_m > 0, "--crop-m must be > 0"),
-            (out.min_points >= 1, "--min-points must be >= 1"),
+            (1 <= out.min_points <= 10_000_000, "--min-points must be in 1..10000000"),
+            (out.pose_tolerance_s >= 0, "--pose-tolerance-s must be >= 0"),
+            (out.ground_threshold_m > 0, "--ground-threshold-m must be > 0"),
+            (out.sensor_height_m is None or out.sensor_height_m > 0,
+             "--sensor-height-m must be > 0"),
             (out.ground in ("ransac", "height", "none"), "--ground: ransac, height or none"),
             (out.on_bad_scan in ("error", "skip"), "--on-bad-scan: error or skip"),
             (out.exclude_s >= 0 and out.revisit_m > 0 and out.positive_m > 0,
@@ -402,6 +414,7 @@ def prepare(
     start = time.perf_counter()
     options = options.resolved()
     out = Path(out_dir)
+    check_output_dir(out)
     paths = discover_recordings(fmt, list(inputs))
     if options.protocol == "in-session" and len(paths) != 1:
         raise ConfigError(f"in-session takes one recording, found {len(paths)}: "
@@ -414,6 +427,7 @@ def prepare(
     recordings = [read_recording(fmt, p, poses_path, options.pose_tolerance_s) for p in paths]
     names = _run_names(recordings)
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out)  # what a killed run was writing when it died
     _check_resume(out, {"format": fmt, "inputs": [str(p.resolve()) for p in paths],
                         "poses": str(Path(poses_path).resolve()) if poses_path else None,
                         "options": asdict(options)})

@@ -459,8 +459,18 @@ class ProtocolOptions:
     boundary: Boundary = "paper"
 
     def __post_init__(self) -> None:
-        if self.k < 1:
-            raise UalprError(f"--k must be >= 1, got {self.k}")
+        # checked before any work: a negative or NaN window makes every scan its own match
+        if isinstance(self.k, bool) or not isinstance(self.k, int) or self.k < 1:
+            raise UalprError(f"--k must be an integer >= 1, got {self.k!r}")
+        if not (isinstance(self.exclude_seconds, (int, float))
+                and np.isfinite(self.exclude_seconds) and self.exclude_seconds >= 0):
+            raise UalprError(f"--exclude-seconds must be a finite number >= 0, got "
+                             f"{self.exclude_seconds!r}")
+        if not (isinstance(self.revisit_m, (int, float)) and np.isfinite(self.revisit_m)
+                and self.revisit_m > 0):
+            raise UalprError(f"--revisit-m must be a finite number > 0, got {self.revisit_m!r}")
+        if self.boundary not in ("paper", "released"):
+            raise UalprError(f"--boundary must be 'paper' or 'released', got {self.boundary!r}")
 
     def run(self, s: CrossRunSet | InSessionSet, embeddings: Embeddings, paths: list[str],
             matcher: Matcher | None = None) -> QueryTable:

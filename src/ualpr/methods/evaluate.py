@@ -17,6 +17,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from ualpr.cli.options import device
 from ualpr.data.sets import CrossRunSet, InSessionSet, load_cross_run_set, load_insession_set
 from ualpr.embeddings import Embeddings
 from ualpr.errors import UalprError
@@ -43,7 +44,8 @@ def add_method_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--sets", nargs="+", metavar="NAME", help="with --data: only these sets")
     g.add_argument("--cache", type=Path, metavar="DIR",
                    help="descriptor cache (default: OUT/descriptor_cache)")
-    g.add_argument("--method-device", default="cpu", help="device for the networks (cpu, cuda)")
+    g.add_argument("--method-device", type=device, default="cpu",
+                   help="device for the networks (cpu, cuda)")
 
 
 def find_benchmark_sets(
@@ -153,6 +155,11 @@ def evaluate_method_on_folder(
 def _load_method(spec: str, runs: Sequence[Path], device: str) -> Method:
     if not runs:
         raise UalprError("--method needs --runs RUN_DIR... (what `ualpr train --method` wrote)")
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise UalprError(f"--method-device {device}: no CUDA device is available")
     config = load_method_config(spec)
     return config.cls.from_runs(list(runs), config.options, device=device)
 

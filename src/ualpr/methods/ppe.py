@@ -31,7 +31,7 @@ from scipy import sparse
 from torch import nn
 
 from ualpr.embeddings import Embeddings, Matches
-from ualpr.errors import ConfigError, UalprError
+from ualpr.errors import ConfigError, DataFormatError, UalprError
 from ualpr.evaluation.retrieval import member_similarities
 from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
 from ualpr.methods.embedding import module_fingerprint
@@ -151,6 +151,10 @@ class PPEOptions:
     batch_size: int = 16
     max_elements: int = 1 << 22
 
+    def __post_init__(self) -> None:
+        if self.batch_size < 1 or self.max_elements < 1:
+            raise ValueError("batch_size and max_elements must be >= 1")
+
 
 @dataclass
 class PPETrainOptions:
@@ -160,6 +164,10 @@ class PPETrainOptions:
     hidden: int = 256
     normalize: bool = True
     weight_decay: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_pairs < 1 or self.hidden < 1 or not self.lr > 0:
+            raise ValueError("epochs, batch_pairs and hidden must be >= 1 and lr > 0")
 
 
 class PPE(Method):
@@ -211,15 +219,17 @@ class PPE(Method):
 
 
 def load_ppe_network(run: Path) -> PPENetwork:
-    from safetensors.torch import load_file
+    from ualpr.training.checkpoints import apply_state, load_safetensors
 
-    record = read_method_json(run, "ppe")
+    record = read_method_json(run, "ppe", {"teacher": str, "teacher_fingerprint": str,
+                                           "dim": int, "hidden": int, "normalize": bool})
     backbone = load_network(record["teacher"])
     if module_fingerprint(backbone) != record["teacher_fingerprint"]:
         raise UalprError(f"{run}: its teacher run {record['teacher']} has changed since the head "
                          "was trained; retrain the head")
     head = PPEHead(record["dim"], record["hidden"])
-    head.load_state_dict(load_file(str(Path(run) / "head.safetensors")))
+    path = Path(run) / "head.safetensors"
+    apply_state(head, load_safetensors(path, "PPE head"), path, "the PPE head's weights")
     return PPENetwork(backbone, head, record["normalize"]).eval()
 
 
@@ -275,6 +285,9 @@ def train_ppe(request: TrainRequest, opts: PPETrainOptions) -> None:
     index_of = {t: n for n, t in enumerate(order)}
     positives = [np.array([index_of[int(p)] for p in training.tuples[i].positives
                            if int(p) in index_of and int(p) != i], np.int64) for i in order]
+    from ualpr.training.trainer import check_positive_pairs
+
+    check_positive_pairs(training)  # the head learns from positive pairs: refuse a set without
     pos_matrix = positive_matrix(positives)
     seed = request.seed or 0
     torch.manual_seed(seed)
@@ -287,11 +300,15 @@ def train_ppe(request: TrainRequest, opts: PPETrainOptions) -> None:
     optim = torch.optim.Adam(head.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
     state_path = out / "ppe_state.pt"
     start = 0
-    if request.resume and state_path.is_file():
-        state = torch.load(state_path, weights_only=True, map_location=device)
-        head.load_state_dict(state["head"])
-        optim.load_state_dict(state["optim"])
-        start = int(state["epoch"])
+    if request.resume and state_path.exists():
+        from ualpr.training.checkpoints import apply_state, load_checkpoint
+
+        state = load_checkpoint(state_path, device, keys=("head", "optim", "epoch"))
+        apply_state(head, state["head"], state_path, "the PPE head's weights")
+        apply_state(optim, state["optim"], state_path, "the optimiser's state")
+        if type(state["epoch"]) is not int or not 0 <= state["epoch"] <= opts.epochs:
+            raise DataFormatError(f"{state_path}: 'epoch' is not an epoch of this run")
+        start = state["epoch"]
     head.train()
     log = []
     for epoch in range(start, opts.epochs):

@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ualpr.cli.options import index
+from ualpr.fileio import remove_stale_temps
 from ualpr.methods import load_method_config
 from ualpr.methods.base import TrainRequest
 from ualpr.reproducibility import prepare_cpu_math
@@ -22,7 +24,7 @@ def add_method_arguments(parser: argparse.ArgumentParser) -> None:
                              "dropout, ensemble) or a configs/methods/*.yaml file")
     parser.add_argument("--teacher", default=None, metavar="RUN_DIR",
                         help="ppe / stun: the trained standard run to start from")
-    parser.add_argument("--member", type=int, default=None, metavar="I",
+    parser.add_argument("--member", type=index, default=None, metavar="I",
                         help="ensemble: train only member I (into RUN_DIR/member_I)")
 
 
@@ -30,6 +32,7 @@ def train_method(spec: str | Path, request: TrainRequest) -> list[Path]:
     """Train method `spec` (a name or a method YAML); return the run folder(s) written."""
     prepare_cpu_math()
     config = load_method_config(spec)
+    remove_stale_temps(request.out)  # what a killed run was writing when it died
     if not request.method_train:
         request.method_train = config.train
     return config.cls.train_runs(request)

@@ -35,7 +35,7 @@ from tqdm import tqdm
 from ualpr.data.clouds import CloudDataset, collate_clouds
 from ualpr.data.sets import TrainingSet, load_training_set
 from ualpr.errors import ConfigError, DataFormatError
-from ualpr.fileio import write_bytes_atomic, write_text_atomic
+from ualpr.fileio import remove_stale_temps, write_bytes_atomic, write_text_atomic
 from ualpr.models import build_model
 from ualpr.reproducibility import prepare_cpu_math
 from ualpr.training import checkpoints as ckpt
@@ -152,7 +152,11 @@ def _record_environment(run_dir: Path, start_epoch: int, world_size: int) -> Non
 def _prepare_run_dir(cfg: TrainConfig, run_dir: Path, resume: bool) -> int:
     """Write or check `config.yaml`; the epoch to resume after (0 for a fresh run)."""
     config_path = run_dir / ckpt.CONFIG_NAME
+    remove_stale_temps(run_dir)  # what a killed run was writing when it died
     done = ckpt.list_checkpoints(run_dir)
+    if resume and not config_path.is_file() and not done \
+            and not (run_dir / ckpt.MODEL_NAME).exists():
+        resume = False  # killed before its config was written: nothing to resume, start afresh
     if not resume:
         if done or (run_dir / ckpt.MODEL_NAME).exists():
             raise ConfigError(f"--out {run_dir}: already holds a training run; pass --resume "
@@ -169,6 +173,19 @@ def _prepare_run_dir(cfg: TrainConfig, run_dir: Path, resume: bool) -> int:
         raise ConfigError(f"--resume: the config differs from {config_path} in {', '.join(diff)}; "
                           "resume with the run's own config")
     return done[-1][0] if done else 0
+
+
+def check_positive_pairs(training_set: TrainingSet) -> None:
+    """Training learns from pairs of positives (geographic neighbours); refuse, before any
+    work, a set with fewer than two anchors that have one (it would train zero batches and write
+    an untrained model as if it were trained)."""
+    anchors = sum(1 for i, t in training_set.tuples.items()
+                  if any(int(p) != i for p in t.positives))
+    if anchors < 2:
+        raise DataFormatError(
+            f"{training_set.name}: {anchors} of {len(training_set)} training tuples have a "
+            "positive (another submap close enough); training needs pairs of positives, so "
+            "there is nothing to train on (are the submaps of one area, in one frame?)")
 
 
 def train(
@@ -192,6 +209,7 @@ def train(
     training_set = open_training_set(cfg, data_dir)
     if len(training_set) < 4:
         raise DataFormatError(f"{training_set.name}: only {len(training_set)} training tuples")
+    check_positive_pairs(training_set)
     start_epoch = _prepare_run_dir(cfg, run_dir, resume) if ctx.is_main else 0
     if ctx.is_main:
         _record_environment(run_dir, start_epoch, ctx.world_size)
@@ -217,11 +235,16 @@ def train(
     )
     history: list[dict[str, float]] = []
     if start_epoch:
-        state = ckpt.load_checkpoint(ckpt.checkpoint_path(run_dir, start_epoch), ctx.device)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        sampler.load_state_dict(state["sampler"])
+        path = ckpt.checkpoint_path(run_dir, start_epoch)
+        state = ckpt.load_checkpoint(path, ctx.device, keys=(
+            "model", "optimizer", "scheduler", "sampler", "history"))
+        ckpt.apply_state(model, state["model"], path, "the model's weights")
+        ckpt.apply_state(optimizer, state["optimizer"], path, "the optimiser's state")
+        ckpt.apply_state(scheduler, state["scheduler"], path, "the scheduler's state")
+        ckpt.apply_state(sampler, state["sampler"], path, "the sampler's state")
+        if not (isinstance(state["history"], list)
+                and all(isinstance(r, dict) for r in state["history"])):
+            raise DataFormatError(f"{path}: 'history' is not a list of epoch records")
         history = list(state["history"])
     net: nn.Module = model
     if ctx.distributed:

@@ -51,7 +51,7 @@ from ualpr.data.synthetic.lidar import Lidar, LidarConfig, Pose, Scene, Weather
 from ualpr.data.synthetic.styles import build_world
 from ualpr.data.synthetic.world import World
 from ualpr.errors import ConfigError
-from ualpr.fileio import write_text_atomic
+from ualpr.fileio import remove_stale_temps, write_text_atomic
 
 WEATHER = {
     "clear": Weather(),
@@ -334,10 +334,6 @@ def _run_task(task: tuple[str, str, str, list[int]]) -> int:
 def _missing_tasks(plans: list[EnvPlan], out: Path, chunk: int) -> Iterator[tuple]:
     for plan in plans:
         for run in plan.runs():
-            folder = out / run.folder / run.submap_dir
-            if folder.is_dir():  # leftovers of an interrupted write never look complete
-                for tmp in folder.glob(".tmp-*"):
-                    tmp.unlink(missing_ok=True)
             todo = [i for i in range(len(run.poses)) if not (out / run.path(i)).is_file()]
             for k in range(0, len(todo), chunk):
                 yield (plan.spec.name, run.folder, run.submap_dir, todo[k:k + chunk])
@@ -351,6 +347,7 @@ def generate(
     """Generate (or resume) every environment of `config` into `out`; returns benchmark.json."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out)  # whatever a killed run was writing: submaps, CSVs, pickles, PNGs
     plans = [plan_environment(config, spec) for spec in config.environments]
     tasks = list(_missing_tasks(plans, out, chunk=16))
     total = sum(len(t[3]) for t in tasks)

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ualpr.data.formats import load_submap_xyz
+from ualpr.fileio import atomic_path
 
 if TYPE_CHECKING:
     from ualpr.data.synthetic.generate import EnvPlan
@@ -66,7 +67,8 @@ def write_previews(plans: list[EnvPlan], out: Path) -> list[str]:
         if len(plan.runs()) < 14:
             ax.legend(fontsize=6, loc="upper right", markerscale=4)
         path = folder / f"{w.name}_map.png"
-        fig.savefig(path, dpi=110, bbox_inches="tight")
+        with atomic_path(path) as tmp:  # a kill mid-save leaves no half-written PNG
+            fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
         plt.close(fig)
         written.append(str(path.relative_to(out)))
 
@@ -86,7 +88,8 @@ def write_previews(plans: list[EnvPlan], out: Path) -> list[str]:
             side.scatter(xyz[:, 0], xyz[:, 2], s=0.5, c=xyz[:, 1], cmap="viridis")
             side.set_aspect("equal")
         path = folder / f"{w.name}_submaps.png"
-        fig.savefig(path, dpi=100, bbox_inches="tight")
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
         plt.close(fig)
         written.append(str(path.relative_to(out)))
     return written
