@@ -4,8 +4,14 @@ VENV ?= .venv
 TORCH_VERSION ?= 2.13.0
 BIN := $(VENV)/bin
 
-.PHONY: venv test test-slow lint bench demo clean
+.PHONY: venv test test-slow fuzz lint bench demo clean
 DEMO_OUT ?= runs/demo
+# `make fuzz`: the whole fuzz suite (tests/fuzz) at a profile; full = at least 20,000 generated
+# cases (about 3 minutes on 2 cores), ci = at least 5,000 (under a minute). `make test` runs the
+# same tests with the fast profile (about 500 cases, a few seconds).
+FUZZ_PROFILE ?= full
+FUZZ_MIN_full := 20000
+FUZZ_MIN_ci := 5000
 
 venv:
 	rm -rf $(VENV)
@@ -17,6 +23,10 @@ venv:
 test: venv
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/pytest
+
+fuzz: $(BIN)/ualpr
+	UALPR_FUZZ=$(FUZZ_PROFILE) UALPR_FUZZ_MIN_CASES=$(FUZZ_MIN_$(FUZZ_PROFILE)) \
+		$(BIN)/pytest tests/fuzz -m fuzz -p no:cacheprovider --durations=5
 
 # Slow end-to-end checks; `.ci/run` runs them after `make test`, reusing its environment.
 test-slow:

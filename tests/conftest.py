@@ -5,6 +5,8 @@ them skip in a plain clone, and each has an in-code twin that does not."""
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -56,3 +58,28 @@ def pnv_dataset(tmp_path: Path):
     s = build_cross_run_set("toy", root, [read_run_folder(root, r) for r in runs])
     db, q = write_cross_run_set(s, root)
     return SimpleNamespace(root=root, runs=runs, set=s, database_pickle=db, query_pickle=q)
+
+
+# --------------------------------------------------------------------------- the fuzz suite
+def _fuzz_cases() -> dict[str, int]:
+    fuzzing = sys.modules.get("fuzzing")  # tests/fuzz/fuzzing.py, once a fuzz test ran
+    return dict(getattr(fuzzing, "CASES", {}) or {})
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """With UALPR_FUZZ_MIN_CASES set (`make fuzz`, CI), fewer generated cases fail the run:
+    a strategy that stops early must not pass for a fuzz run of the promised size."""
+    minimum = int(os.environ.get("UALPR_FUZZ_MIN_CASES") or 0)
+    if minimum and sum(_fuzz_cases().values()) < minimum and exitstatus == 0:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
+    cases = _fuzz_cases()
+    if not cases:
+        return
+    total = sum(cases.values())
+    minimum = int(os.environ.get("UALPR_FUZZ_MIN_CASES") or 0)
+    terminalreporter.write_line(
+        f"fuzz: {total} generated cases" + (f" (at least {minimum} required)" if minimum else "")
+        + ": " + ", ".join(f"{k} {v}" for k, v in sorted(cases.items())))

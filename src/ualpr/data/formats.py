@@ -11,6 +11,7 @@ import math
 import os
 import re
 import zipfile
+import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -107,7 +108,7 @@ def read_npz(path: str | Path, kinds: Mapping[str, str],
             return out
     except DataFormatError:
         raise
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError,
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, OSError, EOFError, ValueError,
             NotImplementedError, RuntimeError) as exc:
         # zlib / zipfile on a corrupt archive: bad CRC, unknown compression, truncation, ...
         raise DataFormatError(f"{path}: not a readable .npz archive "
@@ -121,9 +122,16 @@ def read_pointnetvlad_bin(path: str | Path) -> np.ndarray:
     data = read_regular_file(path, BIN_BYTES, "submap file", exact=BIN_BYTES,
                              layout=" (4096 x 3 float64)")  # the size from stat, before reading
     points = np.frombuffer(data, dtype="<f8").reshape(POINTS_PER_SUBMAP, 3)
-    if not np.isfinite(points).all():
-        raise DataFormatError(f"{path}: submap holds NaN or infinite coordinates")
+    _check_coordinates(path, points)
     return points.astype(np.float64)
+
+
+def _check_coordinates(path: Path, xyz: np.ndarray) -> None:
+    if not np.isfinite(xyz).all():
+        raise DataFormatError(f"{path}: submap holds NaN or infinite coordinates")
+    if xyz.size and np.abs(xyz).max() > MAX_COORDINATE_M:  # float32 would make them inf
+        raise DataFormatError(f"{path}: submap holds coordinates beyond "
+                              f"{MAX_COORDINATE_M:g}")
 
 
 def write_pointnetvlad_bin(path: str | Path, points: np.ndarray) -> None:
@@ -142,8 +150,7 @@ def read_mulran_npy(path: str | Path) -> np.ndarray:
         raise DataFormatError(f"{path}: expected an N x 3 or N x 4 array, found {points.shape}")
     if not np.issubdtype(points.dtype, np.floating):
         raise DataFormatError(f"{path}: expected a float array, found {points.dtype}")
-    if not np.isfinite(points[:, :3]).all():
-        raise DataFormatError(f"{path}: submap holds NaN or infinite coordinates")
+    _check_coordinates(path, points[:, :3])
     return points.astype(np.float64)
 
 

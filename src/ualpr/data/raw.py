@@ -241,7 +241,8 @@ def load_pcd(path: str | Path) -> np.ndarray:
     out = np.zeros((points, 4), np.float32)
     for col, name in enumerate(("x", "y", "z", intensity)):
         if name is not None:
-            out[:, col] = records[f"{name}__{fields.index(name)}"]
+            values = records[f"{name}__{fields.index(name)}"]
+            out[:, col] = values[:, 0] if values.ndim > 1 else values  # COUNT > 1: the first
     return out
 
 
@@ -271,6 +272,8 @@ def _numeric_rows(
         if not line or line.startswith("#"):
             continue
         cells = [c for c in re.split(r"[,\s]+", line) if c]
+        if not cells:  # only separators
+            continue
         if not rows and header is None:
             try:
                 float(cells[0])
@@ -513,6 +516,8 @@ def read_generic(folder: str | Path, poses_path: str | Path | None = None) -> Re
         raise DataFormatError(f"{scans_dir}: no .bin, .npy or .pcd scans")
     poses_path = Path(poses_path) if poses_path is not None else folder / "poses.csv"
     header, rows = _numeric_rows(poses_path, 8)
+    if not rows:
+        raise DataFormatError(f"{poses_path}: no pose rows")
     scale = 1.0
     file_col = None
     if header is not None:
@@ -520,12 +525,12 @@ def read_generic(folder: str | Path, poses_path: str | Path | None = None) -> Re
             file_col = header.index("file" if "file" in header else "path")
         if "timestamp_ns" in header:
             scale = 1e-9
-    width = len(rows[0][1]) if rows else 0
+    width = len(rows[0][1])
     ragged = next(((n, len(c)) for n, c in rows if len(c) != width), None)
     if ragged is not None:
         raise DataFormatError(f"{poses_path}: line {ragged[0]}: {ragged[1]} values, the first "
                               f"row has {width} (every row needs the same columns)")
-    if header is not None and len(header) != width and rows:
+    if header is not None and len(header) != width:
         raise DataFormatError(f"{poses_path}: the header names {len(header)} columns, the rows "
                               f"have {width}")
     cols = list(range(width))
@@ -538,8 +543,6 @@ def read_generic(folder: str | Path, poses_path: str | Path | None = None) -> Re
             raise DataFormatError(f"{poses_path}: header {header} has no timestamp column")
         layout, value_cols = "quat", [header.index(c) for c in _QUAT_COLUMNS]
     else:
-        if not cols:
-            raise DataFormatError(f"{poses_path}: no pose rows")
         tcol, value_cols = cols[0], cols[1:]
         if len(value_cols) not in (7, 12):
             raise DataFormatError(f"{poses_path}: rows must be timestamp + 7 values (x y z qx qy "

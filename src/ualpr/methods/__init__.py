@@ -53,7 +53,10 @@ def load_method_config(spec: str | Path) -> MethodConfig:
         if raw.get(key) is not None and not isinstance(raw[key], dict):
             raise ConfigError(f"{path}: `{key}:` must be a mapping")
     name = str(raw["method"])
-    cls = method_class(name)
+    try:
+        cls = method_class(name)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: method: {exc}") from None
     config = MethodConfig(name, dict(raw.get("options") or {}), dict(raw.get("train") or {}),
                           str(path))
     parse_options(cls.Options, config.options, f"{path}: options")  # typos fail here, early
