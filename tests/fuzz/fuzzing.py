@@ -3,8 +3,9 @@
 The only allowed outcomes of a reader given generated input are "parsed" or a `UalprError` whose
 message names the file; anything else (another exception, a crash, code run) fails the test.
 
-Profiles (environment variable `UALPR_FUZZ`, per test): `fast` (`make test`, a few seconds),
-`ci` (`.ci/run`: at least 5,000 cases over the suite), `full` (`make fuzz`: at least 20,000).
+Profiles (environment variable `UALPR_FUZZ`, cases per test; the unpickler's tests run four
+times as many): `fast` (`make test`, a few seconds), `ci` (`.ci/run`: at least 5,000 cases over
+the suite), `full` (`make fuzz`: at least 20,000).
 `UALPR_FUZZ_EXAMPLES=N` sets the examples per test directly. `CASES` counts the cases run; the
 root conftest prints it, and fails the run when `UALPR_FUZZ_MIN_CASES` is not reached.
 """
@@ -33,6 +34,8 @@ settings.register_profile(
                            HealthCheck.filter_too_much, HealthCheck.large_base_example],
 )
 settings.load_profile("ualpr")
+# The unpickler is the reader that matters most and costs least per case: four times the cases.
+UNPICKLER = settings(max_examples=4 * _examples)
 
 WORK = Path(tempfile.mkdtemp(prefix="ualpr-fuzz-"))
 

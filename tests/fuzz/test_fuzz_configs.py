@@ -60,12 +60,13 @@ def edited(draw: st.DrawFn, kind: str) -> dict:
         for key in path[:-1]:
             parent = parent[key]
         action = draw(st.sampled_from(["replace", "replace", "delete", "add"]))
-        if action == "replace":
-            parent[path[-1]] = draw(SCALARS)
+        if action == "replace":  # copies: a drawn [] or {} must not be edited in place later
+            parent[path[-1]] = copy.deepcopy(draw(SCALARS))
         elif action == "delete" and isinstance(parent, dict):
             del parent[path[-1]]
         elif isinstance(parent, dict):
-            parent[draw(st.sampled_from(["extra", "seed", "name", "runs"]))] = draw(SCALARS)
+            parent[draw(st.sampled_from(["extra", "seed", "name", "runs"]))] = copy.deepcopy(
+                draw(SCALARS))
     return config
 
 

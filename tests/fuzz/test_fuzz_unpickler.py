@@ -12,7 +12,7 @@ import types
 
 import numpy as np
 import pytest
-from fuzzing import WORK, count, mutated, outcome
+from fuzzing import UNPICKLER, WORK, count, mutated, outcome
 from hypothesis import example, given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -60,6 +60,7 @@ def same(a, b) -> bool:
     return type(a) is type(b) and a == b
 
 
+@UNPICKLER
 @given(DATA, st.integers(0, 5))
 def test_real_pickles_of_plain_data_round_trip(obj, protocol):
     count("unpickler.round_trip")
@@ -97,6 +98,7 @@ def _seed_pickles() -> list[bytes]:
 SEEDS = _seed_pickles()
 
 
+@UNPICKLER
 @given(st.sampled_from(SEEDS).flatmap(mutated))
 def test_mutated_real_pickles_are_parsed_or_refused(data):
     outcome("unpickler.mutated", lambda: safe_loads(data, "fuzz.pickle"), "fuzz.pickle")
@@ -157,6 +159,7 @@ def instruction() -> st.SearchStrategy[bytes]:
 PROGRAMS = st.lists(instruction(), max_size=30).map(lambda parts: b"".join(parts) + b".")
 
 
+@UNPICKLER
 @given(PROGRAMS)
 @example(b"cos\nsystem\n(" + _u(COMMAND) + b"tR.")
 @example(b"\x80\x04" + _u("builtins") + _u("getattr") + b"\x93" + _u("builtins") + _u("eval")
@@ -197,6 +200,7 @@ def _only_plain(obj) -> None:
                                   bytearray), type(item)
 
 
+@UNPICKLER
 @given(st.binary(max_size=64))
 def test_random_bytes_are_refused_or_plain(data):
     result = outcome("unpickler.bytes", lambda: safe_loads(data, "fuzz.pickle"), "fuzz.pickle")

@@ -75,6 +75,17 @@ def test_cache_reuses_descriptors_per_checkpoint(tmp_path: Path) -> None:
     assert len(list((tmp_path / "cache").glob("*/*.npz"))) == 3
 
 
+def test_a_corrupt_cache_file_is_recomputed_not_a_traceback(tmp_path: Path) -> None:
+    paths = _write_set(tmp_path / "data", 3)
+    net = TinyNet(seed=0)
+    first = embed_paths([net], tmp_path / "data", paths, cache_dir=tmp_path / "cache")
+    (cached,) = (tmp_path / "cache").glob("*/*.npz")
+    cached.write_bytes(cached.read_bytes()[:40])  # truncated, as a stranger's copy might be
+    again = embed_paths([net], tmp_path / "data", paths, cache_dir=tmp_path / "cache")
+    assert net.forward_calls == 2
+    torch.testing.assert_close(again.mean, first.mean, rtol=0, atol=0)
+
+
 def test_fingerprint_changes_with_weights_not_with_mode() -> None:
     net = TinyNet()
     fp = module_fingerprint(net)

@@ -10,6 +10,7 @@ import io
 import math
 import os
 import re
+import warnings
 import zipfile
 import zlib
 from collections.abc import Mapping
@@ -48,13 +49,16 @@ def parse_npy(data: bytes, source: str, kinds: str = "biuf") -> np.ndarray:
     many bytes as follow it."""
     f = io.BytesIO(data)
     try:
-        version = np.lib.format.read_magic(f)
-        if version == (1, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-        elif version == (2, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-        else:
-            raise DataFormatError(f"{source}: .npy format version {version} is not supported")
+        with warnings.catch_warnings():  # numpy warns about odd (Python 2 style) headers
+            warnings.simplefilter("ignore")
+            version = np.lib.format.read_magic(f)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+            elif version == (2, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+            else:
+                raise DataFormatError(f"{source}: .npy format version {version} is not "
+                                      "supported")
     except DataFormatError:
         raise
     except Exception as exc:  # noqa: BLE001 - numpy's header parser on hostile bytes

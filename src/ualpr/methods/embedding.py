@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import zipfile
+import zlib
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -302,11 +304,19 @@ def _cache_file(cache_dir: Path, member_fp: str, set_fp: str, stochastic: bool, 
 
 
 def _read_cache(path: Path, passes: int) -> tuple[list[torch.Tensor], list[Any]] | None:
+    """Cached descriptors, or None when there are none or the file is not a readable cache
+    (the descriptors are then computed again and the cache rewritten)."""
     if not path.is_file():
         return None
-    with np.load(path) as z:
-        mean = torch.from_numpy(z["mean"])
-        var = torch.from_numpy(z["variance"]) if "variance" in z.files else None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            mean = torch.from_numpy(z["mean"])
+            var = torch.from_numpy(z["variance"]) if "variance" in z.files else None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error,
+            MemoryError):
+        return None
+    if mean.dim() != 3 or (var is not None and var.shape != mean.shape):
+        return None
     if mean.shape[0] != passes and mean.shape[0] != 1:
         return None
     if mean.shape[0] == 1 and passes > 1:
