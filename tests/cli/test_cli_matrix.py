@@ -164,6 +164,20 @@ def _ppe_run(b, tmp: Path, head: bytes | None = None, record: str | None = None)
     return run
 
 
+def _malicious_run(b, tmp: Path, truncate: bool = False) -> Path:
+    """A copy of the trained run whose model.pt runs code when unpickled (or is cut short)."""
+    import shutil
+
+    run = tmp / "run"
+    shutil.copytree(b["run"], run)
+    if truncate:
+        data = (run / "model.pt").read_bytes()
+        (run / "model.pt").write_bytes(data[: len(data) // 2])
+    else:
+        torch.save({"weights": _System()}, run / "model.pt")
+    return run
+
+
 def _malicious_state(tmp: Path) -> Path:
     out = tmp / "ppe_out"
     out.mkdir()
@@ -212,6 +226,8 @@ CASES = [
                                             "-o", str(t / "o"), "-q"], "none"),
     ("prepare-input-is-file", lambda b, t: ["prepare", "kitti", "-i", str(b["file"]),
                                             "-o", str(t / "o"), "-q"], "file"),
+    ("prepare-out-is-file", lambda b, t: ["prepare", "mulran", "-i", str(_mulran(t)),
+                                          "-o", str(b["file"]), "-q"], "is a file"),
     ("prepare-out-under-file", lambda b, t: ["prepare", "mulran", "-i", str(_mulran(t)),
                                              "-o", str(b["file"] / "o"), "-q"], "is a file"),
     ("prepare-exclude-negative", lambda b, t: ["prepare", "mulran", "-i", str(_mulran(t)),
@@ -310,6 +326,14 @@ CASES = [
     ("evaluate-method-device", lambda b, t: _eval_args(b, None, None, None, "--method", "ppe",
                                                        "--method-device", "bogus"),
      "--method-device"),
+    ("evaluate-malicious-weights", lambda b, t: ["evaluate", "--method", "standard", "--runs",
+                                                 str(_malicious_run(b, t)), "--data",
+                                                 str(b["data"]), "--out", str(t / "e")],
+     "model.pt: refused: it asks for posix.system"),
+    ("evaluate-truncated-weights", lambda b, t: ["evaluate", "--method", "standard", "--runs",
+                                                 str(_malicious_run(b, t, truncate=True)),
+                                                 "--data", str(b["data"]), "--out",
+                                                 str(t / "e")], "model.pt: refused"),
     ("evaluate-ppe-corrupt-head", lambda b, t: ["evaluate", "--method", "ppe", "--runs",
                                                 str(_ppe_run(b, t)), "--data", str(b["data"]),
                                                 "--out", str(t / "e")], "head.safetensors"),
@@ -361,6 +385,8 @@ CASES = [
     ("calibrate-delta-nan", lambda b, t: ["calibrate", "q.csv", "--delta", "nan"], "--delta"),
     ("calibrate-holdout-nan", lambda b, t: ["calibrate", "q.csv", "--holdout", "nan"],
      "--holdout"),
+    ("calibrate-out-is-file", lambda b, t: ["calibrate", str(_bad_table(t, b"x\n")),
+                                            "--out", str(b["file"])], "is a file"),
     ("calibrate-out-under-file", lambda b, t: ["calibrate", str(_bad_table(t, b"x\n")),
                                                "--out", str(b["file"] / "o")], "is a file"),
     ("calibrate-seed-negative", lambda b, t: ["calibrate", "q.csv", "--seed", "-3"], "--seed"),
@@ -391,6 +417,7 @@ def test_bad_input_is_one_line_and_exit_2(bench, tmp_path, capsys, argv, culprit
     assert err.endswith("\n") and err.count("\n") == 1, err
     assert err.startswith("ualpr"), err
     assert culprit in err, err
+    assert "weights_only" not in err and "Traceback" not in err, err  # no torch advice
     assert time.perf_counter() - start < 60  # refused before any long work
     assert not marker.exists(), "a pickle ran code"
 

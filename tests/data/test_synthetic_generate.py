@@ -237,3 +237,24 @@ def test_environments_differ_but_places_are_not_trivial(four: Path) -> None:
                     hits += best in set(pos.tolist())
         recalls.append(hits / total)
     assert max(recalls) < 0.95 and np.mean(recalls) < 0.85, recalls
+
+
+def test_a_preview_killed_mid_save_leaves_no_png(tmp_path: Path, monkeypatch) -> None:
+    """Preview PNGs are written atomically: a save that dies half way leaves nothing that
+    looks like a finished picture (it used to leave the half-written PNG)."""
+    import matplotlib.figure
+
+    from ualpr.data.synthetic.generate import plan_environment
+    from ualpr.data.synthetic.preview import write_previews
+
+    cfg = parse_config(tiny_config(("oldtown",), insession=False))
+    plans = [plan_environment(cfg, spec) for spec in cfg.environments]
+
+    def dies(self, fname, *args, **kwargs):
+        Path(fname).write_bytes(b"\x89PNG half")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", dies)
+    with pytest.raises(KeyboardInterrupt):
+        write_previews(plans, tmp_path)
+    assert not [p.name for p in (tmp_path / "preview").iterdir()]
