@@ -6,9 +6,10 @@ BIN := $(VENV)/bin
 
 .PHONY: venv test test-slow fuzz lint bench demo clean
 DEMO_OUT ?= runs/demo
-# `make fuzz`: the whole fuzz suite (tests/fuzz) at a profile; full = at least 20,000 generated
-# cases (about 3 minutes on 2 cores), ci = at least 5,000 (under a minute). `make test` runs the
-# same tests with the fast profile (about 500 cases, a few seconds).
+# `make fuzz`: the whole fuzz suite (tests/fuzz) at a profile, failing below its minimum of
+# generated cases. Measured on 2 cores shared with other work: full ~37,000 cases in ~2 min
+# (minimum 20,000), ci ~9,900 in ~35 s (minimum 5,000); `make test` runs the same tests with the
+# fast profile (~830 cases, ~6 s).
 FUZZ_PROFILE ?= full
 FUZZ_MIN_full := 20000
 FUZZ_MIN_ci := 5000

@@ -80,6 +80,8 @@ def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Co
         return
     total = sum(cases.values())
     minimum = int(os.environ.get("UALPR_FUZZ_MIN_CASES") or 0)
+    short = " - TOO FEW, the run fails" if total < minimum else ""
     terminalreporter.write_line(
-        f"fuzz: {total} generated cases" + (f" (at least {minimum} required)" if minimum else "")
+        f"fuzz: {total} generated cases" + (f" (at least {minimum} required{short})"
+                                            if minimum else "")
         + ": " + ", ".join(f"{k} {v}" for k, v in sorted(cases.items())))
