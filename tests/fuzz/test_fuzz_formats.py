@@ -13,6 +13,7 @@ from fuzzing import count, mutated, outcome, scratch, text_cell
 from hypothesis import given
 from hypothesis import strategies as st
 
+from ualpr.benchmark.combine import read_csv_table
 from ualpr.cli.evaluate import check_informative, read_descriptor_file
 from ualpr.data.formats import (
     BIN_BYTES,
@@ -26,7 +27,6 @@ from ualpr.data.formats import (
 from ualpr.data.safe_pickle import TrainingTuple, safe_dumps
 from ualpr.errors import UalprError
 from ualpr.evaluation.table import QueryTable
-from ualpr.report.combine import read_csv_table
 
 pytestmark = pytest.mark.fuzz
 

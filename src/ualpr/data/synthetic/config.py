@@ -114,6 +114,8 @@ class InSessionSpec(_Strict):
     test_sequences: int = Field(1, ge=1, le=100)
     pattern: list[Literal["new", "revisit"]] = Field(
         ["new", "new", "revisit", "new", "revisit"], max_length=100)
+    reverse_share: float = Field(0.5, ge=0, le=1, description="share of the revisit stretches "
+                                 "driven in the opposite direction")
     segment_m: float = Field(600.0, gt=0, le=100_000)
     spacing_m: float = Field(4.0, ge=0.5, le=1000)
     train_positive_m: float = Field(10.0, gt=0, le=1000)
