@@ -12,7 +12,9 @@ root conftest prints it, and fails the run when `UALPR_FUZZ_MIN_CASES` is not re
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -38,6 +40,7 @@ settings.load_profile("ualpr")
 UNPICKLER = settings(max_examples=4 * _examples)
 
 WORK = Path(tempfile.mkdtemp(prefix="ualpr-fuzz-"))
+atexit.register(shutil.rmtree, WORK, True)  # the scratch files of every case
 
 
 def count(name: str) -> None:
@@ -64,8 +67,6 @@ def scratch(name: str) -> Path:
     """A fresh, empty folder for one example."""
     folder = WORK / name
     if folder.exists():
-        import shutil
-
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
     return folder
