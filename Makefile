@@ -4,8 +4,15 @@ VENV ?= .venv
 TORCH_VERSION ?= 2.13.0
 BIN := $(VENV)/bin
 
-.PHONY: venv test test-slow lint bench demo readme clean
+.PHONY: venv test test-slow fuzz lint bench demo readme clean
 DEMO_OUT ?= runs/demo
+# `make fuzz`: the whole fuzz suite (tests/fuzz) at a profile, failing below its minimum of
+# generated cases. Measured on 2 cores shared with other work: full ~37,000 cases in ~2 min
+# (minimum 20,000), ci ~9,900 in ~35 s (minimum 5,000); `make test` runs the same tests with the
+# fast profile (~830 cases, ~6 s).
+FUZZ_PROFILE ?= full
+FUZZ_MIN_full := 20000
+FUZZ_MIN_ci := 5000
 
 venv:
 	rm -rf $(VENV)
@@ -17,6 +24,10 @@ venv:
 test: venv
 	$(BIN)/ruff check src tests benchmarks tools
 	$(BIN)/pytest
+
+fuzz: $(BIN)/ualpr
+	UALPR_FUZZ=$(FUZZ_PROFILE) UALPR_FUZZ_MIN_CASES=$(FUZZ_MIN_$(FUZZ_PROFILE)) \
+		$(BIN)/pytest tests/fuzz -m fuzz -p no:cacheprovider --durations=5
 
 # Slow end-to-end checks; `.ci/run` runs them after `make test`, reusing its environment.
 test-slow:

@@ -130,7 +130,10 @@ def test_resume_regenerates_only_what_is_missing(tmp_path: Path) -> None:
     for p in bins[::3]:
         p.unlink()
     (out / "t_oldtown_evaluation_query.pickle").unlink()
-    (bins[1].parent / ".tmp-123-half.bin").write_bytes(b"partial")
+    dead = 9_999_999  # beyond any pid_max: a process killed mid-write
+    (bins[1].parent / f".tmp-{dead}-half.bin").write_bytes(b"partial")
+    (bins[1].parent.parent / f".tmp-{dead}-pointcloud_locations_20m.csv").write_text("t")
+    (out / f".tmp-{dead}-t_oldtown_evaluation_query.pickle").write_bytes(b"\x80")
     kept = bins[1].stat().st_mtime_ns
     generate(cfg, out, workers=2, progress=False)
     assert _files(out) == before
@@ -266,3 +269,24 @@ def test_revisits_drive_whole_earlier_stretches_with_the_configured_reverse_shar
         same = set(edges) <= set(zip(target[:-1], target[1:]))
         directions.append("same" if same else "reverse")
     assert directions.count("reverse") == round(share * 4)
+
+
+def test_a_preview_killed_mid_save_leaves_no_png(tmp_path: Path, monkeypatch) -> None:
+    """Preview PNGs are written atomically: a save that dies half way leaves nothing that
+    looks like a finished picture (it used to leave the half-written PNG)."""
+    import matplotlib.figure
+
+    from ualpr.data.synthetic.generate import plan_environment
+    from ualpr.data.synthetic.preview import write_previews
+
+    cfg = parse_config(tiny_config(("oldtown",), insession=False))
+    plans = [plan_environment(cfg, spec) for spec in cfg.environments]
+
+    def dies(self, fname, *args, **kwargs):
+        Path(fname).write_bytes(b"\x89PNG half")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", dies)
+    with pytest.raises(KeyboardInterrupt):
+        write_previews(plans, tmp_path)
+    assert not [p.name for p in (tmp_path / "preview").iterdir()]
