@@ -125,8 +125,10 @@ def _benchmark_run(folder: Path, seed: int, auroc_shift: float) -> Path:
                 top1_index=np.zeros(n, int), top1_path=np.full(n, "d"),
                 top1_distance_m=np.zeros(n), correct=correct, has_true_match=has,
                 first_correct_rank=np.where(correct, 0, -1), uncertainty=u,
-                uncertainty_similarity=u, error_type=error_types(correct, has),
-                query_time_s=np.arange(n) * 2.0, query_descriptor_l1=np.ones(n))
+                uncertainty_similarity=np.tanh(u), error_type=error_types(correct, has),
+                query_time_s=np.arange(n) * 2.0,
+                # the ensemble's U is a function of its descriptors' norm: flagged every seed
+                query_descriptor_l1=(u + 5 if method == "ensemble" else rng.uniform(1, 2, n)))
             d = folder / "results" / "town" / method / name
             d.mkdir(parents=True)
             t.to_csv(d / "queries.csv")
@@ -134,10 +136,10 @@ def _benchmark_run(folder: Path, seed: int, auroc_shift: float) -> Path:
                        for k, v in summarize(t).items()}
             (d / "metrics.json").write_text(json.dumps(metrics))
     options = BootstrapOptions(resamples=300)
-    cells, _ = load_cells(folder, {"town": ["standard", "ensemble"]}, ["town", "loop"],
-                          lambda train, ts: ts != "town", options)
+    cells, checks = load_cells(folder, {"town": ["standard", "ensemble"]}, ["town", "loop"],
+                               lambda train, ts: ts != "town", options)
     doc = results_document(cells, ["town", "loop"], code="x", name="demo", seed=seed,
-                           bootstrap=options,
+                           bootstrap=options, checks=checks,
                            sets={"town": {"protocol": "cross-run"},
                                  "loop": {"protocol": "in-session"}})
     write_results(folder / "results.json", doc)
@@ -168,3 +170,6 @@ def test_interval_tables_pool_seeds_then_queries(tmp_path) -> None:
     assert "(3 seeds)" in md and "resamples seeds, then queries" in md and " ±" in md
     assert (tmp_path / "out" / "table2_error_types.csv").is_file()
     assert (tmp_path / "out" / "differences.csv").is_file()
+    degeneracy = {r["method"]: r for r in _rows(tmp_path / "out" / "degeneracy.csv")}
+    assert degeneracy["ensemble"]["town"].endswith("✗ 3/3")
+    assert "✗" not in degeneracy["standard"]["town"]

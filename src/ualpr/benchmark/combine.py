@@ -144,10 +144,6 @@ def _seed_and_config(run: Path) -> tuple[int, dict]:
     return seed, config
 
 
-INTERVAL_TABLES = ("table1_native", "table1_similarity", "differences", "table2_error_types",
-                   "cost_benefit")
-
-
 def pooled_cells(runs: Sequence[Path], docs: Sequence[dict],
                  ) -> tuple[list[CellResult], list[str], BootstrapOptions]:
     """Every cell pooled over the runs: the mean over seeds, the per-seed values, and
@@ -199,6 +195,32 @@ def _runtime_means(runs: Sequence[Path]) -> list[dict]:
     return [{**r, "ms_per_query": sum(r["ms"]) / len(r["ms"])} for r in rows.values()]
 
 
+def degeneracy_over_seeds(docs: Sequence[dict]) -> Table:
+    """The degeneracy check per method and test set over the runs: the range of the rank
+    correlation with the descriptor norm, and in how many seeds the uncertainty was flagged."""
+    first = docs[0]["cells"]
+    sets = list(next(iter(next(iter(first.values())).values())))
+    rows: list[list[object]] = []
+    for train, by_method in first.items():
+        for method in by_method:
+            checks = [[(d["cells"][train][method][ts].get("degeneracy") or {}) for d in docs]
+                      for ts in sets]
+            if not any(c.get("checked") for per_set in checks for c in per_set):
+                continue
+            row: list[object] = [train, method]
+            for per_set in checks:
+                rhos = [c["spearman_l1"] for c in per_set if c.get("spearman_l1") is not None]
+                flagged = sum(bool(c.get("degenerate")) for c in per_set)
+                text = (f"ρ {min(rhos):+.2f}..{max(rhos):+.2f}" if rhos else "–")
+                row.append(text + (f" ✗ {flagged}/{len(docs)}" if flagged else ""))
+            rows.append(row)
+    return Table(f"Degeneracy check of the native uncertainties ({len(docs)} seeds)",
+                 ["trained on", "method", *sets], rows,
+                 note="ρ: the range over seeds of the Spearman correlation of the native "
+                      "uncertainty with the descriptor's L1 norm; ✗ k/S: degenerate (nearly "
+                      "constant or |ρ| > 0.9) in k of the S seeds.")
+
+
 def interval_tables(runs: Sequence[Path]) -> dict[str, Table]:
     """Tables I, I bis, II, the differences and the cost-benefit table over the runs' seeds;
     {} when a run has no results.json (written before intervals existed)."""
@@ -229,6 +251,7 @@ def interval_tables(runs: Sequence[Path]) -> dict[str, Table]:
     for table in tables.values():
         table.title += f" ({n} seeds)"
         table.note += note
+    tables["degeneracy"] = degeneracy_over_seeds(docs)
     return tables
 
 
