@@ -19,10 +19,11 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import spearmanr
 
+from ualpr.data.sets import find_evaluation_sets as find_benchmark_sets
 from ualpr.evaluation.bootstrap import BootstrapOptions
 from ualpr.evaluation.table import QueryTable
 from ualpr.methods import TrainRequest, method_class
-from ualpr.methods.evaluate import evaluate_method_on_sets, find_benchmark_sets
+from ualpr.methods.evaluate import evaluate_method_on_sets
 from ualpr.reproducibility import prepare_cpu_math
 
 VARIANTS = {

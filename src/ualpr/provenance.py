@@ -1,4 +1,4 @@
-"""What produced a result: a hash of ualpr's own source code.
+"""What produced a result: a hash of ualpr's own source code, and the machine it ran on.
 
 `__version__` has not changed since the first commit, so it cannot tell a result of today's code
 from one of last month's. Resumable steps and the descriptor cache key their outputs by this hash
@@ -31,3 +31,47 @@ def tree_hash(root: Path) -> str:
         h.update(path.read_bytes())
         h.update(b"\0")
     return h.hexdigest()[:16]
+
+
+def environment_info() -> dict:
+    """What ran the benchmark: versions and the machine, for the provenance section."""
+    import os
+    import platform
+
+    import numpy
+    import torch
+
+    return {
+        "ualpr": ualpr.__version__,
+        "code": code_hash(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": numpy.__version__,
+        "machine": machine_name(),
+        "cpus": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+    }
+
+
+def machine_name() -> str:
+    """A human name for the processor (and GPU if used), for Table III's caption."""
+    import os
+    import platform
+
+    import torch
+
+    if torch.cuda.is_available():
+        return torch.cuda.get_device_name(0)
+    name = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                name = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+
+    return f"{name} ({os.cpu_count()} CPUs)"
+
+

@@ -14,7 +14,7 @@ REPO = Path(__file__).resolve().parents[2]
 def test_architectures_table_and_figure_take_undefined_metrics(tmp_path) -> None:
     (tmp_path / "figures").mkdir()
     cfg = SimpleNamespace(network="configs/train/minkloc3d_smoke.yaml", path=lambda p: REPO / p)
-    runner = SimpleNamespace(cfg=cfg, out=tmp_path)
+    runner = SimpleNamespace(cfg=cfg, out=tmp_path, baseline="standard", reference="ensemble")
 
     def cell(r1: float, auroc: float | None) -> dict:
         return {"river": {"recall@1": r1, "auroc": auroc}}

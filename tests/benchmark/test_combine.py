@@ -137,15 +137,16 @@ def _benchmark_run(folder: Path, seed: int, auroc_shift: float) -> Path:
             (d / "metrics.json").write_text(json.dumps(metrics))
     options = BootstrapOptions(resamples=300)
     cells, checks = load_cells(folder, {"town": ["standard", "ensemble"]}, ["town", "loop"],
-                               lambda train, ts: ts != "town", options)
+                               lambda train, ts: ts != "town", options, "standard")
     doc = results_document(cells, ["town", "loop"], code="x", name="demo", seed=seed,
-                           bootstrap=options, checks=checks,
+                           bootstrap=options, baseline="standard", reference="ensemble",
+                           checks=checks,
                            sets={"town": {"protocol": "cross-run"},
                                  "loop": {"protocol": "in-session"}})
     write_results(folder / "results.json", doc)
     (folder / "tables").mkdir()
-    (folder / "tables" / "table1_native.csv").write_text(to_csv(main_table(cells,
-                                                                            ["town", "loop"])))
+    (folder / "tables" / "table1_native.csv").write_text(to_csv(main_table(
+        cells, ["town", "loop"], "standard")))
     (folder / "benchmark_config.yaml").write_text(yaml.safe_dump({"name": "demo", "seed": seed}))
     return folder
 

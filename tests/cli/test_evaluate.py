@@ -127,7 +127,8 @@ def test_insession_outputs(tmp_path, capsys, boundary, revisits):
                       variance=rng.random((12, 8)).astype(np.float32))
     out = tmp_path / boundary
     assert main(["evaluate", "--insession-pickle", str(pickle_path), "--descriptors",
-                 str(tmp_path / "s.npz"), "--out", str(out), "--boundary", boundary]) == 0
+                 str(tmp_path / "s.npz"), "--method", "stun", "--out", str(out),
+                 "--boundary", boundary]) == 0
     assert "DCC_03 (in-session)" in capsys.readouterr().out
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["num_queries"] == 7 and metrics["num_pairs"] == 1
@@ -291,3 +292,33 @@ def test_set_options_checked(pnv_dataset, tmp_path, capsys):
                                                      str(ds.database_pickle)])
     assert "either" in run_error(capsys, cross_args(ds, tmp_path / "d.npz", tmp_path / "o",
                                                     "--insession-pickle", "x.pickle"))
+
+
+def test_a_variance_means_what_the_named_method_says(tmp_path, capsys):
+    """A descriptor file's variance is STUN's mean variance or PPE's MLS input, never guessed."""
+    pickle_path = dcc_like(tmp_path)
+    paths = [f"DCC_03/Ouster/{1566535000 + 20 * k}000000000.npy" for k in range(12)]
+    rng = np.random.default_rng(1)
+    write_descriptors(tmp_path / "s.npz", paths, members=1,
+                      variance=rng.random((12, 8)).astype(np.float32) + 0.1)
+    base = ["evaluate", "--insession-pickle", str(pickle_path), "--descriptors",
+            str(tmp_path / "s.npz"), "--bootstrap", "0"]
+    err = run_error(capsys, [*base, "--out", str(tmp_path / "none")])
+    assert "--method stun" in err and "--method ppe" in err
+    for method in ("stun", "ppe", "standard"):
+        assert main([*base, "--method", method, "--out", str(tmp_path / method)]) == 0
+    t = {m: QueryTable.from_csv(tmp_path / m / "queries.csv") for m in ("stun", "ppe",
+                                                                         "standard")}
+    np.testing.assert_array_equal(t["standard"].uncertainty, t["standard"].uncertainty_similarity)
+    assert not np.allclose(t["stun"].uncertainty, t["ppe"].uncertainty)
+    assert not np.allclose(t["stun"].uncertainty, t["stun"].uncertainty_similarity)
+    # a method whose matching needs its networks cannot score a file
+    write_descriptors(tmp_path / "plain.npz", paths, members=1)
+    err = run_error(capsys, ["evaluate", "--insession-pickle", str(pickle_path), "--descriptors",
+                             str(tmp_path / "plain.npz"), "--method", "distilled", "--out",
+                             str(tmp_path / "d")])
+    assert "distilled" in err and "networks" in err
+    err = run_error(capsys, ["evaluate", "--insession-pickle", str(pickle_path), "--descriptors",
+                             str(tmp_path / "plain.npz"), "--method", "ppe", "--out",
+                             str(tmp_path / "p")])
+    assert "'variance'" in err

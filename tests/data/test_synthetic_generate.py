@@ -276,7 +276,7 @@ def test_a_preview_killed_mid_save_leaves_no_png(tmp_path: Path, monkeypatch) ->
     looks like a finished picture (it used to leave the half-written PNG)."""
     import matplotlib.figure
 
-    from ualpr.data.synthetic.generate import plan_environment
+    from ualpr.data.synthetic.plan import plan_environment
     from ualpr.data.synthetic.preview import write_previews
 
     cfg = parse_config(tiny_config(("oldtown",), insession=False))

@@ -31,8 +31,8 @@ def test_metrics_json_scores_the_native_uncertainty_not_the_similarity(pnv_datas
     np.savez(tmp_path / "d.npz", paths=np.array(paths), descriptors=desc, variance=variance)
     out = tmp_path / "out"
     assert main(["evaluate", "--database-pickle", str(ds.database_pickle), "--query-pickle",
-                 str(ds.query_pickle), "--descriptors", str(tmp_path / "d.npz"), "--out",
-                 str(out), "--bootstrap", "0"]) == 0
+                 str(ds.query_pickle), "--descriptors", str(tmp_path / "d.npz"), "--method",
+                 "stun", "--out", str(out), "--bootstrap", "0"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     # independent: brute-force top-1 by cosine per (database run, query run, query)
     row = {p: i for i, p in enumerate(paths)}

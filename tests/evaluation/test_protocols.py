@@ -10,15 +10,13 @@ import torch
 from sklearn.metrics import roc_auc_score
 
 from ualpr.data.build import build_cross_run_set
-from ualpr.data.sets import InSessionSet, Submap
+from ualpr.data.sets import InSessionSet, Submap, insession_database_sizes
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import UalprError
 from ualpr.evaluation.protocols import (
-    CrossRunProtocol,
-    InSessionProtocol,
+    ProtocolOptions,
     evaluate_cross_run,
     evaluate_insession,
-    insession_database_sizes,
     summarize,
 )
 
@@ -151,10 +149,10 @@ def test_cross_run_table_fields():
 
 def test_cross_run_positive_radius_recomputed():
     s, paths, emb = make_cross_run(seed=5)
-    same = CrossRunProtocol(positive_m=25.0).evaluate(s, emb, paths, numpy_matcher)
+    same = ProtocolOptions(positive_m=25.0).run(s, emb, paths, numpy_matcher)
     base = evaluate_cross_run(s, emb, paths, numpy_matcher)
     np.testing.assert_array_equal(same.correct, base.correct)
-    strict = CrossRunProtocol(positive_m=5.0).evaluate(s, emb, paths, numpy_matcher)
+    strict = ProtocolOptions(positive_m=5.0).run(s, emb, paths, numpy_matcher)
     assert len(strict) < len(base)
     assert summarize(strict)["recall@1"] < summarize(base)["recall@1"]
 
@@ -265,7 +263,7 @@ def test_insession_native_uncertainty_passes_through():
         native = torch.linalg.vector_norm(q.mean, dim=(0, 2)).double()
         return Matches(found.indices, found.scores, native, found.similarity_uncertainty)
 
-    table = InSessionProtocol().evaluate(s, emb, paths, own)
+    table = ProtocolOptions().run(s, emb, paths, own)
     norms = torch.linalg.vector_norm(emb.mean, dim=(0, 2)).double().numpy()
     row = {p: j for j, p in enumerate(paths)}
     np.testing.assert_allclose(table.uncertainty, norms[[row[p] for p in table.query_path]],

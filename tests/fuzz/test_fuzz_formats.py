@@ -14,7 +14,6 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from ualpr.benchmark.combine import read_csv_table
-from ualpr.cli.evaluate import check_informative, read_descriptor_file
 from ualpr.data.formats import (
     BIN_BYTES,
     is_insession_pickle,
@@ -26,6 +25,7 @@ from ualpr.data.formats import (
 )
 from ualpr.data.safe_pickle import TrainingTuple, safe_dumps
 from ualpr.errors import UalprError
+from ualpr.evaluation.descriptor_file import check_informative, read_descriptor_file
 from ualpr.evaluation.table import QueryTable
 
 pytestmark = pytest.mark.fuzz

@@ -13,7 +13,7 @@ from ualpr.data.build import build_cross_run_set
 from ualpr.data.sets import InSessionSet, Submap
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import UalprError
-from ualpr.evaluation.protocols import CrossRunProtocol, evaluate_insession
+from ualpr.evaluation.protocols import ProtocolOptions, evaluate_insession
 from ualpr.evaluation.retrieval import mean_cosine_match
 from ualpr.methods import method_class
 from ualpr.methods.base import TrainRequest
@@ -157,7 +157,7 @@ def test_cross_run_protocol_gives_the_database_run_positions() -> None:
                      query.positions is None))
         return mean_cosine_match(query, database, k)
 
-    CrossRunProtocol(positive_m=20.0).evaluate(s, emb, paths, spy)
+    ProtocolOptions(positive_m=20.0).run(s, emb, paths, spy)
     runs_xy = [np.array([[e.northing, e.easting] for e in run]) for run in s.database]
     assert seen and all(any(np.array_equal(p, xy) for xy in runs_xy) for p, _, _ in seen)
     assert {r for _, r, _ in seen} == {20.0} and all(q for _, _, q in seen)
@@ -174,8 +174,9 @@ def test_insession_matches_each_query_against_its_exact_database() -> None:
     emb = Embeddings(torch.from_numpy(desc).float())
     paths = [sc.path for sc in scans]
     method = method_class("standard+margin").untrained(lambda seed, **kw: TinyNet(seed=seed))
+    assert method.needs_exact_database  # its margin reads the second place, not the top-1 only
     table = evaluate_insession(InSessionSet("S", Path("."), scans), emb, paths, method.match,
-                               exclude_s=60.0, revisit_m=10.0)
+                               exclude_s=60.0, revisit_m=10.0, exact_database=True)
     sizes = np.searchsorted(t, t - 60.0, side="left")
     for row, qi in enumerate(table.query_index):
         c = sizes[qi]

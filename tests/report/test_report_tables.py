@@ -34,7 +34,7 @@ def _cells():
 
 def test_main_table_averages_bold_and_novel_marks():
     cells = _cells()
-    t = main_table(cells, ["a", "b", "c_loop"])
+    t = main_table(cells, ["a", "b", "c_loop"], "standard")
     assert len(t.rows) == 4
     row = t.rows[0]  # trained on a, standard
     by = {(c.train_env, c.method, c.test_set): c.metrics for c in cells}
@@ -48,7 +48,7 @@ def test_main_table_averages_bold_and_novel_marks():
         assert (best_row, col) in t.bold and (1 - best_row, col) not in t.bold
     # novel cells: trained on a, tested on b → marked; tested on a → not
     assert (0, 5) in t.marked and (0, 2) not in t.marked
-    sim = main_table(cells, ["a", "b", "c_loop"], suffix="_similarity")
+    sim = main_table(cells, ["a", "b", "c_loop"], "standard", suffix="_similarity")
     assert sim.rows[0][3].value == by[("a", "standard", "a")]["auroc_similarity"]
     md, tex, csv = to_markdown(t), to_latex(t), to_csv(t)
     assert "**" in md and "†" in md and r"\textbf" in tex and csv.count("\n") == 5
@@ -56,7 +56,7 @@ def test_main_table_averages_bold_and_novel_marks():
 
 def test_error_type_table_is_relative_to_standard():
     cells = _cells()
-    t = error_type_table(cells, ["c_loop"])
+    t = error_type_table(cells, ["c_loop"], "standard")
     by = {(c.train_env, c.method, c.test_set): c.metrics for c in cells}
     assert t.rows[0][1] == "standard" and t.rows[1][1] == "Δensemble"
     want = by[("a", "ensemble", "c_loop")]["auroc_no_match"] - by[("a", "standard", "c_loop")][
@@ -74,7 +74,7 @@ def test_cost_benefit_table_shares_and_ratios():
     runtime = [{"method": "standard", "name": "standard", "ms_per_query": 20.0},
                {"method": "ensemble5", "name": "ensemble", "ms_per_query": 70.0},
                {"method": "distilled5", "name": "distilled", "ms_per_query": 24.0}]
-    t = cost_benefit_table(cells, runtime)
+    t = cost_benefit_table(cells, runtime, "standard", "ensemble")
     rows = {r[1]: [getattr(v, "value", v) for v in r[2:]] for r in t.rows}
     assert rows["standard"] == [72.0, 0.0, 0.0, 20.0, 1.0]
     assert rows["ensemble5"] == [76.0, 4.0, 100.0, 70.0, 3.5]
@@ -90,7 +90,7 @@ def test_write_report_embeds_figures(tmp_path):
     pos = np.c_[np.linspace(0, 100, 20), np.zeros(20)]
     is_q = np.arange(20) >= 5
     m = rejection_map(pos, np.arange(15) % 2 == 0, np.arange(15.0), is_q, tmp_path / "map.png")
-    rep = Report("t", tables=[("table1", main_table(cells, ["a", "b"])),
+    rep = Report("t", tables=[("table1", main_table(cells, ["a", "b"], "standard")),
                               ("table3", runtime_table([{"method": "standard", "queries_per_s": 5.0,
                                                          "ms_per_query": 200.0}], "cpu"))],
                  figures=[("er", fig), ("map", m)], provenance={"seed": 0})
@@ -115,7 +115,7 @@ def _replicated_cells(shift: float):
 
 
 def test_intervals_and_verdicts_in_every_renderer():
-    t = main_table(_replicated_cells(5.0), ["x", "y"])
+    t = main_table(_replicated_cells(5.0), ["x", "y"], "standard")
     standard, ensemble = t.rows
     # the cell's interval is the percentile interval of its replicates
     cell = ensemble[2]
@@ -134,7 +134,7 @@ def test_intervals_and_verdicts_in_every_renderer():
     header = csv_text.splitlines()[0].split(",")
     assert header[2:7] == ["x R@1", "x R@1_lo", "x R@1_hi", "x R@1_diff_lo", "x R@1_diff_hi"]
     assert "class='better'" in html and "class='scroll'" in html
-    undecided = main_table(_replicated_cells(0.0), ["x", "y"])
+    undecided = main_table(_replicated_cells(0.0), ["x", "y"], "standard")
     assert all(e.verdict == 0 for e in undecided.rows[1][2:])
 
 
@@ -143,7 +143,8 @@ def test_cost_benefit_share_needs_a_significant_reference_gain():
         cells = _replicated_cells(shift)
         runtime = [{"method": "standard", "name": "standard", "ms_per_query": 20.0},
                    {"method": "ensemble5", "name": "ensemble", "ms_per_query": 70.0}]
-        return {r[1]: r[2:] for r in cost_benefit_table(cells, runtime).rows}
+        table = cost_benefit_table(cells, runtime, "standard", "ensemble")
+        return {r[1]: r[2:] for r in table.rows}
 
     rows = with_gain(5.0)
     auroc, gain, share = rows["ensemble5"][:3]
@@ -152,7 +153,8 @@ def test_cost_benefit_share_needs_a_significant_reference_gain():
     rows = with_gain(0.0)  # a reference gain that may be zero: no share
     assert math.isnan(rows["ensemble5"][2])
     assert "–" in to_markdown(cost_benefit_table(_replicated_cells(0.0), [
-        {"method": "standard", "name": "standard", "ms_per_query": 20.0}]))
+        {"method": "standard", "name": "standard", "ms_per_query": 20.0}], "standard",
+        "ensemble"))
 
 
 def test_error_type_differences_are_not_bolded_when_nothing_improves():
@@ -161,5 +163,5 @@ def test_error_type_differences_are_not_bolded_when_nothing_improves():
         m = dict.fromkeys(("auroc_incorrect_match", "auer_incorrect_match", "auroc_no_match",
                            "auer_no_match"), 50.0)
         cells.append(CellResult("a", method, "loop", False, m))
-    t = error_type_table(cells, ["loop"])
+    t = error_type_table(cells, ["loop"], "standard")
     assert t.rows[1][2].value == 0.0 and not t.bold

@@ -11,9 +11,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from ualpr.data.sets import find_evaluation_sets as find_benchmark_sets
 from ualpr.data.synthetic.config import load_config as load_worlds
 from ualpr.data.synthetic.generate import generate
-from ualpr.methods.evaluate import evaluate_method_on_sets, find_benchmark_sets
+from ualpr.methods.evaluate import evaluate_method_on_sets
 from ualpr.methods.standard import Standard
 from ualpr.models import build_model
 from ualpr.training import load_config, load_trained_model, train

@@ -46,7 +46,7 @@ def read_metrics(out: Path, train_set: str, method: str, test_set: str) -> dict[
 
 def load_cells(
     out: Path, methods: Mapping[str, Sequence[str]], test_sets: Sequence[str],
-    novel: Callable[[str, str], bool], options: BootstrapOptions, baseline: str = "standard",
+    novel: Callable[[str, str], bool], options: BootstrapOptions, baseline: str,
 ) -> tuple[list[CellResult], Checks]:
     """The cells of `methods[train_set]` on `test_sets`, with replicates from one paired
     resampler per (training set, test set), built on the baseline's table (else the first)."""

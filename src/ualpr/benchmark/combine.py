@@ -162,7 +162,8 @@ def pooled_cells(runs: Sequence[Path], docs: Sequence[dict],
     def novel(train: str, test_set: str) -> bool:
         return bool(first["cells"][train][layout[train][0]][test_set]["novel"])
 
-    per_run = [load_cells(run, layout, sets, novel, options)[0] for run in runs]
+    per_run = [load_cells(run, layout, sets, novel, options, first["baseline"])[0]
+               for run in runs]
     pooled = []
     for group in zip(*per_run, strict=True):
         c0 = group[0]
@@ -230,24 +231,27 @@ def interval_tables(runs: Sequence[Path]) -> dict[str, Table]:
 
     docs = [read_results(r / "results.json") for r in runs]
     cells, sets, options = pooled_cells(runs, docs)
+    base, ref = docs[0]["baseline"], docs[0].get("reference")
     n = len(runs)
     note = (f" Pooled over {n} seeds: mean ± std over seeds, [lo, hi] a 95% interval that "
             "resamples seeds, then queries.")
     tables = {
-        "table1_native": main_table(cells, sets, level=options.level),
+        "table1_native": main_table(cells, sets, base, level=options.level),
         "table1_similarity": main_table(
-            cells, sets, suffix="_similarity", level=options.level,
+            cells, sets, base, suffix="_similarity", level=options.level,
             title="Table I bis: similarity-based uncertainty, as the released code scores "
                   "every method"),
-        "differences": difference_table(cells, sets, level=options.level),
+        "differences": difference_table(cells, sets, base, level=options.level),
     }
     insession = [ts for ts in sets if docs[0]["sets"].get(ts, {}).get("protocol")
                  == "in-session"]
     if insession:
-        tables["table2_error_types"] = error_type_table(cells, insession, level=options.level)
+        tables["table2_error_types"] = error_type_table(cells, insession, base,
+                                                        level=options.level)
     runtime = _runtime_means(runs)
     if runtime:
-        tables["cost_benefit"] = cost_benefit_table(cells, runtime, level=options.level)
+        tables["cost_benefit"] = cost_benefit_table(cells, runtime, base, ref,
+                                                    level=options.level)
     for table in tables.values():
         table.title += f" ({n} seeds)"
         table.note += note

@@ -100,7 +100,7 @@ class BenchmarkConfig(_Strict):
 
 def load_benchmark_config(path: str | Path) -> BenchmarkConfig:
     """Read and validate; check that every file it names exists and every method is known."""
-    from ualpr.methods import load_method_config, method_class
+    from ualpr.methods import load_method_config, method_class, method_with_role
 
     path = Path(path)
     raw = read_yaml(path, "benchmark config")
@@ -114,8 +114,9 @@ def load_benchmark_config(path: str | Path) -> BenchmarkConfig:
 
     must_exist(cfg.network, "network")
     if cfg.architectures is not None:
-        if "ensemble" not in cfg.methods:
-            raise ConfigError(f"{path}: architectures: needs the 'ensemble' method in methods")
+        if method_with_role(list(cfg.methods), "reference") is None:
+            raise ConfigError(f"{path}: architectures: needs a reference ensemble (role "
+                              "'reference', e.g. ensemble) in methods")
         for name, value in cfg.architectures.networks.items():
             must_exist(value, f"architectures.networks.{name}")
     if cfg.data.worlds is not None:

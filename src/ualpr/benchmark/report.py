@@ -9,18 +9,20 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from ualpr.benchmark.cells import load_cells, read_query_table, set_summaries
+from ualpr.benchmark.config import BenchmarkConfig
 from ualpr.benchmark.results import results_document, write_results
+from ualpr.benchmark.steps import StepStore
 from ualpr.data.sets import CrossRunSet, InSessionSet
 from ualpr.evaluation.metrics import error_rejection_curve
 from ualpr.evaluation.table import QueryTable
-from ualpr.provenance import code_hash
+from ualpr.provenance import code_hash, environment_info, machine_name
 from ualpr.report import figures
-from ualpr.report.document import Report, environment_info, machine_name, write_report
+from ualpr.report.document import Report, write_report
 from ualpr.report.tables import (
     TABLE1_METRICS,
     CellIndex,
@@ -33,13 +35,23 @@ from ualpr.report.tables import (
     runtime_table,
 )
 
-if TYPE_CHECKING:
-    from ualpr.benchmark.runner import BenchmarkRunner
+
+class BenchmarkRunner(Protocol):
+    """What the report reads of a benchmark run (`ualpr.benchmark.runner.BenchmarkRunner`)."""
+
+    out: Path
+    cfg: BenchmarkConfig
+    steps: StepStore
+    started: float
+    baseline: str
+    reference: str | None
+
+    @property
+    def data_dir(self) -> Path: ...
+
+    def environment_of(self, set_name: str) -> str: ...
 
 RECALL_KS = range(1, 26)
-BASELINE = "standard"
-
-
 def _cells(runner: BenchmarkRunner, results: dict, sets: list,
            ) -> tuple[list[CellResult], dict[tuple[str, str, str], dict]]:
     """Every (training set, method, test set) cell with its paired bootstrap replicates, and
@@ -49,12 +61,13 @@ def _cells(runner: BenchmarkRunner, results: dict, sets: list,
 
     methods = {train: list(by_method) for train, by_method in results.items()}
     return load_cells(runner.out, methods, [s.name for s in sets], novel,
-                      runner.cfg.intervals.options(), BASELINE)
+                      runner.cfg.intervals.options(), runner.baseline)
 
 
 def _set_summaries(runner: BenchmarkRunner, results: dict, sets: list) -> dict[str, dict]:
     train_set = next(iter(results))
-    method = BASELINE if BASELINE in results[train_set] else next(iter(results[train_set]))
+    base = runner.baseline
+    method = base if base in results[train_set] else next(iter(results[train_set]))
     return set_summaries(runner.out, train_set, method, [s.name for s in sets])
 
 
@@ -67,27 +80,27 @@ def _step_seconds(runner: BenchmarkRunner) -> dict[str, float]:
     return out
 
 
-def _verdicts(cells: list[CellResult], names: list[str], level: float,
-              reference: str = "ensemble") -> list[str]:
+def _verdicts(cells: list[CellResult], names: list[str], level: float, baseline: str,
+              reference: str | None) -> list[str]:
     """Sentences for the report's introduction: does the benchmark separate the reference
     ensemble from the baseline on the average AuROC, R@1 and AuER?"""
     index = CellIndex(cells)
-    if BASELINE not in index.methods or reference not in index.methods:
+    if baseline not in index.methods or reference not in index.methods:
         return []
     lines = []
     for env in index.train_envs:
         parts = []
         for key, label, direction in TABLE1_METRICS:
             value = (index.average(env, reference, names, key)
-                     - index.average(env, BASELINE, names, key))
-            diff = index.average_cell(env, reference, names, key, direction, BASELINE, level)
+                     - index.average(env, baseline, names, key))
+            diff = index.average_cell(env, reference, names, key, direction, baseline, level)
             if not math.isfinite(diff.diff_lo):
                 parts.append(f"{label} {value:+.1f} (no interval)")
                 continue
             verdict = {1: "better", -1: "worse", 0: "not separated"}[diff.verdict]
             parts.append(f"{label} {value:+.1f} [{diff.diff_lo:+.1f}, {diff.diff_hi:+.1f}]: "
                          f"{verdict}")
-        lines.append(f"Trained on {env}, {reference} minus {BASELINE} on the average over the "
+        lines.append(f"Trained on {env}, {reference} minus {baseline} on the average over the "
                      f"test sets (95% paired-bootstrap interval of the difference): "
                      + "; ".join(parts) + ".")
     return lines
@@ -122,19 +135,20 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict)
                     figures.error_rejection_curves(er, fig_dir / f"er_{train_set}.png")))
         if train_set in ablation and ablation[train_set]:
             sizes = sorted(ablation[train_set])
-            base = by_method["standard"]
+            base = by_method[runner.baseline]
             gains = {
                 label: {ts: [ablation[train_set][m][ts][key] - base[ts][key] for m in sizes]
                         for ts in names}
                 for key, label in (("recall@1", "R@1"), ("auroc", "AuROC"))
             }
-            out.append((f"Ensemble size ablation (gain over Standard), trained on {train_set}",
+            out.append((f"{runner.reference} size ablation (gain over {runner.baseline}), "
+                        f"trained on {train_set}",
                         figures.ensemble_size_ablation(gains, sizes,
                                                        fig_dir / f"ablation_{train_set}.png")))
         insession = [s for s in sets if isinstance(s, InSessionSet)]
         if insession:
             s = insession[0]
-            method = "ensemble" if "ensemble" in by_method else "standard"
+            method = runner.reference if runner.reference in by_method else runner.baseline
             t = _table(runner, train_set, method, s.name)
             index = {p: i for i, p in enumerate(s.paths())}
             is_query = np.zeros(len(s.scans), bool)
@@ -172,7 +186,8 @@ def _pareto(runner: BenchmarkRunner, cells: list[CellResult], runtime: list[dict
 
 def _architectures(runner: BenchmarkRunner, results: dict, architectures: dict,
                    names: list[str]) -> tuple[list, list]:
-    """Figure 4 and its table: Ensembles minus Standard per network, test set and metric."""
+    """Figure 4 and its table: the reference ensemble minus the baseline per network, test set
+    and metric."""
     from ualpr.report.tables import Table
     from ualpr.training import load_config
 
@@ -181,8 +196,9 @@ def _architectures(runner: BenchmarkRunner, results: dict, architectures: dict,
     for train_set, by_network in architectures.items():
         networks = {main: results.get(train_set, {}), **by_network}
         gains: dict[str, dict[str, dict[str, float]]] = {"R@1": {}, "AuROC": {}}
+        base, ref = runner.baseline, runner.reference
         for network, by_method in networks.items():
-            if "standard" not in by_method or "ensemble" not in by_method:
+            if base not in by_method or ref not in by_method:
                 continue
             def value(method: str, ts: str, key: str, by_method=by_method) -> float:
                 v = by_method[method][ts][key]  # None: undefined (AuROC without errors)
@@ -190,16 +206,18 @@ def _architectures(runner: BenchmarkRunner, results: dict, architectures: dict,
 
             for key, label in (("recall@1", "R@1"), ("auroc", "AuROC")):
                 gains[label][network] = {
-                    ts: value("ensemble", ts, key) - value("standard", ts, key) for ts in names}
-            rows += [[train_set, network, ts, value("standard", ts, "recall@1"),
-                      value("ensemble", ts, "recall@1"), value("standard", ts, "auroc"),
-                      value("ensemble", ts, "auroc")] for ts in names]
+                    ts: value(ref, ts, key) - value(base, ts, key) for ts in names}
+            rows += [[train_set, network, ts, value(base, ts, "recall@1"),
+                      value(ref, ts, "recall@1"), value(base, ts, "auroc"),
+                      value(ref, ts, "auroc")] for ts in names]
         path = runner.out / "figures" / f"architectures_{train_set}.png"
-        figs.append((f"Ensembles minus Standard per network (the paper's Figure 4), trained on "
-                     f"{train_set}", figures.architecture_ablation(gains, path)))
-    table = Table("Architectures: Standard vs Ensembles per network",
-                  ["trained on", "network", "test set", "Standard R@1", "Ensembles R@1",
-                   "Standard AuROC", "Ensembles AuROC"], rows)
+        figs.append((f"{runner.reference} minus {runner.baseline} per network (the paper's "
+                     f"Figure 4), trained on {train_set}",
+                     figures.architecture_ablation(gains, path)))
+    table = Table(f"Architectures: {runner.baseline} vs {runner.reference} per network",
+                  ["trained on", "network", "test set", f"{runner.baseline} R@1",
+                   f"{runner.reference} R@1", f"{runner.baseline} AuROC",
+                   f"{runner.reference} AuROC"], rows)
     return figs, [("architectures", table)] if rows else []
 
 
@@ -210,18 +228,21 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
     level = runner.cfg.intervals.level
     names = [s.name for s in sets]
     insession = [s.name for s in sets if isinstance(s, InSessionSet)]
-    tables = [("table1_native", main_table(cells, names, level=level)),
+    base, ref = runner.baseline, runner.reference
+    tables = [("table1_native", main_table(cells, names, base, level=level)),
               ("table1_similarity", main_table(
-                  cells, names, suffix="_similarity", level=level,
+                  cells, names, base, suffix="_similarity", level=level,
                   title="Table I bis: similarity-based uncertainty, as the released code scores "
                         "every method")),
-              ("differences", difference_table(cells, names, level=level))]
+              ("differences", difference_table(cells, names, base, level=level))]
     if insession:
-        tables.append(("table2_error_types", error_type_table(cells, insession, level=level)))
+        tables.append(("table2_error_types", error_type_table(cells, insession, base,
+                                                              level=level)))
     tables.append(("degeneracy", degeneracy_table(checks, names)))
     if runtime:
         tables.append(("table3_runtime", runtime_table(runtime, machine_name())))
-        tables.append(("cost_benefit", cost_benefit_table(cells, runtime, level=level)))
+        tables.append(("cost_benefit", cost_benefit_table(cells, runtime, base, ref,
+                                                          level=level)))
     if ablation:
         from ualpr.report.tables import Table
 
@@ -252,7 +273,7 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
                   for row in runtime}
     doc = results_document(cells, names, code=code_hash(), name=runner.cfg.name,
                            seed=runner.cfg.seed, bootstrap=runner.cfg.intervals.options(),
-                           baseline=BASELINE, checks=checks,
+                           baseline=runner.baseline, reference=runner.reference, checks=checks,
                            sets=_set_summaries(runner, results, sets), runtime_ms=runtime_ms,
                            machine=machine_name(), step_seconds=_step_seconds(runner))
     write_results(runner.out / "results.json", doc)
@@ -278,10 +299,10 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
         "Every cell carries a 95% paired-bootstrap interval over queries "
         f"({runner.cfg.intervals.resamples} resamples; cross-run: query submaps with all their "
         f"database runs; in-session: blocks of {runner.cfg.intervals.block_s:g} s of scans), and "
-        f"▲ / ▼ where the interval of the difference to {BASELINE} excludes 0. "
+        f"▲ / ▼ where the interval of the difference to {runner.baseline} excludes 0. "
         f"Results: results.json (code {code_hash()})."
     )
-    verdicts = _verdicts(cells, names, level)
+    verdicts = _verdicts(cells, names, level, base, ref)
     if verdicts:
         intro += "\n\n" + "\n\n".join(verdicts)
     intro += ("\n\nDegeneracy check of the native uncertainties (constant, or a near-monotone "

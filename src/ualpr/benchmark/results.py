@@ -2,7 +2,8 @@
 
 Layout (format 1):
 
-    {"format": 1, "code": HASH, "benchmark": NAME, "seed": S, "baseline": "standard",
+    {"format": 1, "code": HASH, "benchmark": NAME, "seed": S, "baseline": METHOD,
+     "reference": METHOD | null,
      "bootstrap": {"resamples": 1000, "seed": 0, "block_s": 30.0, "level": 0.95},
      "sets": {TEST_SET: {"protocol": ..., "num_queries": n, "num_no_match": n, ...}},
      "cells": {TRAIN_SET: {METHOD: {TEST_SET: {
@@ -103,7 +104,7 @@ def _averages(index: CellIndex, train: str, method: str, sets: Sequence[str],
 
 def results_document(
     cells: Sequence[CellResult], test_sets: Sequence[str], *, code: str, name: str, seed: int,
-    bootstrap: BootstrapOptions, baseline: str = "standard",
+    bootstrap: BootstrapOptions, baseline: str, reference: str | None = None,
     checks: Mapping[tuple[str, str, str], Mapping[str, Any]] | None = None,
     sets: Mapping[str, Mapping[str, Any]] | None = None,
     runtime_ms: Mapping[str, float] | None = None, machine: str = "",
@@ -115,6 +116,7 @@ def results_document(
     compare = baseline if baseline in index.methods else None
     doc: dict[str, Any] = {
         "format": FORMAT, "code": code, "benchmark": name, "seed": seed, "baseline": baseline,
+        "reference": reference,
         "bootstrap": {"resamples": bootstrap.resamples, "seed": bootstrap.seed,
                       "block_s": bootstrap.block_s, "level": bootstrap.level},
         "sets": dict(sets or {}), "cells": {}, "averages": {},

@@ -1,10 +1,11 @@
 """`ualpr benchmark`: worlds → training → evaluation of every method → the paper's report.
 
 Every stage is a step of a `StepStore`, keyed by its inputs, so re-running skips finished work
-and a killed run resumes where it stopped. Methods are reached only through their registry
-interface (`train_runs`, `from_runs`, `match`); the runner knows one shared fact about them:
-Standard is the baseline the tables are relative to, and its network (seed s) is also the
-ensemble's first member and the PPE / STUN teacher, so it is trained once.
+and a killed run resumes where it stopped. Methods are reached only through what their class
+declares (`train_runs`, `from_runs`, `match`, `teacher_method`, `role`, `baseline_subrun`,
+`member_subset`): the method with role "baseline" is what the tables are relative to and is
+trained first; its network (seed s) is also the teacher of PPE and STUN and, where a method
+declares it, a sub-run of another method (the ensemble's member 0), so it is trained once.
 """
 
 from __future__ import annotations
@@ -26,8 +27,6 @@ from ualpr.data.sets import CrossRunSet, InSessionSet
 from ualpr.errors import ConfigError
 from ualpr.fileio import check_output_dir, remove_stale_temps, write_text_atomic
 
-BASELINE = "standard"
-
 
 @dataclass
 class MethodRuns:
@@ -47,10 +46,15 @@ def _method_config(cfg: BenchmarkConfig, name: str) -> tuple[dict, dict]:
 class BenchmarkRunner:
     def __init__(self, cfg: BenchmarkConfig, out: str | Path,
                  log: Callable[[str], None] = print, progress: bool = True) -> None:
-        if BASELINE not in cfg.methods:
-            raise ConfigError(f"methods: the benchmark needs {BASELINE!r}, the baseline every "
-                              "table is relative to")
-        training_order(list(cfg.methods))  # a missing teacher fails before any work
+        from ualpr.methods import method_with_role
+
+        baseline = method_with_role(list(cfg.methods), "baseline")
+        if baseline is None:
+            raise ConfigError("methods: the benchmark needs a baseline method (role 'baseline', "
+                              "e.g. standard), the method every table is relative to")
+        self.baseline: str = baseline
+        self.reference: str | None = method_with_role(list(cfg.methods), "reference")
+        training_order(list(cfg.methods), baseline)  # a missing teacher fails before any work
         self.cfg = cfg
         self.out = Path(out)
         self.log = log
@@ -70,7 +74,7 @@ class BenchmarkRunner:
         if self.cfg.data.worlds is None:
             return None
         from ualpr.data.synthetic.config import load_config
-        from ualpr.data.synthetic.generate import plan_environment
+        from ualpr.data.synthetic.plan import plan_environment
 
         worlds = load_config(self.cfg.path(self.cfg.data.worlds))
         evaluation, training = set(), set()
@@ -160,7 +164,7 @@ class BenchmarkRunner:
         runs_dir = self.out / "runs" / f"{train_set}{tag}"
         result: dict[str, MethodRuns] = {}
         standard_run: Path | None = None
-        for name in training_order(methods or list(self.cfg.methods)):
+        for name in training_order(methods or list(self.cfg.methods), self.baseline):
             _, train_opts = _method_config(self.cfg, name)
             out = runs_dir / name
             step = f"train/{train_set}{tag}/{name}"
@@ -168,16 +172,15 @@ class BenchmarkRunner:
                       "seed": self.cfg.seed}
             cls = method_class(name)
             teacher = None
-            if name != BASELINE:
+            if name != self.baseline:
                 teacher = runs_dir / cls.teacher_method
                 inputs["teacher"] = self.steps.record(
                     f"train/{train_set}{tag}/{cls.teacher_method}").key
             key = self.steps.key(inputs)
             if not self.steps.is_done(step, key) and out.exists() and self.steps.record(step):
                 shutil.rmtree(out)  # trained from other inputs: start again
-            shared = getattr(cls, "standard_member", None)
-            if standard_run is not None and shared:
-                _share_run(out / shared, standard_run)
+            if standard_run is not None and cls.baseline_subrun:
+                _share_run(out / cls.baseline_subrun, standard_run)
             request = TrainRequest(
                 data=self.data_dir, out=out, config=config, method_train=train_opts,
                 teacher=teacher, seed=self.cfg.seed, resume=True, device=self.cfg.device,
@@ -191,15 +194,15 @@ class BenchmarkRunner:
             rec = self.steps.run(step, inputs, run, self.log)
             runs = holder.get("runs") or [Path(p) for p in rec.info["runs"]]
             result[name] = MethodRuns(name, runs)
-            if name == BASELINE:
+            if name == self.baseline:
                 standard_run = runs[0]
         return result
 
     # ------------------------------------------------------------------ evaluation
     def load_test_sets(self) -> list[CrossRunSet | InSessionSet]:
-        from ualpr.methods.evaluate import find_benchmark_sets
+        from ualpr.data.sets import find_evaluation_sets
 
-        return find_benchmark_sets(self.data_dir, self.cfg.test_on)
+        return find_evaluation_sets(self.data_dir, self.cfg.test_on)
 
     def _set_digest(self, s: CrossRunSet | InSessionSet) -> str:
         files = sorted(self.data_dir.glob(f"{s.name}_evaluation_*.pickle"))
@@ -286,15 +289,18 @@ class BenchmarkRunner:
                 key = self.steps.record(f"train/{train_set}/{name}").key
                 results[train_set][name] = self.evaluate(train_set, name, mr.runs, sets,
                                                          train_key=key)
-            if self.cfg.ablation.ensemble_sizes and "ensemble" in trained:
-                from ualpr.methods.ensemble import member_runs
+            reference = self.reference
+            if self.cfg.ablation.ensemble_sizes and reference in trained:
+                from ualpr.methods import method_class
 
-                members = member_runs(trained["ensemble"].runs)
-                key = self.steps.record(f"train/{train_set}/ensemble").key
+                cls = method_class(reference)
+                runs = trained[reference].runs
+                key = self.steps.record(f"train/{train_set}/{reference}").key
                 ablation[train_set] = {
-                    m: self.evaluate(train_set, "ensemble", members[:m], sets,
-                                     label=f"ensemble_M{m}", train_key=key)
-                    for m in self.cfg.ablation.ensemble_sizes if m <= len(members)
+                    m: self.evaluate(train_set, reference, cls.member_subset(runs, m), sets,
+                                     label=f"{reference}_M{m}", train_key=key)
+                    for m in self.cfg.ablation.ensemble_sizes
+                    if m <= cls.size(*_method_config(self.cfg, reference))
                 }
         architectures = self.architectures(sets)
         runtime = self.runtime()
@@ -311,7 +317,9 @@ class BenchmarkRunner:
             out[train_set] = {}
             for network, config in section.networks.items():
                 tag = f"@{network}"
-                trained = self.train(train_set, config, [BASELINE, "ensemble"], tag)
+                trained = self.train(train_set, config,
+                                     [self.baseline, *([self.reference] if self.reference else [])],
+                                     tag)
                 out[train_set][network] = {
                     name: self.evaluate(f"{train_set}{tag}", name, mr.runs, sets,
                                         train_key=self.steps.record(
@@ -321,19 +329,19 @@ class BenchmarkRunner:
         return out
 
 
-def training_order(methods: list[str]) -> list[str]:
-    """Standard first, then every method after the method it learns from (its
+def training_order(methods: list[str], baseline: str) -> list[str]:
+    """The baseline first, then every method after the method it learns from (its
     `teacher_method`), otherwise in the given order. A teacher missing from `methods` is an
     error that names it."""
     from ualpr.methods import method_class
 
-    todo = [BASELINE] + [m for m in methods if m != BASELINE]
+    todo = [baseline] + [m for m in methods if m != baseline]
     for name in todo[1:]:
         teacher = method_class(name).teacher_method
         if teacher not in todo:
             raise ConfigError(f"methods: {name!r} learns from {teacher!r}, which is not among "
                               f"the benchmark's methods; add `{teacher}: {{}}`")
-    order: list[str] = [BASELINE]
+    order: list[str] = [baseline]
     while len(order) < len(todo):
         ready = [m for m in todo if m not in order
                  and method_class(m).teacher_method in order]

@@ -23,7 +23,7 @@ def _row(text: str) -> tuple[str, str, int]:
         method_class(name)
     except ConfigError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
-    n = count(size) if size else (5 if name in ("dropout", "ensemble") else 1)
+    n = count(size) if size else method_class(name).size(None, None)  # the method's default
     if n > 1000:
         raise argparse.ArgumentTypeError(f"{text!r}: at most 1000 members or passes")
     return (f"{name}{n}" if n > 1 else name, name, n)
@@ -79,6 +79,7 @@ def _run(args: argparse.Namespace) -> int:
         measure_runtime,
         ratios,
         synthetic_clouds,
+        with_baseline,
     )
 
     if args.json:  # before the minutes of timing, not after them
@@ -86,9 +87,7 @@ def _run(args: argparse.Namespace) -> int:
         remove_stale_temps(Path(args.json).parent, recursive=False, of=Path(args.json).name)
     if args.threads:
         torch.set_num_threads(args.threads)
-    rows = args.methods or list(DEFAULT_ROWS)
-    if not any(label == "standard" for label, _, _ in rows):
-        rows = [DEFAULT_ROWS[0], *rows]
+    rows = with_baseline(args.methods or DEFAULT_ROWS)
     clouds = synthetic_clouds(max(args.queries, 8), args.points)
     result = measure_runtime(rows, model=args.model, clouds=clouds,
                              database_size=args.database_size, queries=args.queries,

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from ualpr.cli.options import seed
+from ualpr.cli.options import index, seed
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -28,9 +28,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue the run in RUN_DIR from its last checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    from ualpr.methods.train import add_method_arguments
-
-    add_method_arguments(p)  # --method NAME|YAML, --teacher RUN_DIR, --member I
+    p.add_argument("--method", default=None, metavar="NAME|YAML",
+                   help="train for an uncertainty method: a name (standard, ppe, stun, "
+                        "dropout, ensemble, ...) or a configs/methods/*.yaml file")
+    p.add_argument("--teacher", default=None, metavar="RUN_DIR",
+                   help="ppe / stun: the trained standard run to start from (distilled: the "
+                        "ensemble run)")
+    p.add_argument("--member", type=index, default=None, metavar="I",
+                   help="ensemble: train only member I (into RUN_DIR/member_I)")
     p.set_defaults(func=_run)
 
 
@@ -41,9 +46,20 @@ def _run(args: argparse.Namespace) -> int:
 
     check_output_dir(args.out)
     if args.method is not None:
-        from ualpr.methods.train import run_train_command
+        from pathlib import Path
 
-        return run_train_command(args)
+        from ualpr.methods.base import TrainRequest
+        from ualpr.methods.train import train_method
+
+        request = TrainRequest(
+            data=Path(args.data), out=Path(args.out),
+            config=Path(args.config) if args.config else None,
+            teacher=Path(args.teacher) if args.teacher else None, member=args.member,
+            seed=args.seed, resume=args.resume, device=args.device,
+            progress=not args.no_progress)
+        for run in train_method(args.method, request):
+            print(f"trained run: {run}")
+        return 0
     if args.config is None:
         raise ConfigError("--config is required (a training config, configs/train/*.yaml)")
     final = train_from_files(args.config, args.data, args.out, seed=args.seed,

@@ -17,7 +17,13 @@ from scipy.spatial import cKDTree
 
 from ualpr.data.formats import read_locations_csv, write_cross_run_pickles, write_insession_pickle
 from ualpr.data.safe_pickle import TrainingTuple
-from ualpr.data.sets import CrossRunSet, InSessionSet, Submap
+from ualpr.data.sets import (
+    CrossRunSet,
+    InSessionSet,
+    Submap,
+    insession_database_sizes,
+    revisits,
+)
 from ualpr.errors import DataFormatError
 
 
@@ -186,21 +192,12 @@ def insession_cutoffs(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The released code's `tt` and `revisit` per scan (timestamps sorted ascending).
 
-    A scan is a query when some scan is more than `exclude_s` older. For a query, `tt` is the number
-    of such scans plus one: the released database `range(tt)` holds one extra boundary scan.
-    Non-queries get `tt = -1`. `revisit`: some scan of `range(tt)` lies within `revisit_m`.
+    For a query, `tt` is its database size with the released code's extra boundary scan
+    (`range(tt)`); non-queries get `tt = -1`. `revisit`: some scan of `range(tt)` lies within
+    `revisit_m`. Both from the one definition of the in-session database (`ualpr.data.sets`).
     """
-    timestamps = np.asarray(timestamps, np.float64)
-    positions = np.asarray(positions, np.float64).reshape(-1, 2)
-    # number of scans strictly more than exclude_s older: t_j < t_i - exclude_s
-    older = np.searchsorted(timestamps, timestamps - exclude_s, side="left")
-    tt = np.where(older > 0, older + 1, -1).astype(np.int64)
-    revisit = np.zeros(len(timestamps), bool)
-    hits = cKDTree(positions).query_ball_point(positions, r=revisit_m) if len(positions) else []
-    for i, h in enumerate(hits):
-        if tt[i] > 0:
-            revisit[i] = bool(np.any(np.asarray(h, np.int64) < tt[i]))
-    return tt, revisit
+    sizes = insession_database_sizes(timestamps, exclude_s, "released")
+    return np.where(sizes > 0, sizes, -1).astype(np.int64), revisits(positions, sizes, revisit_m)
 
 
 def write_insession_set(

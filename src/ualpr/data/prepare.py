@@ -26,13 +26,11 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing
 import os
 import re
 import time
 from collections import Counter, OrderedDict
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Literal
@@ -65,6 +63,7 @@ from ualpr.data.raw import (
 from ualpr.data.sets import Submap
 from ualpr.errors import ConfigError, DataFormatError, UalprError
 from ualpr.fileio import check_output_dir, remove_stale_temps, write_text_atomic
+from ualpr.parallel import map_in_workers
 
 Protocol = Literal["in-session", "cross-run"]
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -515,19 +514,10 @@ def _run_tasks(tasks: list[_Task], options: PrepareOptions, workers: int, progre
                 bar.update()
         else:
             chunk = max(1, min(16, len(tasks) // (4 * workers)))
-            pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(),
-                                       initializer=_init_worker, initargs=(options,))
-            try:
-                for res in pool.map(_process, tasks, chunksize=chunk):
-                    results.append(res)
-                    bar.update()
-            except BaseException:
-                # Cancel what has not started and let running chunks end. (With
-                # multiprocessing.Pool, terminating after a worker's error could deadlock
-                # against its task feeder blocked on a full pipe; CI hung there once.)
-                pool.shutdown(wait=True, cancel_futures=True)
-                raise
-            pool.shutdown(wait=True)
+            for res in map_in_workers(_process, tasks, workers, initializer=_init_worker,
+                                      initargs=(options,), chunksize=chunk):
+                results.append(res)
+                bar.update()
     finally:
         bar.close()
         _CACHE.clear()

@@ -6,10 +6,13 @@ Real Oxford / NUS / MulRan pickles and generated worlds produce the same `CrossR
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ualpr.data.formats import (
     BIN_BYTES,
@@ -18,7 +21,7 @@ from ualpr.data.formats import (
     read_training_pickle,
 )
 from ualpr.data.safe_pickle import TrainingTuple
-from ualpr.errors import DataFormatError
+from ualpr.errors import DataFormatError, UalprError
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,44 @@ class InSessionSet:
     @property
     def positions(self) -> np.ndarray:
         return np.array([[s.northing, s.easting] for s in self.scans], np.float64)
+
+
+EvaluationSet = CrossRunSet | InSessionSet
+Boundary = Literal["paper", "released"]
+DB_SUFFIX = "_evaluation_database.pickle"
+QUERY_SUFFIX = "_evaluation_query.pickle"
+
+
+def insession_database_sizes(
+    timestamps: np.ndarray, exclude_s: float = 90.0, boundary: Boundary = "paper",
+) -> np.ndarray:
+    """Per scan (time-sorted), how many of the earliest scans form its database; 0 = not a query.
+
+    paper: the scans more than `exclude_s` older; released: those plus one boundary scan (the
+    released code's `range(tt)`). A scan is a query when some scan is more than `exclude_s`
+    older. The one definition of the in-session database, for the protocol and the pickles.
+    """
+    if boundary not in ("paper", "released"):
+        raise ValueError(f"unknown boundary {boundary!r}: use 'paper' or 'released'")
+    timestamps = np.asarray(timestamps, np.float64)
+    older = np.searchsorted(timestamps, timestamps - exclude_s, side="left").astype(np.int64)
+    if boundary == "released":
+        older = np.where(older > 0, older + 1, 0)
+    return older
+
+
+def revisits(positions: np.ndarray, sizes: np.ndarray, radius_m: float) -> np.ndarray:
+    """Per scan (time-sorted), whether one of the first `sizes[i]` scans (its database) lies
+    within `radius_m`: the query has a true match. False where `sizes[i]` is 0."""
+    positions = np.asarray(positions, np.float64).reshape(-1, 2)
+    sizes = np.asarray(sizes, np.int64)
+    out = np.zeros(len(sizes), bool)
+    queries = np.flatnonzero(sizes > 0)
+    if len(queries) == 0:
+        return out
+    hits = cKDTree(positions).query_ball_point(positions[queries], r=radius_m)
+    out[queries] = [bool(h) and min(h) < n for h, n in zip(hits, sizes[queries], strict=True)]
+    return out
 
 
 def _submap(entry: dict) -> Submap:
@@ -217,3 +258,54 @@ def load_training_set(
     if name is None:
         name = pickle_path.name.removesuffix(".pickle").removeprefix("training_queries_")
     return TrainingSet(name, root_path, tuples)
+
+
+def load_evaluation_set(
+    database_pickle: str | Path | None = None, query_pickle: str | Path | None = None,
+    insession_pickle: str | Path | None = None, root: str | Path | None = None,
+) -> EvaluationSet:
+    """The set named by its pickles: a cross-run set's two, or an in-session set's one. With a
+    `root`, every submap file is checked to exist (and `.bin` sizes) before anything else."""
+    cross = database_pickle is not None or query_pickle is not None
+    if cross and insession_pickle is not None:
+        raise UalprError("give either --database-pickle/--query-pickle or --insession-pickle")
+    require = root is not None
+    if cross:
+        if database_pickle is None or query_pickle is None:
+            raise UalprError("a cross-run set needs both --database-pickle and --query-pickle")
+        s: EvaluationSet = load_cross_run_set(database_pickle, query_pickle, root=root,
+                                              require_files=require)
+    elif insession_pickle is not None:
+        s = load_insession_set(insession_pickle, root=root, require_files=require)
+    else:
+        raise UalprError("no benchmark set: give --database-pickle and --query-pickle, "
+                         "or --insession-pickle")
+    if require:
+        check_submap_files(s.root, s.paths())
+    return s
+
+
+def find_evaluation_sets(
+    data: str | Path, names: Sequence[str] | None = None,
+) -> list[EvaluationSet]:
+    """The evaluation sets of a benchmark folder: `<name>_evaluation_database.pickle` with its
+    `_query` pickle (cross-run) or alone (in-session); `names` restricts and orders them."""
+    data = Path(data)
+    if not data.is_dir():
+        raise UalprError(f"--data {data}: not a folder")
+    found: dict[str, EvaluationSet] = {}
+    for db in sorted(data.glob(f"*{DB_SUFFIX}")):
+        name = db.name.removesuffix(DB_SUFFIX)
+        if names is not None and name not in names:
+            continue
+        query = db.with_name(f"{name}{QUERY_SUFFIX}")
+        found[name] = (load_cross_run_set(db, query, name=name) if query.is_file()
+                       else load_insession_set(db, name=name))
+    if names is not None:
+        missing = [n for n in names if n not in found]
+        if missing:
+            raise UalprError(f"--data {data}: no evaluation set {missing[0]!r}")
+        return [found[n] for n in names]
+    if not found:
+        raise UalprError(f"--data {data}: no *{DB_SUFFIX} evaluation sets found")
+    return list(found.values())

@@ -29,6 +29,7 @@ __all__ = [
     "error_type_split",
     "fpr_at_95tpr",
     "recall_at_k",
+    "recall_at_one_percent",
     "recall_at_one_percent_k",
     "uncertainty_metrics",
 ]
@@ -300,6 +301,21 @@ def recall_at_k(first_correct_rank: ArrayLike, ks: Iterable[int] | int) -> dict[
         hit = (rank >= 0) & (rank < int(k))
         out[int(k)] = float(100.0 * hit.mean()) if rank.size else float("nan")
     return out
+
+
+def recall_at_one_percent(first_correct_rank: ArrayLike, num_database: ArrayLike) -> float:
+    """Recall@1% in %: the share of queries whose first correct retrieval ranks below the K of
+    their own database, max(round(num_database / 100), 1) (in-session, every query has its
+    own database; cross-run, a pair's queries share one). NaN for no queries."""
+    rank = np.asarray(first_correct_rank)
+    size = np.asarray(num_database)
+    if rank.shape != size.shape or rank.ndim != 1:
+        raise ValueError("first_correct_rank and num_database must be 1-D of one length")
+    if rank.size == 0:
+        return float("nan")
+    sizes, row = np.unique(size, return_inverse=True)
+    k = np.array([recall_at_one_percent_k(int(n)) for n in sizes], np.int64)[row.reshape(-1)]
+    return float(100.0 * ((rank >= 0) & (rank < k)).mean())
 
 
 def recall_at_one_percent_k(num_database: int) -> int:

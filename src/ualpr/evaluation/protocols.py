@@ -9,23 +9,29 @@ into the numbers of metrics.json.
 
 Database embeddings reach the matcher with their positions and the protocol's place radius
 (`Embeddings.positions`, `place_radius_m`), for scores computed from where the retrieved places
-are; queries never carry positions. A matcher whose uncertainty depends on more than its top-1
-(the whole top-K, the second-best place) sets the attribute `exact_database = True`, and the
-in-session protocol then matches each query against exactly its own database.
+are; queries never carry positions. For a matcher whose uncertainty depends on more than its
+top-1 (the whole top-K, the second-best place; `Method.needs_exact_database`), the caller says
+`exact_database=True`, and the in-session protocol matches each query against exactly its own
+database.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
-from ualpr.data.sets import CrossRunSet, InSessionSet
+from ualpr.data.sets import (
+    Boundary,
+    CrossRunSet,
+    InSessionSet,
+    insession_database_sizes,
+    revisits,
+)
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import UalprError
 from ualpr.evaluation import metrics
@@ -33,7 +39,6 @@ from ualpr.evaluation.retrieval import stable_topk
 from ualpr.evaluation.table import QueryTable, error_types
 
 Matcher = Callable[[Embeddings, Embeddings, int], Matches]
-Boundary = Literal["paper", "released"]
 RECALL_KS = tuple(range(1, 26))
 CROSS_RUN_PLACE_RADIUS_M = 25.0  # the positives' radius of Oxford / NUS and the generated sets
 
@@ -86,26 +91,7 @@ def _first_true(hit: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- cross-run
-@dataclass(frozen=True)
-class CrossRunProtocol:
-    """Cross-run evaluation. `positive_m=None` uses the set's own positives (the pickles', 25 m
-    in the benchmarks); a number recomputes them from the positions within that radius."""
-
-    positive_m: float | None = None
-    k: int = 25
-
-    def evaluate(
-        self, s: CrossRunSet, embeddings: Embeddings, paths: list[str],
-        matcher: Matcher | None = None,
-    ) -> QueryTable:
-        radius = CROSS_RUN_PLACE_RADIUS_M
-        if self.positive_m is not None:
-            s = _with_positives(s, self.positive_m)
-            radius = self.positive_m
-        return evaluate_cross_run(s, embeddings, paths, matcher, self.k, place_radius_m=radius)
-
-
-def _with_positives(s: CrossRunSet, radius: float) -> CrossRunSet:
+def with_positives(s: CrossRunSet, radius: float) -> CrossRunSet:
     """The same set with every query's positives recomputed within `radius` metres."""
     trees = [cKDTree(np.array([[e.northing, e.easting] for e in db])) for db in s.database]
     positives = []
@@ -269,40 +255,6 @@ def _table(name: str, protocol: str, cols: dict[str, list[np.ndarray]]) -> Query
 
 
 # --------------------------------------------------------------------------- in-session
-@dataclass(frozen=True)
-class InSessionProtocol:
-    """In-session evaluation (MulRan): thresholds and which database boundary to use."""
-
-    exclude_s: float = 90.0
-    revisit_m: float = 10.0
-    boundary: Boundary = "paper"
-    k: int = 25
-
-    def evaluate(
-        self, s: InSessionSet, embeddings: Embeddings, paths: list[str],
-        matcher: Matcher | None = None,
-    ) -> QueryTable:
-        return evaluate_insession(s, embeddings, paths, matcher, self.exclude_s, self.revisit_m,
-                                  self.boundary, self.k)
-
-
-def insession_database_sizes(
-    timestamps: np.ndarray, exclude_s: float = 90.0, boundary: Boundary = "paper"
-) -> np.ndarray:
-    """Per scan (time-sorted), how many of the earliest scans form its database; 0 = not a query.
-
-    paper: the scans more than `exclude_s` older; released: those plus one boundary scan (the
-    released code's `range(tt)`). A scan is a query when some scan is more than `exclude_s` older.
-    """
-    if boundary not in ("paper", "released"):
-        raise ValueError(f"unknown boundary {boundary!r}: use 'paper' or 'released'")
-    timestamps = np.asarray(timestamps, np.float64)
-    older = np.searchsorted(timestamps, timestamps - exclude_s, side="left").astype(np.int64)
-    if boundary == "released":
-        older = np.where(older > 0, older + 1, 0)
-    return older
-
-
 def evaluate_insession(
     s: InSessionSet,
     embeddings: Embeddings,
@@ -313,6 +265,7 @@ def evaluate_insession(
     boundary: Boundary = "paper",
     k: int = 25,
     block: int = 32,
+    exact_database: bool = False,
 ) -> QueryTable:
     """The in-session protocol: one row per query scan, in time order.
 
@@ -321,10 +274,11 @@ def evaluate_insession(
     enough extra entries to drop the too-recent ones exactly. Where a block's top-1 was such a
     too-recent scan, the query is matched again against its exact database, so the method's
     uncertainty always refers to the true top-1 (assuming it depends on the query and its top-1).
-    A matcher with `exact_database = True` is matched query by query against its exact database.
+    With `exact_database` (a matcher whose uncertainty reads more than its top-1, such as the
+    whole top-K or the second place) each query is matched against exactly its own database.
     """
     matcher = matcher or _default_matcher()
-    if getattr(matcher, "exact_database", False):
+    if exact_database:
         block = 1
     index = _row_index(embeddings, paths)
     times = s.timestamps
@@ -383,7 +337,7 @@ def evaluate_insession(
     delta = xy[top.clip(min=0)] - q_xy[:, None, :]
     dist = np.where(top >= 0, np.hypot(delta[..., 0], delta[..., 1]), np.inf)
     hit = dist <= revisit_m
-    revisit = _has_neighbour_before(xy, queries, c, revisit_m)
+    revisit = revisits(xy, sizes, revisit_m)[queries]
     top1 = top[:, 0]
     correct = hit[:, 0]
     cols = {
@@ -396,14 +350,6 @@ def evaluate_insession(
         "query_descriptor_l1": [descriptor_l1(emb)[queries]],
     }
     return _table(s.name, "insession", cols)
-
-
-def _has_neighbour_before(
-    xy: np.ndarray, queries: np.ndarray, sizes: np.ndarray, radius: float
-) -> np.ndarray:
-    """For each query, whether some scan among the first `sizes` lies within `radius`."""
-    hits = cKDTree(xy).query_ball_point(xy[queries], r=radius)
-    return np.array([bool(h) and min(h) < n for h, n in zip(hits, sizes, strict=True)], bool)
 
 
 # --------------------------------------------------------------------------- summaries
@@ -425,22 +371,18 @@ def summarize(table: QueryTable, ks: tuple[int, ...] = RECALL_KS) -> dict[str, f
     matched = table.has_true_match
     pair = table.pair_ids()[matched]
     rank = table.first_correct_rank[matched]
-    num_pairs_matched = len(np.unique(pair))
+    num_database = table.num_database[matched]
     nan = float("nan")
-
-    def pair_mean(hit: np.ndarray) -> float:
-        if num_pairs_matched == 0:
-            return nan
-        _, inv = np.unique(pair, return_inverse=True)
-        per_pair = np.bincount(inv, weights=hit.astype(np.float64)) / np.bincount(inv)
-        return float(100.0 * per_pair.mean())
-
-    for k in ks:
-        out[f"recall@{k}"] = pair_mean((rank >= 0) & (rank < k))
-    sizes, size_of_row = np.unique(table.num_database[matched], return_inverse=True)
-    k1 = np.array([metrics.recall_at_one_percent_k(int(n)) for n in sizes], np.int64)
-    k1 = k1[size_of_row.reshape(-1)]
-    out["recall@1%"] = pair_mean((rank >= 0) & (rank < k1))
+    # Recall per (database run, query run) pair, then the mean over pairs with equal weight.
+    per_pair: dict[str, list[float]] = {}
+    order = np.argsort(pair, kind="stable")
+    for rows in np.split(order, np.flatnonzero(np.diff(pair[order])) + 1) if len(order) else []:
+        for k, value in metrics.recall_at_k(rank[rows], ks).items():
+            per_pair.setdefault(f"recall@{k}", []).append(value)
+        per_pair.setdefault("recall@1%", []).append(
+            metrics.recall_at_one_percent(rank[rows], num_database[rows]))
+    for key in [*(f"recall@{k}" for k in ks), "recall@1%"]:
+        out[key] = float(np.mean(per_pair[key])) if key in per_pair else nan
     for suffix, u in (("", table.uncertainty), ("_similarity", table.uncertainty_similarity)):
         if len(table) == 0:
             values = dict.fromkeys(("auroc", "auer", "auer_released", "aupr", "fpr@95tpr"), nan)
@@ -468,6 +410,7 @@ class ProtocolOptions:
     exclude_seconds: float = 90.0
     revisit_m: float = 10.0
     boundary: Boundary = "paper"
+    positive_m: float | None = None  # cross-run: recompute positives within this radius
 
     def __post_init__(self) -> None:
         # checked before any work: a negative or NaN window makes every scan its own match
@@ -482,11 +425,22 @@ class ProtocolOptions:
             raise UalprError(f"--revisit-m must be a finite number > 0, got {self.revisit_m!r}")
         if self.boundary not in ("paper", "released"):
             raise UalprError(f"--boundary must be 'paper' or 'released', got {self.boundary!r}")
+        if self.positive_m is not None and not (
+                isinstance(self.positive_m, (int, float)) and np.isfinite(self.positive_m)
+                and self.positive_m > 0):
+            raise UalprError(f"--positive-m must be a finite number > 0, got "
+                             f"{self.positive_m!r}")
 
     def run(self, s: CrossRunSet | InSessionSet, embeddings: Embeddings, paths: list[str],
-            matcher: Matcher | None = None) -> QueryTable:
-        """The set's protocol (cross-run or in-session) with these settings."""
+            matcher: Matcher | None = None, *, exact_database: bool = False) -> QueryTable:
+        """The set's protocol (cross-run or in-session) with these settings; `exact_database`:
+        the matcher's uncertainty reads more than its top-1 (see `evaluate_insession`)."""
         if isinstance(s, CrossRunSet):
-            return evaluate_cross_run(s, embeddings, paths, matcher, k=self.k)
+            radius = CROSS_RUN_PLACE_RADIUS_M
+            if self.positive_m is not None:
+                s, radius = with_positives(s, self.positive_m), self.positive_m
+            return evaluate_cross_run(s, embeddings, paths, matcher, k=self.k,
+                                      place_radius_m=radius)
         return evaluate_insession(s, embeddings, paths, matcher, exclude_s=self.exclude_seconds,
-                                  revisit_m=self.revisit_m, boundary=self.boundary, k=self.k)
+                                  revisit_m=self.revisit_m, boundary=self.boundary, k=self.k,
+                                  exact_database=exact_database)

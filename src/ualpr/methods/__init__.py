@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,7 +20,7 @@ from ualpr.errors import ConfigError
 from ualpr.methods.base import Method, TrainRequest, method_class, method_names, parse_options
 
 __all__ = ["Method", "MethodConfig", "TrainRequest", "load_method_config", "method_class",
-           "method_names"]
+           "method_names", "method_with_role"]
 
 
 @dataclass
@@ -34,6 +35,11 @@ class MethodConfig:
     @property
     def cls(self) -> type[Method]:
         return method_class(self.name)
+
+
+def method_with_role(names: Sequence[str], role: str) -> str | None:
+    """The first of `names` whose method declares `role` ("baseline", "reference"), or None."""
+    return next((n for n in names if method_class(n).role == role), None)
 
 
 def load_method_config(spec: str | Path) -> MethodConfig:

@@ -29,11 +29,13 @@ class AgreementOptions:
                              f"got {self.uncertainty!r}")
 
 
-def checked_uncertainty(method: str, uncertainty: str, count: int, what: str = "members") -> str:
-    """`uncertainty`, once it is known to be computable from `count` descriptors per query."""
+def checked_uncertainty(method: str, uncertainty: str, count: int | None,
+                        what: str = "members") -> str:
+    """`uncertainty`, once it is known to be computable from `count` descriptors per query
+    (None: not known yet, as for descriptors read from a file)."""
     if uncertainty not in UNCERTAINTIES:
         raise ConfigError(f"{method} uncertainty must be 'similarity' or 'variance', "
                           f"got {uncertainty!r}")
-    if uncertainty == "variance" and count < 2:
+    if uncertainty == "variance" and count is not None and count < 2:
         raise ConfigError(f"{method} uncertainty 'variance' needs at least 2 {what}")
     return uncertainty

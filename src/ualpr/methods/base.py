@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from ualpr.embeddings import Embeddings, Matches
-from ualpr.errors import ConfigError
+from ualpr.errors import ConfigError, UalprError
 
 _REGISTRY: dict[str, type[Method]] = {}
 NetworkFactory = Callable[..., nn.Module]
@@ -105,7 +105,7 @@ def _shown(value: Any) -> str:
 class TrainRequest:
     """What `ualpr train --method NAME` passes to a method's `train_runs`.
 
-    `config` is the base-network training config (engineer E's format) or None for the
+    `config` is the base-network training config (`configs/train/*.yaml`) or None for the
     method's defaults; `method_train` is the `train:` section of the method config; `teacher` is
     the run folder of the method's `teacher_method` (a standard run for PPE and STUN, an
     ensemble run for the distilled ensemble); `member` restricts an
@@ -136,10 +136,24 @@ class Method(ABC):
     name: ClassVar[str] = ""
     Options: ClassVar[type]  # dataclass of the test-time options (config `options:`)
     TrainOptions: ClassVar[type]  # dataclass of the training options (config `train:`)
+    # Everything other parts ask of a method is declared here, not discovered:
     # The method whose trained run(s) `TrainRequest.teacher` holds: a benchmark trains it first
     # and passes its run folder (PPE and STUN start from Standard; a distilled ensemble learns
     # from an ensemble). Methods that train from scratch ignore it.
     teacher_method: ClassVar[str] = "standard"
+    # Its part in a benchmark: "baseline" (the method every table compares with, and everyone's
+    # first teacher), "reference" (the ensemble whose gain one-pass methods are measured
+    # against, and whose size the ablation varies), or "" (any other method).
+    role: ClassVar[str] = ""
+    # A sub-run folder that is the baseline's own network (same config and seed): a benchmark
+    # links it instead of training it again (an ensemble's member_0).
+    baseline_subrun: ClassVar[str | None] = None
+    # The uncertainty reads more than the top-1 (the top-K, the second place): the in-session
+    # protocol must match each query against exactly its own database.
+    needs_exact_database: ClassVar[bool] = False
+    # The arrays of a descriptor file (`ualpr evaluate --descriptors`) beside `descriptors` that
+    # its matcher reads ("variance" for PPE and STUN); see `from_descriptors`.
+    descriptor_arrays: ClassVar[tuple[str, ...]] = ()
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
@@ -156,8 +170,9 @@ class Method(ABC):
         seed: int = 0,
         batch_size: int = 16,
         device: str | torch.device = "cpu",
+        matching_only: bool = False,
     ) -> None:
-        if not members:
+        if not members and not matching_only:
             raise ConfigError(f"method {self.name!r} needs at least one network")
         if passes < 1:
             raise ConfigError(f"method {self.name!r}: passes must be >= 1, got {passes}")
@@ -178,6 +193,7 @@ class Method(ABC):
         """Descriptors (members x passes, N, L) of clouds (N, P, 3), in batches of `batch_size`."""
         from ualpr.methods.embedding import embed_clouds, member_keys_of
 
+        self._networks()
         keys = None
         if self.stochastic:
             if self._member_keys is None:
@@ -194,10 +210,16 @@ class Method(ABC):
         """Descriptors of the submaps `paths` under `root`, cached per member under `cache_dir`."""
         from ualpr.methods.embedding import embed_paths
 
+        self._networks()
         return embed_paths(
             self.members, root, paths, passes=self.passes, stochastic=self.stochastic,
             seed=self.seed, batch_size=self.batch_size, device=self.device, cache_dir=cache_dir,
         )
+
+    def _networks(self) -> None:
+        if not self.members:
+            raise UalprError(f"method {self.name!r} was built to score descriptors from a file; "
+                             "it has no networks to embed clouds with")
 
     @abstractmethod
     def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
@@ -216,6 +238,19 @@ class Method(ABC):
     @abstractmethod
     def train_runs(cls, request: TrainRequest) -> list[Path]:
         """Train what the method needs; return the run folder(s) `from_runs` takes."""
+
+    @classmethod
+    def from_descriptors(cls, options: Mapping[str, Any] | None = None) -> Method:
+        """The method's matcher alone, for descriptors another framework computed (no networks:
+        `embed` is refused). Methods that need their networks to match do not override it."""
+        raise UalprError(f"method {cls.name!r} cannot score a descriptor file: its matching "
+                         "needs its own networks (evaluate it with --runs instead)")
+
+    @classmethod
+    def member_subset(cls, runs: Sequence[Path], size: int) -> list[Path]:
+        """The run folders of a smaller version of the method (its first `size` members), for
+        the ensemble-size ablation; methods that are not ensembles of runs refuse."""
+        raise UalprError(f"method {cls.name!r} has no members to take a subset of")
 
     @classmethod
     def size(cls, options: Mapping[str, Any] | None, train: Mapping[str, Any] | None) -> int:

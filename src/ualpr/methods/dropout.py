@@ -65,7 +65,8 @@ class MCDropout(Method):
             if not dropout_modules(net):
                 raise ConfigError("MC Dropout needs a network trained with dropout (p > 0); "
                                   "train one with `ualpr train --method dropout`")
-        self.uncertainty = checked_uncertainty("dropout", uncertainty, self.passes, "passes")
+        count = self.passes if self.members else None
+        self.uncertainty = checked_uncertainty("dropout", uncertainty, count, "passes")
 
     @property
     def stochastic(self) -> bool:
@@ -83,6 +84,12 @@ class MCDropout(Method):
         return cls([load_network(single_run(cls.name, runs))], passes=opts.passes,
                    seed=opts.seed, batch_size=opts.batch_size, uncertainty=opts.uncertainty,
                    device=device)
+
+    @classmethod
+    def from_descriptors(cls, options: Mapping[str, Any] | None = None) -> MCDropout:
+        """Mean cosine over the file's M passes per cloud."""
+        opts = parse_options(DropoutOptions, options, f"method {cls.name!r} options")
+        return cls([], uncertainty=opts.uncertainty, matching_only=True)
 
     @classmethod
     def train_runs(cls, request: TrainRequest) -> list[Path]:

@@ -59,15 +59,17 @@ class Ensemble(Method):
 
     name = "ensemble"
     Options = EnsembleOptions
+    TrainOptions = EnsembleTrainOptions
+    role = "reference"
     # Member 0 trains with the base seed and config: it is the Standard network, and a
     # benchmark that trains both links it instead of training it twice.
-    standard_member: ClassVar[str] = "member_0"
-    TrainOptions = EnsembleTrainOptions
+    baseline_subrun: ClassVar[str | None] = "member_0"
 
     def __init__(self, members: Sequence[nn.Module], *, uncertainty: str = "similarity",
                  **kwargs: Any) -> None:
         super().__init__(members, **kwargs)
-        self.uncertainty = checked_uncertainty("ensemble", uncertainty, len(self.members))
+        count = len(self.members) if self.members else None
+        self.uncertainty = checked_uncertainty("ensemble", uncertainty, count)
 
     def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
         return mean_cosine_match(query, database, k, uncertainty=self.uncertainty)
@@ -83,6 +85,19 @@ class Ensemble(Method):
             raise UalprError("ensemble: no member run folders given")
         return cls([load_network(p) for p in paths], uncertainty=opts.uncertainty,
                    batch_size=opts.batch_size, device=device)
+
+    @classmethod
+    def from_descriptors(cls, options: Mapping[str, Any] | None = None) -> Ensemble:
+        """Mean member cosine over the file's M descriptors per cloud."""
+        opts = parse_options(EnsembleOptions, options, f"method {cls.name!r} options")
+        return cls([], uncertainty=opts.uncertainty, matching_only=True)
+
+    @classmethod
+    def member_subset(cls, runs: Sequence[Path], size: int) -> list[Path]:
+        members = member_runs(runs)
+        if not 1 <= size <= len(members):
+            raise UalprError(f"ensemble: {size} members asked for, {len(members)} trained")
+        return members[:size]
 
     @classmethod
     def train_runs(cls, request: TrainRequest) -> list[Path]:

@@ -176,6 +176,7 @@ class PPE(Method):
     name = "ppe"
     Options = PPEOptions
     TrainOptions = PPETrainOptions
+    descriptor_arrays = ("variance",)
 
     def __init__(self, members: Sequence[nn.Module], *, max_elements: int = 1 << 22,
                  **kwargs: Any) -> None:
@@ -203,6 +204,12 @@ class PPE(Method):
         net = load_ppe_network(run)
         return cls([net], batch_size=opts.batch_size, max_elements=opts.max_elements,
                    device=device)
+
+    @classmethod
+    def from_descriptors(cls, options: Mapping[str, Any] | None = None) -> PPE:
+        """MLS between the file's Gaussian embeddings (descriptor = mean, variance)."""
+        opts = parse_options(PPEOptions, options, f"method {cls.name!r} options")
+        return cls([], max_elements=opts.max_elements, matching_only=True)
 
     @classmethod
     def untrained(cls, make_network: NetworkFactory, size: int = 1) -> PPE:

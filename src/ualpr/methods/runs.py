@@ -1,6 +1,6 @@
 """Run folders as methods see them: load a trained network, train one, record what a run is.
 
-A standard, dropout or ensemble-member run is engineer E's training run folder (config,
+A standard, dropout or ensemble-member run is a training run folder of `ualpr train` (config,
 checkpoints, `load_trained_model`). PPE and STUN runs add a `method.json` naming the method and
 the teacher run they were trained from, next to their own weights.
 """

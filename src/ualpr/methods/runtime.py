@@ -161,6 +161,16 @@ def _overrides(row: Sequence[Any]) -> Mapping[str, Any]:
     return row[3] if len(row) > 3 else {}
 
 
+def with_baseline(rows: Sequence[tuple[Any, ...]]) -> list[tuple[Any, ...]]:
+    """`rows` with the baseline method's row first when they lack one (ratios need it)."""
+    from ualpr.methods import method_class
+
+    rows = list(rows)
+    if any(method_class(r[1]).role == "baseline" for r in rows):
+        return rows
+    return [DEFAULT_ROWS[0], *rows]
+
+
 def ratios(rows: Sequence[RuntimeRow], baseline: str = "standard") -> dict[str, float]:
     """`ratio_<label>`: ms per query relative to the baseline row."""
     base = next(r for r in rows if r.label == baseline).ms_per_query

@@ -30,6 +30,7 @@ class Standard(Method):
     name = "standard"
     Options = StandardOptions
     TrainOptions = NoTrainOptions
+    role = "baseline"
 
     def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
         return mean_cosine_match(query, database, k)
@@ -44,10 +45,14 @@ class Standard(Method):
                    device=device)
 
     @classmethod
+    def from_descriptors(cls, options: Mapping[str, Any] | None = None) -> Standard:
+        parse_options(StandardOptions, options, f"method {cls.name!r} options")
+        return cls([], matching_only=True)
+
+    @classmethod
     def train_runs(cls, request: TrainRequest) -> list[Path]:
         parse_options(NoTrainOptions, request.method_train, f"method {cls.name!r} train")
         return [train_network(request, request.out)]
-
 
     @classmethod
     def untrained(cls, make_network: NetworkFactory, size: int = 1) -> Standard:

@@ -103,6 +103,7 @@ class STUN(Method):
     name = "stun"
     Options = STUNOptions
     TrainOptions = STUNTrainOptions
+    descriptor_arrays = ("variance",)
 
     def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
         if query.variance is None:
@@ -120,6 +121,12 @@ class STUN(Method):
         opts = parse_options(STUNOptions, options, f"method {cls.name!r} options")
         return cls([load_student(single_run(cls.name, runs))], batch_size=opts.batch_size,
                    device=device)
+
+    @classmethod
+    def from_descriptors(cls, options: Mapping[str, Any] | None = None) -> STUN:
+        """Cosine ranking of the file's descriptors; U = the query's mean variance."""
+        parse_options(STUNOptions, options, f"method {cls.name!r} options")
+        return cls([], matching_only=True)
 
     @classmethod
     def untrained(cls, make_network: NetworkFactory, size: int = 1) -> STUN:

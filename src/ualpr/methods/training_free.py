@@ -45,6 +45,9 @@ class TrainingFreeScore(Method):
     score: ClassVar[str] = ""
     Options = TrainingFreeOptions
     TrainOptions = NoTrainOptions
+    # The uncertainty reads the whole top-K / the second place, not just the top-1: the
+    # in-session protocol must match each query against exactly its own database.
+    needs_exact_database = True
 
     def __init__(self, members: Sequence[nn.Module], *, k: int = 10,
                  place_radius_m: float | None = None, **kwargs: Any) -> None:
@@ -58,10 +61,6 @@ class TrainingFreeScore(Method):
         return training_free_match(query, database, k, self.score, top_k=self.k,
                                    place_radius_m=self.place_radius_m)
 
-    # The uncertainty reads the whole top-K / the second place, not just the top-1: the
-    # in-session protocol must match each query against exactly its own database.
-    match.exact_database = True  # type: ignore[attr-defined]
-
     @classmethod
     def from_runs(
         cls, runs: Sequence[Path], options: Mapping[str, Any] | None = None,
@@ -74,6 +73,12 @@ class TrainingFreeScore(Method):
         return cls([load_network(p) for p in paths], k=opts.k,
                    place_radius_m=opts.place_radius_m, batch_size=opts.batch_size,
                    device=device)
+
+    @classmethod
+    def from_descriptors(cls, options: Mapping[str, Any] | None = None) -> TrainingFreeScore:
+        """The score of the file's descriptors (mean member cosine), positions from the set."""
+        opts = parse_options(TrainingFreeOptions, options, f"method {cls.name!r} options")
+        return cls([], k=opts.k, place_radius_m=opts.place_radius_m, matching_only=True)
 
     @classmethod
     def train_runs(cls, request: TrainRequest) -> list[Path]:

@@ -192,9 +192,9 @@ class CellIndex:
 
 
 def main_table(
-    cells: Sequence[CellResult], test_sets: Sequence[str], suffix: str = "",
+    cells: Sequence[CellResult], test_sets: Sequence[str], baseline: str, suffix: str = "",
     title: str = "Table I: place recognition and uncertainty per test set",
-    baseline: str = "standard", level: float = 0.95,
+    level: float = 0.95,
 ) -> Table:
     """Table I: for each training environment and method, R@1, AuROC, AuER per test set and
     their average (resampled within every set, then averaged), each with its interval and its
@@ -247,7 +247,7 @@ ERROR_TYPE_METRICS = (
 
 
 def error_type_table(
-    cells: Sequence[CellResult], test_sets: Sequence[str], baseline: str = "standard",
+    cells: Sequence[CellResult], test_sets: Sequence[str], baseline: str,
     suffix: str = "", level: float = 0.95,
 ) -> Table:
     """Table II: AuROC and AuER by error type, averaged over `test_sets` (the in-session ones,
@@ -296,7 +296,7 @@ def _difference(value: float, reps: np.ndarray | None, base: np.ndarray | None,
 
 
 def difference_table(
-    cells: Sequence[CellResult], test_sets: Sequence[str], baseline: str = "standard",
+    cells: Sequence[CellResult], test_sets: Sequence[str], baseline: str,
     level: float = 0.95,
 ) -> Table:
     """The verdicts in one place: each method minus `baseline` on the average over all test sets
@@ -371,8 +371,8 @@ def runtime_table(runtimes: Sequence[dict], machine: str) -> Table:
 
 
 def cost_benefit_table(
-    cells: Sequence[CellResult], runtimes: Sequence[dict], baseline: str = "standard",
-    reference: str = "ensemble", level: float = 0.95,
+    cells: Sequence[CellResult], runtimes: Sequence[dict], baseline: str,
+    reference: str | None, level: float = 0.95,
 ) -> Table:
     """Uncertainty per cost: each method's native AuROC averaged over the test sets, its gain
     over `baseline`, that gain as a share of `reference`'s gain, and its cost per query as a

@@ -141,7 +141,7 @@ def _record_environment(run_dir: Path, start_epoch: int, world_size: int) -> Non
     """Append what this (re)start ran on to `environment.json`: versions, machine and thread
     count. Float results differ between thread counts (the order of parallel sums), so a run
     that will not reproduce bit for bit can be told apart from a bug."""
-    from ualpr.report.document import environment_info
+    from ualpr.provenance import environment_info
 
     path = run_dir / "environment.json"
     sessions = json.loads(path.read_text()) if path.is_file() else []

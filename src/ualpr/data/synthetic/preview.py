@@ -11,7 +11,7 @@ from ualpr.data.formats import load_submap_xyz
 from ualpr.fileio import atomic_path
 
 if TYPE_CHECKING:
-    from ualpr.data.synthetic.generate import EnvPlan
+    from ualpr.data.synthetic.plan import EnvPlan
 
 
 def write_previews(plans: list[EnvPlan], out: Path) -> list[str]:
