@@ -23,6 +23,7 @@ venv:
 
 test: venv
 	$(BIN)/ruff check src tests benchmarks tools
+	$(BIN)/lint-imports
 	$(BIN)/pytest
 
 fuzz: $(BIN)/ualpr
@@ -44,8 +45,10 @@ $(BIN)/ualpr:
 bench:
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
 
+# Style, and the one-way layers of docs/architecture.md (import-linter contracts in pyproject.toml).
 lint:
 	$(BIN)/ruff check src tests benchmarks tools
+	$(BIN)/lint-imports
 
 # The README's and docs' result sections, from the committed demo results (docs/results/demo.json,
 # a copy of a demo run's OUT/results.json: `cp runs/demo/results.json docs/results/demo.json`).

@@ -9,9 +9,15 @@ import re
 import pytest
 
 from ualpr.cli import main
-from ualpr.data.rawsim import DriveConfig, simulate_drive, write_generic, write_kitti, write_mulran
 from ualpr.data.sets import load_cross_run_set, load_insession_set
 from ualpr.data.synthetic.lidar import LidarConfig
+from ualpr.data.synthetic.recordings import (
+    DriveConfig,
+    simulate_drive,
+    write_generic,
+    write_kitti,
+    write_mulran,
+)
 
 LIDAR = LidarConfig(beams=16, columns=256)
 
@@ -68,3 +74,15 @@ def test_bad_input_exit_2_naming_the_file(tmp_path, capsys, damage, message):
     assert err.startswith("ualpr: error: ") and len(err.strip().splitlines()) == 1
     assert re.search(message, err), err
     assert not list((tmp_path / "out").glob("*.pickle"))
+
+
+@pytest.mark.parametrize("layout", ["kitti", "mulran", "generic"])
+def test_a_generated_recording_is_what_prepare_reads(tmp_path, layout):
+    from ualpr.data.raw import discover_recordings, read_recording
+
+    assert main(["generate", "--recording", layout, "--laps", "0.3", "--out",
+                 str(tmp_path / "rec")]) == 0
+    found = discover_recordings(layout, [tmp_path / "rec"])
+    assert len(found) == 1
+    rec = read_recording(layout, found[0])
+    assert len(rec.timestamps) >= 5 and rec.load(rec.paths[0]).shape[1] == 4

@@ -16,9 +16,15 @@ from ualpr.data.formats import (
     read_training_pickle,
 )
 from ualpr.data.raw import load_scan, read_generic, read_kitti, read_mulran
-from ualpr.data.rawsim import DriveConfig, simulate_drive, write_generic, write_kitti, write_mulran
 from ualpr.data.safe_pickle import safe_dumps
 from ualpr.data.synthetic.lidar import LidarConfig
+from ualpr.data.synthetic.recordings import (
+    DriveConfig,
+    simulate_drive,
+    write_generic,
+    write_kitti,
+    write_mulran,
+)
 from ualpr.errors import ConfigError, DataFormatError
 from ualpr.evaluation.table import QueryTable
 

@@ -15,7 +15,10 @@ from ualpr.data.clouds import load_cloud
 from ualpr.data.formats import read_mulran_npy
 from ualpr.data.prepare import PrepareOptions, accumulation_windows, prepare, select_keyframes
 from ualpr.data.raw import planar_positions
-from ualpr.data.rawsim import (
+from ualpr.data.safe_pickle import safe_load
+from ualpr.data.sets import load_cross_run_set, load_insession_set, load_training_set
+from ualpr.data.synthetic.lidar import LidarConfig
+from ualpr.data.synthetic.recordings import (
     DriveConfig,
     drive_poses,
     simulate_drive,
@@ -24,9 +27,6 @@ from ualpr.data.rawsim import (
     write_kitti,
     write_mulran,
 )
-from ualpr.data.safe_pickle import safe_load
-from ualpr.data.sets import load_cross_run_set, load_insession_set, load_training_set
-from ualpr.data.synthetic.lidar import LidarConfig
 from ualpr.errors import DataFormatError, UalprError
 
 LIDAR = LidarConfig(beams=16, columns=256)

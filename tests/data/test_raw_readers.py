@@ -15,7 +15,8 @@ from ualpr.data.raw import (
     read_kitti,
     read_mulran,
 )
-from ualpr.data.rawsim import (
+from ualpr.data.synthetic.lidar import LidarConfig
+from ualpr.data.synthetic.recordings import (
     DriveConfig,
     drive_poses,
     simulate_drive,
@@ -25,7 +26,6 @@ from ualpr.data.rawsim import (
     write_mulran,
     write_pcd,
 )
-from ualpr.data.synthetic.lidar import LidarConfig
 from ualpr.errors import DataFormatError
 
 LIDAR = LidarConfig(beams=8, columns=128)

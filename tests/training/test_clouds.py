@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from ualpr.data.clouds import CloudDataset, collate_clouds, load_cloud, normalise_cloud
+from ualpr.data.clouds import CloudDataset, collate_clouds, load_cloud
 from ualpr.data.formats import write_mulran_npy, write_pointnetvlad_bin
+from ualpr.data.preprocess import normalise_pointnetvlad
 from ualpr.data.sets import load_training_set
 from ualpr.errors import DataFormatError
 
@@ -27,7 +28,7 @@ def test_npy_is_centred_and_scaled_by_largest_coordinate(tmp_path) -> None:
     centred = pts[:, :3] - pts[:, :3].mean(0)
     np.testing.assert_allclose(cloud, centred / np.abs(centred).max(), rtol=1e-6)
     assert cloud.shape == (3, 3) and np.abs(cloud).max() == pytest.approx(1.0)
-    assert np.allclose(normalise_cloud(np.zeros((4, 3))), 0)  # a degenerate cloud stays finite
+    assert np.allclose(normalise_pointnetvlad(np.zeros((4, 3))), 0)  # degenerate: stays finite
 
 
 def test_unknown_suffix_is_a_format_error(tmp_path) -> None:

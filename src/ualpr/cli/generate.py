@@ -1,4 +1,6 @@
-"""`ualpr generate`: write procedural lidar worlds as a benchmark folder (see docs/worlds.md)."""
+"""`ualpr generate`: procedural lidar worlds as a benchmark folder (docs/worlds.md), or one
+simulated raw recording in the KITTI, MulRan or generic layout (`--recording`), the demo input of
+`ualpr prepare` and of loop closure on raw scans."""
 
 from __future__ import annotations
 
@@ -7,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from ualpr.cli.options import count
+from ualpr.cli.options import count, positive, seed
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -17,8 +19,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "Re-running resumes: complete submaps are kept; CSVs, pickles and "
                     "benchmark.json are written last.",
     )
-    p.add_argument("--config", required=True, type=Path, help="worlds config (YAML)")
-    p.add_argument("--out", required=True, type=Path, help="output benchmark folder")
+    p.add_argument("--config", type=Path, help="worlds config (YAML)")
+    p.add_argument("--recording", choices=("kitti", "mulran", "generic"), default=None,
+                   help="instead of worlds: one simulated raw recording in this layout")
+    p.add_argument("--laps", type=positive, default=2.0,
+                   help="with --recording: laps of the loop road (default 2)")
+    p.add_argument("--seed", type=seed, default=0, help="with --recording: its seed (default 0)")
+    p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--preview", action="store_true",
                    help="also write PNG maps and submap views to DIR/preview/")
     p.add_argument("--workers", type=count, default=2, help="processes (default 2)")
@@ -32,6 +39,18 @@ def run(args: argparse.Namespace) -> int:
     from ualpr.fileio import check_output_dir
 
     check_output_dir(args.out)
+    if args.recording is not None:
+        from ualpr.data.synthetic.recordings import DriveConfig, write_recording
+
+        folder = write_recording(args.out, args.recording, DriveConfig(laps=args.laps),
+                                 seed=args.seed)
+        print(f"{folder}: a simulated {args.recording} recording (read it with "
+              f"`ualpr prepare {args.recording} --input {folder}`)")
+        return 0
+    if args.config is None:
+        from ualpr.errors import UalprError
+
+        raise UalprError("give --config WORLDS.yaml (or --recording FORMAT)")
     config = load_config(args.config)
     start = time.perf_counter()
     summary = generate(config, args.out, workers=args.workers,

@@ -13,29 +13,17 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ualpr.data.formats import read_mulran_npy, read_pointnetvlad_bin
+from ualpr.data.formats import read_submap
+from ualpr.data.preprocess import normalise_pointnetvlad
 from ualpr.data.sets import TrainingSet
 from ualpr.errors import DataFormatError
 
 
-def normalise_cloud(points: np.ndarray) -> np.ndarray:
-    """Centre on the mean and scale by the largest absolute coordinate, into [-1, 1]."""
-    xyz = np.asarray(points, np.float64)[:, :3]
-    xyz = xyz - xyz.mean(axis=0, keepdims=True)
-    scale = np.abs(xyz).max()
-    if scale > 0:
-        xyz = xyz / scale
-    return xyz.astype(np.float32)
-
-
 def load_cloud(root: str | Path, rel_path: str) -> np.ndarray:
     """The submap `root / rel_path` as float32 (P, 3) on the PointNetVLAD scale."""
-    path = Path(root) / rel_path
-    if path.suffix == ".bin":
-        return read_pointnetvlad_bin(path).astype(np.float32)
-    if path.suffix == ".npy":
-        return normalise_cloud(read_mulran_npy(path))
-    raise DataFormatError(f"{path}: unknown submap format (expected .bin or .npy)")
+    points = read_submap(Path(root) / rel_path)
+    xyz = points.xyz if points.network_scale else normalise_pointnetvlad(points.xyz)
+    return xyz.astype(np.float32)
 
 
 class CloudDataset(Dataset):

@@ -16,7 +16,7 @@ import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
@@ -166,14 +166,27 @@ def write_mulran_npy(path: str | Path, points: np.ndarray) -> None:
         np.save(f, points, allow_pickle=False)
 
 
-def load_submap_xyz(path: str | Path) -> np.ndarray:
-    """The x, y, z of a submap in either format, as float32 (N, 3), exactly as stored."""
+class SubmapPoints(NamedTuple):
+    """A submap's x, y, z as stored (float64, (N, 3)), and whether they are already on the
+    PointNetVLAD scale ([-1, 1], `.bin`) or in metres / kilometres (MulRan-style `.npy`)."""
+
+    xyz: np.ndarray
+    network_scale: bool
+
+
+def read_submap(path: str | Path) -> SubmapPoints:
+    """A submap in either format, by its suffix: the one place that knows the suffixes."""
     path = Path(path)
     if path.suffix == ".bin":
-        return read_pointnetvlad_bin(path).astype(np.float32)
+        return SubmapPoints(read_pointnetvlad_bin(path), True)
     if path.suffix == ".npy":
-        return read_mulran_npy(path)[:, :3].astype(np.float32)
+        return SubmapPoints(read_mulran_npy(path)[:, :3], False)
     raise DataFormatError(f"{path}: unknown submap format (expected .bin or .npy)")
+
+
+def load_submap_xyz(path: str | Path) -> np.ndarray:
+    """The x, y, z of a submap in either format, as float32 (N, 3), exactly as stored."""
+    return read_submap(path).xyz.astype(np.float32)
 
 
 # --------------------------------------------------------------------------- location CSVs

@@ -1,10 +1,11 @@
-"""Simulated raw recordings in the KITTI, MulRan and generic layouts.
+"""Simulated raw recordings in the KITTI, MulRan and generic layouts (`ualpr generate
+--recording`).
 
-A demo input for `ualpr prepare` (try the pipeline before pointing it at a real robot's data) and
-the ground truth its tests and benchmark check against: a platform drives laps of a loop road
-through a block of buildings and poles, the world generator's lidar (`ualpr.data.synthetic.lidar`)
-scans it, and the scans and poses are written exactly as each dataset lays them out. Drives are
-generators, so a long recording never sits in memory.
+A demo input for `ualpr prepare` and loop closure on raw scans (try the pipeline before pointing
+it at a real robot's data) and the ground truth their tests check against: a platform drives
+laps of a loop road through a block of buildings and poles, the world generator's lidar
+(`ualpr.data.synthetic.lidar`) scans it, and the scans and poses are written exactly as each
+dataset lays them out. Drives are generators, so a long recording never sits in memory.
 """
 
 from __future__ import annotations
@@ -192,3 +193,21 @@ def write_generic(root: Path, name: str,
         lines.append(f"{t:.9f}," + ",".join(f"{v:.9f}" for v in values))
     (folder / "poses.csv").write_text("\n".join(lines) + "\n")
     return folder
+
+
+LAYOUTS = ("kitti", "mulran", "generic")
+
+
+def write_recording(out: Path, layout: str, cfg: DriveConfig = DriveConfig(), seed: int = 0,
+                    name: str = "loop") -> Path:
+    """One simulated drive written in `layout` under `out`; returns the recording's folder
+    (what `ualpr prepare <layout> --input` reads)."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r}: use one of {', '.join(LAYOUTS)}")
+    drive = simulate_drive(cfg, seed=seed)
+    if layout == "kitti":
+        write_kitti(Path(out), "00", drive)
+        return Path(out)
+    if layout == "mulran":
+        return write_mulran(Path(out), name, drive).parent
+    return write_generic(Path(out), name, drive)
