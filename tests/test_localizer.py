@@ -28,7 +28,7 @@ def world(tmp_path_factory) -> tuple[Path, Path, list[str], np.ndarray]:
     """A run folder with an untrained smoke MinkLoc3D, and a map of 6 small submaps."""
     from ualpr.models import build_model
     from ualpr.training import load_config
-    from ualpr.training.checkpoints import CONFIG_NAME, MODEL_NAME, save_checkpoint
+    from ualpr.training.checkpoints import CONFIG_NAME, MODEL_NAME, save_weights
 
     base = tmp_path_factory.mktemp("loc")
     run = base / "run"
@@ -36,8 +36,7 @@ def world(tmp_path_factory) -> tuple[Path, Path, list[str], np.ndarray]:
     cfg = load_config(CONFIGS / "train" / "minkloc3d_smoke.yaml")
     (run / CONFIG_NAME).write_text(cfg.to_yaml())
     torch.manual_seed(0)
-    save_checkpoint(run / MODEL_NAME,
-                    {"model": build_model(cfg.model.name, **cfg.model.kwargs).state_dict()})
+    save_weights(run / MODEL_NAME, build_model(cfg.model.name, **cfg.model.kwargs))
     root = base / "data"
     rng = np.random.default_rng(0)
     paths = [f"map/{i:03d}.npy" for i in range(6)]

@@ -165,23 +165,29 @@ def _ppe_run(b, tmp: Path, head: bytes | None = None, record: str | None = None)
 
 
 def _malicious_run(b, tmp: Path, truncate: bool = False) -> Path:
-    """A copy of the trained run whose model.pt runs code when unpickled (or is cut short)."""
+    """A copy of the trained run as an earlier ualpr wrote it, whose model.pt runs code when
+    unpickled; or, `truncate`, one whose model.safetensors is cut short."""
     import shutil
 
     run = tmp / "run"
     shutil.copytree(b["run"], run)
     if truncate:
-        data = (run / "model.pt").read_bytes()
-        (run / "model.pt").write_bytes(data[: len(data) // 2])
+        data = (run / "model.safetensors").read_bytes()
+        (run / "model.safetensors").write_bytes(data[: len(data) // 2])
     else:
+        (run / "model.safetensors").unlink()
+        shutil.rmtree(run / "checkpoints", ignore_errors=True)
         torch.save({"weights": _System()}, run / "model.pt")
     return run
 
 
 def _malicious_state(tmp: Path) -> Path:
+    """A PPE run to resume whose last epoch's tensors are not safetensors (a pickle that runs
+    code) under a state that looks complete."""
     out = tmp / "ppe_out"
-    out.mkdir()
-    torch.save({"head": {"x": _System()}, "optim": {}, "epoch": 1}, out / "ppe_state.pt")
+    (out / "checkpoints").mkdir(parents=True)
+    torch.save({"head": {"x": _System()}}, out / "checkpoints" / "epoch_001.safetensors")
+    _write(out / "checkpoints" / "epoch_001.json", json.dumps({"format": 2, "epoch": 1}))
     return out
 
 
@@ -287,7 +293,7 @@ CASES = [
     ("train-ppe-malicious-state", lambda b, t: ["train", "--method", "ppe", "--teacher",
                                                 str(b["run"]), "--data", str(b["data"]),
                                                 "--out", str(_malicious_state(t)), "--resume",
-                                                "--no-progress"], "ppe_state.pt"),
+                                                "--no-progress"], "epoch_001.safetensors"),
     ("train-ppe-no-positive-pairs", lambda b, t: ["train", "--method", "ppe", "--teacher",
                                                   str(b["run"]), "--data", str(b["lonely"]),
                                                   "--out", str(t / "p"), "--no-progress"],
@@ -333,7 +339,7 @@ CASES = [
     ("evaluate-truncated-weights", lambda b, t: ["evaluate", "--method", "standard", "--runs",
                                                  str(_malicious_run(b, t, truncate=True)),
                                                  "--data", str(b["data"]), "--out",
-                                                 str(t / "e")], "model.pt: refused"),
+                                                 str(t / "e")], "model.safetensors"),
     ("evaluate-ppe-corrupt-head", lambda b, t: ["evaluate", "--method", "ppe", "--runs",
                                                 str(_ppe_run(b, t)), "--data", str(b["data"]),
                                                 "--out", str(t / "e")], "head.safetensors"),
@@ -465,7 +471,7 @@ def test_a_protocol_5_minkloc3d_pickle_trains(bench, tmp_path, monkeypatch):
     (folder / "oxford").symlink_to(bench["data"] / "oxford")
     assert main(["train", "--config", str(bench["config"]), "--data", str(folder),
                  "--out", str(tmp_path / "run"), "--no-progress"]) == 0
-    assert (tmp_path / "run" / "model.pt").is_file()
+    assert (tmp_path / "run" / "model.safetensors").is_file()
 
 
 def test_train_resume_after_a_kill_before_the_config_was_written(bench, tmp_path):
@@ -476,10 +482,10 @@ def test_train_resume_after_a_kill_before_the_config_was_written(bench, tmp_path
     stale = run / ".tmp-9999999-config.yaml"
     stale.write_text("seed: 7\n")
     (run / "checkpoints").mkdir()
-    (run / "checkpoints" / ".tmp-9999999-epoch_001.pt").write_bytes(b"partial")
+    (run / "checkpoints" / ".tmp-9999999-epoch_001.safetensors").write_bytes(b"partial")
     assert main(["train", "--config", str(bench["config"]), "--data", str(bench["data"]),
                  "--out", str(run), "--resume", "--no-progress"]) == 0
-    assert (run / "model.pt").is_file() and (run / "config.yaml").is_file()
+    assert (run / "model.safetensors").is_file() and (run / "config.yaml").is_file()
     assert not list(run.rglob(".tmp-*"))
 
 
@@ -491,10 +497,12 @@ def test_train_resume_after_a_kill_mid_checkpoint(bench, tmp_path):
     run = tmp_path / "run"
     assert main(["train", "--config", str(cfg), "--data", str(bench["data"]), "--out",
                  str(run), "--no-progress"]) == 0
-    (run / "model.pt").unlink()
-    (run / "checkpoints" / "epoch_002.pt").rename(run / "checkpoints" /
-                                                  ".tmp-9999999-epoch_002.pt")
+    (run / "model.safetensors").unlink()
+    # the tensors were written, the JSON that completes the epoch was not
+    (run / "checkpoints" / "epoch_002.json").rename(run / "checkpoints" /
+                                                    ".tmp-9999999-epoch_002.json")
     assert main(["train", "--config", str(cfg), "--data", str(bench["data"]), "--out",
                  str(run), "--resume", "--no-progress"]) == 0
-    assert (run / "checkpoints" / "epoch_002.pt").is_file() and (run / "model.pt").is_file()
+    assert (run / "checkpoints" / "epoch_002.json").is_file()
+    assert (run / "model.safetensors").is_file()
     assert not list(run.rglob(".tmp-*"))

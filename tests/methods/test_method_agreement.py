@@ -14,13 +14,7 @@ from ualpr.methods.base import parse_options
 from ualpr.methods.dropout import MCDropout
 from ualpr.methods.ensemble import Ensemble
 from ualpr.methods.heads import descriptor_dim
-from ualpr.methods.runs import (
-    finish_student,
-    load_student_weights,
-    resume_student,
-    save_student_state,
-    write_method_json,
-)
+from ualpr.methods.runs import TrainingClouds, load_run_weights
 
 AGREEING = ("ensemble", "dropout", "packed", "distilled")
 
@@ -61,45 +55,36 @@ class _Student(nn.Module):
         self.lin = nn.Linear(3, dim)
 
 
-def _step(student: nn.Module, optim: torch.optim.Optimizer) -> float:
-    loss = student.lin(torch.ones(2, 3)).pow(2).sum()
-    optim.zero_grad()
-    loss.backward()
-    optim.step()
-    return float(loss.detach())
+def test_a_finished_runs_weights_load_and_a_wrong_one_is_named(tmp_path) -> None:
+    from ualpr.training.checkpoints import save_weights
 
-
-def test_student_state_resumes_where_it_stopped(tmp_path) -> None:
-    torch.manual_seed(0)
     student = _Student()
-    optim = torch.optim.Adam(student.parameters(), lr=0.1)
-    log = [_step(student, optim), _step(student, optim)]
-    save_student_state(tmp_path / "state.pt", student, optim, log)
-
-    torch.manual_seed(1)
-    again = _Student()
-    again_optim = torch.optim.Adam(again.parameters(), lr=0.1)
-    assert resume_student(tmp_path / "state.pt", again, again_optim, "cpu", False) == []
-    assert not torch.equal(again.lin.weight, student.lin.weight)
-    assert resume_student(tmp_path / "state.pt", again, again_optim, "cpu", True) == log
-    for k, v in student.state_dict().items():
-        assert torch.equal(again.state_dict()[k], v)
-    # the optimiser continues too: one more step of each gives the same weights
-    _step(student, optim)
-    _step(again, again_optim)
-    assert torch.equal(again.lin.weight, student.lin.weight)
-    assert resume_student(tmp_path / "missing.pt", again, again_optim, "cpu", True) == []
-
-
-def test_finished_student_loads_and_a_wrong_one_is_named(tmp_path) -> None:
-    student = _Student()
-    record = {"method": "x", "complete": False}
-    write_method_json(tmp_path, record)
-    finish_student(tmp_path, student, record, [0.5, 0.25])
-    assert record["complete"] and record["log"] == [{"epoch": 1, "loss": 0.5},
-                                                   {"epoch": 2, "loss": 0.25}]
-    loaded = load_student_weights(tmp_path, _Student().train())
+    save_weights(tmp_path / "model.safetensors", student)
+    loaded = load_run_weights(tmp_path, _Student().train(), "student weights",
+                              "student.safetensors")
     assert not loaded.training
     assert torch.equal(loaded.lin.weight, student.lin.weight)
-    with pytest.raises(UalprError, match="student.safetensors: not this run's student"):
-        load_student_weights(tmp_path, _Student(dim=5))
+    with pytest.raises(UalprError, match="model.safetensors: not this run's student weights"):
+        load_run_weights(tmp_path, _Student(dim=5), "student weights", "student.safetensors")
+    # a run of an earlier ualpr keeps its weights under their old name
+    (tmp_path / "model.safetensors").rename(tmp_path / "student.safetensors")
+    again = load_run_weights(tmp_path, _Student(), "student weights", "student.safetensors")
+    assert torch.equal(again.lin.weight, student.lin.weight)
+
+
+def test_training_clouds_come_in_seeded_batches_without_a_single_cloud() -> None:
+    import numpy as np
+
+    from ualpr.training.distributed import DistContext
+
+    dataset = [(torch.rand(16, 3), i) for i in range(9)]
+    seen = []
+    tc = TrainingClouds(dataset, 4, seed=3, augment=lambda c, e, s: seen.append((e, s)) or c,
+                        ctx=DistContext())
+    first = tc.batches(1)
+    assert [len(b) for b in first] == [4, 4]  # 9 clouds: the last single one is left out
+    assert all(np.array_equal(a, b) for a, b in zip(first, tc.batches(1), strict=True))
+    assert not all(np.array_equal(a, b) for a, b in zip(first, tc.batches(2), strict=True))
+    order = np.random.default_rng([3, 0]).permutation(9)  # epoch 1 = the seed's 0th order
+    np.testing.assert_array_equal(np.concatenate(first), order[:8])
+    assert tc.clouds(first[0], epoch=1, step=0).shape == (4, 16, 3) and seen == [(0, 0)]

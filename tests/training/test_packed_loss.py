@@ -14,9 +14,8 @@ from ualpr.training.trainer import compute_loss
 
 
 class _Grouped(nn.Module):
-    def __init__(self, groups: int) -> None:
+    def __init__(self) -> None:
         super().__init__()
-        self.descriptor_groups = groups
         self.mlp = nn.Sequential(nn.Linear(3, 16), nn.ReLU(), nn.Linear(16, 12))
 
     def forward(self, clouds: torch.Tensor) -> torch.Tensor:
@@ -32,8 +31,8 @@ def test_loss_and_stats_are_the_mean_over_members(tiny_world) -> None:
     clouds = torch.rand(len(labels), 64, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1
     loss_fn = BatchHardTripletLoss(margin=0.2)
     torch.manual_seed(0)
-    net = _Grouped(3)
-    loss, stats = compute_loss(net, clouds, labels, masks, loss_fn, DistContext())
+    net = _Grouped()
+    loss, stats = compute_loss(net, clouds, labels, masks, loss_fn, DistContext(), members=3)
     pos, neg = masks(labels)
     emb = net(clouds)
     parts = [loss_fn(emb[:, 4 * g:4 * (g + 1)], pos, neg) for g in range(3)]  # by hand

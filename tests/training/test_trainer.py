@@ -12,7 +12,7 @@ import yaml
 from ualpr.cli import main
 from ualpr.errors import ConfigError, DataFormatError
 from ualpr.training import load_trained_model, parse_config, train
-from ualpr.training.checkpoints import list_checkpoints, load_checkpoint
+from ualpr.training.checkpoints import list_checkpoints, load_checkpoint, load_state
 
 TINY = {"seed": 7, "device": "cpu", "data": {"training_set": "tiny"},
         "model": {"name": "pointnetvlad", "kwargs": {
@@ -28,7 +28,9 @@ class _Killed(Exception):
 
 
 def _weights(path) -> dict[str, torch.Tensor]:
-    return torch.load(path, weights_only=True)
+    from safetensors.torch import load_file
+
+    return load_file(str(path))
 
 
 def _assert_same(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> None:
@@ -58,16 +60,17 @@ def test_resume_after_a_kill_reaches_the_same_weights(tiny_world, tmp_path) -> N
     with pytest.raises(_Killed):
         train(cfg, tiny_world.root, tmp_path / "cut", progress=False, on_epoch_end=kill_after_first)
     assert [e for e, _ in list_checkpoints(tmp_path / "cut")] == [1]
-    assert not (tmp_path / "cut" / "model.pt").exists()
+    assert not (tmp_path / "cut" / "model.safetensors").exists()
     with pytest.raises(ConfigError, match="--resume"):
         train(cfg, tiny_world.root, tmp_path / "cut", progress=False)
     resumed = train(cfg, tiny_world.root, tmp_path / "cut", resume=True, progress=False)
     _assert_same(_weights(full), _weights(resumed))
-    s_full = load_checkpoint(tmp_path / "full" / "checkpoints" / "epoch_002.pt")
-    s_cut = load_checkpoint(tmp_path / "cut" / "checkpoints" / "epoch_002.pt")
-    assert s_full["sampler"] == s_cut["sampler"]
+    s_full = load_state(tmp_path / "full" / "checkpoints" / "epoch_002")
+    s_cut = load_state(tmp_path / "cut" / "checkpoints" / "epoch_002")
+    assert s_full["objective"]["sampler"] == s_cut["objective"]["sampler"]
     for a, b in zip(s_full["optimizer"]["state"].values(), s_cut["optimizer"]["state"].values()):
         assert torch.equal(a["exp_avg"], b["exp_avg"])
+    assert s_full["scheduler"] == s_cut["scheduler"] and s_full["history"][0]["epoch"] == 1
     with open(tmp_path / "cut" / "metrics.csv") as f:
         assert [int(r["epoch"]) for r in csv.DictReader(f)] == [1, 2]
     sessions = json.loads((tmp_path / "cut" / "environment.json").read_text())
@@ -100,9 +103,12 @@ def test_run_folder_outputs_and_load_trained_model(tiny_world, tmp_path) -> None
     assert not model.training
     clouds = torch.rand(3, 128, 3)
     assert model(clouds).shape == (3, 8)
-    _assert_same(model.state_dict(), _weights(run / "model.pt"))
-    from_ckpt = load_trained_model(run, checkpoint=run / "checkpoints" / "epoch_002.pt")
+    _assert_same(model.state_dict(), _weights(run / "model.safetensors"))
+    from_ckpt = load_trained_model(run, checkpoint=run / "checkpoints" / "epoch_002")
     _assert_same(from_ckpt.state_dict(), model.state_dict())
+    # nothing in a checkpoint is pickled: safetensors and JSON
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [
+        "epoch_002.json", "epoch_002.safetensors"]
 
 
 def test_checkpoints_refuse_pickled_objects(tmp_path) -> None:
@@ -128,7 +134,7 @@ def test_cli_trains_and_reports_bad_config_on_one_line(tiny_world, tmp_path, cap
     cfg_path.write_text(yaml.safe_dump({**TINY, "train": {**TINY["train"], "epochs": 1}}))
     rc = main(["train", "--config", str(cfg_path), "--data", str(tiny_world.root),
                "--out", str(tmp_path / "run"), "--seed", "3", "--no-progress"])
-    assert rc == 0 and (tmp_path / "run" / "model.pt").is_file()
+    assert rc == 0 and (tmp_path / "run" / "model.safetensors").is_file()
     assert yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())["seed"] == 3
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump({**TINY, "train": {**TINY["train"], "lrr": 1}}))
@@ -151,3 +157,43 @@ def test_minkloc3d_trains_through_the_same_loop(tiny_world, tmp_path) -> None:
     train(cfg, tiny_world.root, tmp_path / "run", progress=False)
     model = load_trained_model(tmp_path / "run")
     assert model(torch.rand(2, 128, 3) * 2 - 1).shape == (2, 16)
+
+
+def test_runs_of_an_earlier_ualpr_still_evaluate_but_do_not_resume(tiny_world, tmp_path) -> None:
+    """A run folder of the `.pt` format (model.pt, epoch_NNN.pt) loads for evaluation; resuming
+    it is one line that says why."""
+    cfg = parse_config({**TINY, "train": {**TINY["train"], "epochs": 1}})
+    train(cfg, tiny_world.root, tmp_path / "run", progress=False)
+    run = tmp_path / "run"
+    weights = _weights(run / "model.safetensors")
+    (run / "model.safetensors").unlink()
+    for f in (run / "checkpoints").iterdir():
+        f.unlink()
+    torch.save(weights, run / "model.pt")
+    torch.save({"model": weights, "epoch": 1}, run / "checkpoints" / "epoch_001.pt")
+    _assert_same(load_trained_model(run).state_dict(), weights)
+    with pytest.raises(ConfigError, match="earlier ualpr"):
+        train(cfg, tiny_world.root, run, resume=True, progress=False)
+
+
+def test_the_state_codec_round_trips_optimiser_and_scheduler_states() -> None:
+    from collections import Counter
+
+    from ualpr.training.checkpoints import decode_state, encode_state
+
+    net = torch.nn.Linear(3, 2)
+    opt = torch.optim.Adam(net.parameters(), lr=0.1)
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, [2, 5], 0.5)
+    net(torch.ones(4, 3)).sum().backward()
+    opt.step()
+    sched.step()
+    state = {"opt": opt.state_dict(), "sched": sched.state_dict(), "odd": (1, float("nan")),
+             "c": Counter({3: 2})}
+    tensors, skeleton = encode_state(state)
+    import json
+
+    back = decode_state(json.loads(json.dumps(skeleton)), tensors, "t")
+    assert back["sched"] == sched.state_dict() and back["c"] == Counter({3: 2})
+    assert back["odd"][0] == 1 and back["odd"][1] != back["odd"][1]
+    assert torch.equal(back["opt"]["state"][0]["exp_avg"], opt.state_dict()["state"][0]["exp_avg"])
+    assert back["opt"]["param_groups"] == opt.state_dict()["param_groups"]

@@ -36,17 +36,18 @@ from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_optio
 from ualpr.methods.embedding import module_fingerprint, prepare_signature
 from ualpr.methods.heads import OnDescriptor, descriptor_dim
 from ualpr.methods.runs import (
+    STUDENT_WEIGHTS,
+    TrainingClouds,
     find_training_set,
-    finish_student,
     load_network,
-    load_student_weights,
+    load_run_weights,
     read_method_json,
     refuse_to_overwrite,
-    resume_student,
-    save_student_state,
     single_run,
-    write_method_json,
+    train_method_run,
 )
+from ualpr.training.distributed import DistContext
+from ualpr.training.loop import Objective, Schedule
 
 
 class ResidualHead(nn.Module):
@@ -90,6 +91,55 @@ class MultiHeadNetwork(OnDescriptor):
 def distillation_loss(heads: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     """Mean over heads and clouds of 1 - cos(head, target); both (M, B, L)."""
     return (1 - F.cosine_similarity(heads, targets, dim=-1)).mean()
+
+
+class DistillationLoss(nn.Module):
+    """`distillation_loss` as a loss module: `(heads, targets) -> (loss, stats)`."""
+
+    def forward(self, heads: torch.Tensor,
+                targets: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        loss = distillation_loss(heads, targets)
+        return loss, {"loss": float(loss.detach())}
+
+
+class DistilledObjective(Objective):
+    """Head m of the student learns where member m points, on the members' augmented training
+    clouds (one quantisation and one set of kernel maps for all where the networks share
+    them)."""
+
+    def __init__(self, student: MultiHeadNetwork, members: Sequence[nn.Module],
+                 clouds: TrainingClouds, opts: DistilledTrainOptions, ctx: DistContext) -> None:
+        super().__init__(student, ctx)
+        self.members = list(members)
+        self.clouds, self.opts = clouds, opts
+        self.shared = prepare_signature(student.net) is not None and all(
+            prepare_signature(m) == prepare_signature(student.net) for m in self.members)
+        self.loss_fn = DistillationLoss()
+
+    def param_groups(self, lr: float) -> list[dict[str, Any]]:
+        student = self.trained
+        groups = [{"params": list(student.heads.parameters()), "lr": self.opts.lr}]
+        if self.opts.backbone_lr > 0:
+            groups.append({"params": list(student.net.parameters()), "lr": self.opts.backbone_lr})
+        return groups
+
+    def train_mode(self) -> None:
+        self.trained.train()
+        self.trained.net.train(self.opts.backbone_lr > 0)  # frozen: keeps its batch statistics
+
+    def batches(self, epoch: int) -> list[np.ndarray]:
+        return self.clouds.batches(epoch)
+
+    def loss(self, batch: np.ndarray, epoch: int,
+             step: int) -> tuple[torch.Tensor, dict[str, float]]:
+        clouds = self.clouds.clouds(batch, epoch, step)
+        student = self.trained
+        x = student.net.prepare(clouds) if self.shared else None
+        with torch.no_grad():
+            targets = torch.stack([m(clouds) if x is None else m.forward_prepared(x)
+                                   for m in self.members])
+        d = student.net(clouds) if x is None else student.net.forward_prepared(x)
+        return self.loss_fn(student.per_head(d), targets)
 
 
 @dataclass
@@ -189,26 +239,26 @@ def load_student(run: Path) -> MultiHeadNetwork:
         raise DataFormatError(f"{Path(run) / 'method.json'}: 'members' or 'train.hidden' is "
                               "not what a distilled run records")
     net = load_network(record["members"][0])
-    return load_student_weights(
-        run, MultiHeadNetwork(net, record["dim"], record["heads"], hidden))
+    return load_run_weights(run, MultiHeadNetwork(net, record["dim"], record["heads"], hidden),
+                            "student weights", STUDENT_WEIGHTS)
 
 
 def train_distilled(request: TrainRequest, opts: DistilledTrainOptions) -> None:
-    """Fit the student's heads to the frozen members on the teacher's training clouds;
-    resumable per epoch, deterministic for a seed."""
+    """Fit the student's heads to the frozen members on the teacher's training clouds, through
+    the one training loop (resumable per epoch, deterministic for a seed)."""
     from ualpr.data.clouds import CloudDataset
     from ualpr.training import load_config
     from ualpr.training.augmentation import TrainAugmentation
     from ualpr.training.checkpoints import CONFIG_NAME
-    from ualpr.training.distributed import resolve_device
+    from ualpr.training.distributed import init_distributed
 
     out = Path(request.out)
     refuse_to_overwrite(out, request.resume)
     member_paths = _teacher_members(Path(request.teacher), opts.heads)
     out.mkdir(parents=True, exist_ok=True)
-    device = resolve_device(request.device or "auto")
+    ctx = init_distributed(request.device or "auto")
     seed = request.seed or 0
-    members = [load_network(p).to(device).eval() for p in member_paths]
+    members = [load_network(p).to(ctx.device).eval() for p in member_paths]
     for m in members:
         m.requires_grad_(False)
     augment = TrainAugmentation(load_config(member_paths[0] / CONFIG_NAME).augmentation, seed)
@@ -218,48 +268,15 @@ def train_distilled(request: TrainRequest, opts: DistilledTrainOptions) -> None:
     torch.manual_seed(seed)
     dim = descriptor_dim(members[0])
     student = MultiHeadNetwork(copy.deepcopy(members[0]), dim, len(members), opts.hidden)
-    student.to(device).requires_grad_(True)
-    groups = [{"params": student.heads.parameters(), "lr": opts.lr}]
-    if opts.backbone_lr > 0:
-        groups.append({"params": student.net.parameters(), "lr": opts.backbone_lr})
-    else:
+    student.to(ctx.device).requires_grad_(True)
+    if opts.backbone_lr <= 0:
         student.net.requires_grad_(False)
-    optim = torch.optim.Adam(groups, weight_decay=opts.weight_decay)
-    shared = prepare_signature(student.net) is not None and all(
-        prepare_signature(m) == prepare_signature(student.net) for m in members)
-    state_path = out / "distilled_state.pt"
-    log = resume_student(state_path, student, optim, device, request.resume)
-    start = len(log)
+    objective = DistilledObjective(student, members, TrainingClouds(
+        dataset, opts.batch_size, seed, augment, ctx), opts, ctx)
     record = {"method": "distilled", "teacher": str(Path(request.teacher).resolve()),
               "members": [str(p) for p in member_paths],
               "member_fingerprints": [module_fingerprint(m) for m in members],
-              "dim": dim, "heads": len(members), "train": asdict(opts), "seed": seed,
-              "complete": False}
-    write_method_json(out, record)
-    from tqdm import tqdm
-
-    for epoch in tqdm(range(start, opts.epochs), desc="distil", initial=start,
-                      total=opts.epochs, disable=not request.progress):
-        order = np.random.default_rng([seed, epoch]).permutation(len(dataset))
-        student.train()
-        student.net.train(opts.backbone_lr > 0)  # a frozen network keeps its batch statistics
-        losses = []
-        for step, s in enumerate(range(0, len(order), opts.batch_size)):
-            idx = order[s:s + opts.batch_size]
-            if len(idx) < 2:  # batch norm cannot train on a single cloud
-                continue
-            clouds = torch.stack([dataset[int(i)][0] for i in idx])
-            clouds = augment(clouds, epoch, step).to(device)
-            x = student.net.prepare(clouds) if shared else None
-            with torch.no_grad():
-                targets = torch.stack([m(clouds) if x is None else m.forward_prepared(x)
-                                       for m in members])
-            d = student.net(clouds) if x is None else student.net.forward_prepared(x)
-            loss = distillation_loss(student.per_head(d), targets)
-            optim.zero_grad()
-            loss.backward()
-            optim.step()
-            losses.append(float(loss.detach()))
-        log.append(float(np.mean(losses)) if losses else float("nan"))
-        save_student_state(state_path, student, optim, log)
-    finish_student(out, student, record, log)
+              "dim": dim, "heads": len(members), "train": asdict(opts), "seed": seed}
+    train_method_run(out, objective, Schedule(opts.epochs, opts.lr, opts.weight_decay), record,
+                     seed=seed, resume=request.resume, progress=request.progress,
+                     desc="distil epoch")

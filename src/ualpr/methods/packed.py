@@ -84,7 +84,8 @@ class PackedEnsemble(Method):
     @classmethod
     def train_runs(cls, request: TrainRequest) -> list[Path]:
         overrides = cls.network_overrides(request.method_train)
-        return [train_network(request, request.out, model_overrides=overrides)]
+        return [train_network(request, request.out, model_overrides=overrides,
+                              loss_overrides={"members": overrides["groups"]})]
 
     @classmethod
     def network_overrides(cls, train: Mapping[str, Any] | None) -> dict[str, Any]:

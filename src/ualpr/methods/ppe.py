@@ -31,7 +31,7 @@ from scipy import sparse
 from torch import nn
 
 from ualpr.embeddings import Embeddings, Matches
-from ualpr.errors import ConfigError, DataFormatError, UalprError
+from ualpr.errors import ConfigError, UalprError
 from ualpr.evaluation.retrieval import member_similarities
 from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_options
 from ualpr.methods.embedding import module_fingerprint
@@ -39,11 +39,14 @@ from ualpr.methods.heads import OnDescriptor, descriptor_dim
 from ualpr.methods.runs import (
     find_training_set,
     load_network,
+    load_run_weights,
     read_method_json,
     refuse_to_overwrite,
     single_run,
-    write_method_json,
+    train_method_run,
 )
+from ualpr.training.distributed import DistContext
+from ualpr.training.loop import Objective, Schedule
 
 LOG_2PI = math.log(2 * math.pi)
 
@@ -80,9 +83,11 @@ class PPENetwork(OnDescriptor):
         self.net.eval()  # frozen: its batch norm statistics never move
         return self
 
-    def from_descriptor(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def from_descriptor(self, d: torch.Tensor,
+                        head: nn.Module | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mu, variance) of descriptors; `head` replaces the head (its DDP wrapper)."""
         mu = F.normalize(d, dim=-1) if self.normalize else d
-        return mu, self.head(d)
+        return mu, (head or self.head)(d)
 
 
 # --------------------------------------------------------------------------- MLS
@@ -143,6 +148,15 @@ def mls_loss(mu: torch.Tensor, var: torch.Tensor, positive_mask: torch.Tensor) -
     # not reproducible with two threads); index_select's backward is a deterministic index_add
     pick = torch.index_select
     return -mls_pairs(pick(mu, 0, i), pick(var, 0, i), pick(mu, 0, j), pick(var, 0, j)).mean()
+
+
+class MLSLoss(nn.Module):
+    """`mls_loss` as a loss module: `(mu, var, positive_mask) -> (loss, stats)`."""
+
+    def forward(self, mu: torch.Tensor, var: torch.Tensor,
+                positive_mask: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        loss = mls_loss(mu, var, positive_mask)
+        return loss, {"loss": float(loss.detach()), "variance": float(var.detach().mean())}
 
 
 # --------------------------------------------------------------------------- the method
@@ -226,17 +240,16 @@ class PPE(Method):
 
 
 def load_ppe_network(run: Path) -> PPENetwork:
-    from ualpr.training.checkpoints import apply_state, load_safetensors
-
     record = read_method_json(run, "ppe", {"teacher": str, "teacher_fingerprint": str,
                                            "dim": int, "hidden": int, "normalize": bool})
+    if not record.get("complete", True):  # runs of an earlier ualpr have no such key
+        raise UalprError(f"{run}: PPE training has not finished; re-run it with --resume")
     backbone = load_network(record["teacher"])
     if module_fingerprint(backbone) != record["teacher_fingerprint"]:
         raise UalprError(f"{run}: its teacher run {record['teacher']} has changed since the head "
                          "was trained; retrain the head")
-    head = PPEHead(record["dim"], record["hidden"])
-    path = Path(run) / "head.safetensors"
-    apply_state(head, load_safetensors(path, "PPE head"), path, "the PPE head's weights")
+    head = load_run_weights(run, PPEHead(record["dim"], record["hidden"]), "PPE head weights",
+                            "head.safetensors")
     return PPENetwork(backbone, head, record["normalize"]).eval()
 
 
@@ -274,74 +287,68 @@ def positive_mask(batch: np.ndarray, positives: sparse.csr_matrix) -> torch.Tens
     return torch.from_numpy(mask)
 
 
-def train_ppe(request: TrainRequest, opts: PPETrainOptions) -> None:
-    """Train the variance head on descriptors of the training set from the frozen teacher."""
-    from safetensors.torch import save_file
+class PPEObjective(Objective):
+    """The variance head learns the mutual likelihood score of positive pairs, on descriptors
+    of the training clouds from the frozen network (computed once, through the cache)."""
 
-    from ualpr.training.distributed import resolve_device
+    def __init__(self, net: PPENetwork, descriptors: torch.Tensor,
+                 positives: Sequence[np.ndarray], batch_pairs: int, seed: int,
+                 ctx: DistContext) -> None:
+        super().__init__(net.head, ctx)
+        self.net, self.descriptors = net, descriptors
+        self.positives, self.batch_pairs, self.seed = positives, batch_pairs, seed
+        self.pos_matrix = positive_matrix(positives)
+        self.loss_fn = MLSLoss()
+
+    def batches(self, epoch: int) -> list[np.ndarray]:
+        from ualpr.training.loop import share
+
+        rng = np.random.default_rng([self.seed, epoch - 1])
+        # a batch is (anchor, positive) pairs side by side: share whole pairs
+        return [share(b.reshape(-1, 2), self.ctx).reshape(-1)
+                for b in positive_pair_batches(self.positives, self.batch_pairs, rng)]
+
+    def loss(self, batch: np.ndarray, epoch: int,
+             step: int) -> tuple[torch.Tensor, dict[str, float]]:
+        d = self.descriptors[torch.from_numpy(batch).to(self.ctx.device)]
+        mu, var = self.net.from_descriptor(d, self.step_module)
+        mask = positive_mask(batch, self.pos_matrix).to(self.ctx.device)
+        return self.loss_fn(mu, var, mask)
+
+
+def train_ppe(request: TrainRequest, opts: PPETrainOptions) -> None:
+    """Train the variance head on descriptors of the training set from the frozen teacher,
+    through the one training loop (resumable per epoch)."""
+    from ualpr.training.distributed import init_distributed
+    from ualpr.training.trainer import check_positive_pairs
 
     out = Path(request.out)
     refuse_to_overwrite(out, request.resume)
     out.mkdir(parents=True, exist_ok=True)
     teacher_run = Path(request.teacher).resolve()
-    device = resolve_device(request.device or "auto")
-    backbone = load_network(teacher_run).to(device)
+    ctx = init_distributed(request.device or "auto")
+    backbone = load_network(teacher_run).to(ctx.device)
     training = find_training_set(request.data, teacher_run)
+    check_positive_pairs(training)  # the head learns from positive pairs: refuse a set without
     order = sorted(training.tuples)
     paths = [training.tuples[i].rel_scan_filepath for i in order]
     index_of = {t: n for n, t in enumerate(order)}
     positives = [np.array([index_of[int(p)] for p in training.tuples[i].positives
                            if int(p) in index_of and int(p) != i], np.int64) for i in order]
-    from ualpr.training.trainer import check_positive_pairs
-
-    check_positive_pairs(training)  # the head learns from positive pairs: refuse a set without
-    pos_matrix = positive_matrix(positives)
     seed = request.seed or 0
     torch.manual_seed(seed)
-
     descriptors = _frozen_descriptors(backbone, training.root, paths, out / "descriptor_cache",
-                                      device).to(device)
+                                      ctx.device).to(ctx.device)
     dim = descriptors.shape[1]
-    net = PPENetwork(backbone, PPEHead(dim, opts.hidden), opts.normalize).to(device)
-    head = net.head
-    optim = torch.optim.Adam(head.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
-    state_path = out / "ppe_state.pt"
-    start = 0
-    if request.resume and state_path.exists():
-        from ualpr.training.checkpoints import apply_state, load_checkpoint
-
-        state = load_checkpoint(state_path, device, keys=("head", "optim", "epoch"))
-        apply_state(head, state["head"], state_path, "the PPE head's weights")
-        apply_state(optim, state["optim"], state_path, "the optimiser's state")
-        if type(state["epoch"]) is not int or not 0 <= state["epoch"] <= opts.epochs:
-            raise DataFormatError(f"{state_path}: 'epoch' is not an epoch of this run")
-        start = state["epoch"]
-    head.train()
-    log = []
-    for epoch in range(start, opts.epochs):
-        rng = np.random.default_rng([seed, epoch])
-        losses = []
-        for batch in positive_pair_batches(positives, opts.batch_pairs, rng):
-            d = descriptors[torch.from_numpy(batch).to(device)]
-            mu, var = net.from_descriptor(d)
-            loss = mls_loss(mu, var, positive_mask(batch, pos_matrix).to(device))
-            optim.zero_grad()
-            loss.backward()
-            optim.step()
-            losses.append(float(loss.detach()))
-        log.append({"epoch": epoch + 1, "loss": float(np.mean(losses)) if losses else None})
-        _save_torch(state_path, {"head": head.state_dict(), "optim": optim.state_dict(),
-                                 "epoch": epoch + 1})
-    from ualpr.fileio import atomic_path
-
-    with atomic_path(out / "head.safetensors") as tmp:
-        save_file({k: v.detach().cpu().contiguous() for k, v in head.state_dict().items()},
-                  str(tmp))
+    net = PPENetwork(backbone, PPEHead(dim, opts.hidden), opts.normalize).to(ctx.device)
+    objective = PPEObjective(net, descriptors, positives, opts.batch_pairs, seed, ctx)
     record = {"method": "ppe", "teacher": str(teacher_run),
               "teacher_fingerprint": module_fingerprint(backbone), "dim": dim,
               "hidden": opts.hidden, "normalize": opts.normalize, "train": asdict(opts),
-              "seed": seed, "log": log}
-    write_method_json(out, record)
+              "seed": seed}
+    train_method_run(out, objective, Schedule(opts.epochs, opts.lr, opts.weight_decay), record,
+                     seed=seed, resume=request.resume, progress=request.progress,
+                     desc="ppe epoch")
 
 
 def _frozen_descriptors(backbone: nn.Module, root: Path, paths: Sequence[str], cache: Path,
@@ -350,10 +357,3 @@ def _frozen_descriptors(backbone: nn.Module, root: Path, paths: Sequence[str], c
     from ualpr.methods.embedding import embed_paths
 
     return embed_paths([backbone], root, paths, device=device, cache_dir=cache).mean[0]
-
-
-def _save_torch(path: Path, obj: Any) -> None:
-    from ualpr.fileio import atomic_path
-
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)

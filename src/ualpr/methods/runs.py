@@ -13,14 +13,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
 from ualpr.errors import ConfigError, DataFormatError, UalprError
-from ualpr.fileio import atomic_path, read_json, write_text_atomic
+from ualpr.fileio import read_json, write_text_atomic
 
 METHOD_JSON = "method.json"
-STUDENT_WEIGHTS = "student.safetensors"
+STUDENT_WEIGHTS = "student.safetensors"  # the students of an earlier ualpr (now model.safetensors)
 
 
 @dataclass
@@ -47,12 +48,14 @@ def load_network(run: str | Path) -> nn.Module:
 def train_network(
     request: Any, out: Path, seed_offset: int = 0,
     model_overrides: Mapping[str, Any] | None = None,
+    loss_overrides: Mapping[str, Any] | None = None,
 ) -> Path:
     """Train one base network with the standard trainer into `out`; return `out`.
 
     The base config is `request.config` with the seed (`request.seed`, else the config's, plus
-    `seed_offset`) and the device replaced, and
-    `model_overrides` merged into `model.kwargs` (a dropout rate). With `request.resume`, a run
+    `seed_offset`) and the device replaced, `model_overrides` merged into `model.kwargs` (a
+    dropout rate, a packed width) and `loss_overrides` into `loss` (a packed ensemble's
+    `members`, one loss each). With `request.resume`, a run
     that has begun continues and one that has not starts, so `--resume` can be given to every
     ensemble member job alike.
     """
@@ -65,7 +68,8 @@ def train_network(
     kwargs = {**cfg.model.kwargs, **dict(model_overrides or {})}
     seed = (cfg.seed if request.seed is None else request.seed) + seed_offset
     update: dict[str, Any] = {"seed": seed,
-                              "model": cfg.model.model_copy(update={"kwargs": kwargs})}
+                              "model": cfg.model.model_copy(update={"kwargs": kwargs}),
+                              "loss": cfg.loss.model_copy(update=dict(loss_overrides or {}))}
     if request.device is not None:
         update["device"] = request.device
     cfg = cfg.model_copy(update=update)
@@ -139,56 +143,63 @@ def refuse_to_overwrite(out: Path, resume: bool) -> None:
                           "pass --resume to continue it or choose another folder")
 
 
-# --------------------------------------------------------------------------- student runs
-# STUN and the distilled ensemble train a whole student network, epoch by epoch: a state file
-# after each epoch makes the run resumable, and the finished student is written as safetensors
-# next to its `method.json`.
+# --------------------------------------------------------------------------- method runs
+# PPE, STUN and the distilled ensemble train through the one training loop
+# (`ualpr.training.loop.fit`): its checkpoints make them resumable, its `model.safetensors`
+# holds what they trained (a head, a student), and `method.json` names the method, its teacher
+# and, once training has finished, `complete: true` and the per-epoch losses.
 
 
-def resume_student(
-    state_path: Path, student: nn.Module, optim: torch.optim.Optimizer,
-    device: str | torch.device, resume: bool,
-) -> list[float]:
-    """The per-epoch losses of the epochs already trained, with the student and the optimiser
-    restored to the end of the last one; [] for a fresh start."""
-    from ualpr.training.checkpoints import apply_state, load_checkpoint
+def train_method_run(out: Path, objective: Any, schedule: Any, record: dict[str, Any], *,
+                     seed: int, resume: bool, progress: bool, desc: str) -> None:
+    """Train `objective` into the method run `out`: `method.json` first (incomplete), the loop,
+    then the record marked complete with the per-epoch losses."""
+    from ualpr.training.loop import fit
 
-    if not (resume and state_path.exists()):
-        return []
-    state = load_checkpoint(state_path, device, keys=("student", "optim", "log"))
-    apply_state(student, state["student"], state_path, "the student's weights")
-    apply_state(optim, state["optim"], state_path, "the optimiser's state")
-    log = state["log"]
-    if not (isinstance(log, torch.Tensor) and log.dtype.is_floating_point and log.dim() <= 1):
-        raise DataFormatError(f"{state_path}: 'log' is not a tensor of epoch losses")
-    return [float(v) for v in log.reshape(-1)]
+    write_method_json(out, {**record, "complete": False})
+    history = fit(objective, out, schedule, seed=seed, resume=resume, progress=progress,
+                  desc=desc)
+    record.update(complete=True, log=[{"epoch": int(r["epoch"]), "loss": r.get("loss")}
+                                      for r in history])
+    write_method_json(out, record)
 
 
-def save_student_state(state_path: Path, student: nn.Module, optim: torch.optim.Optimizer,
-                       log: Sequence[float]) -> None:
-    """The state after epoch `len(log)`, replaced atomically (a kill leaves the previous one)."""
-    with atomic_path(state_path) as tmp:
-        torch.save({"student": student.state_dict(), "optim": optim.state_dict(),
-                    "epoch": len(log), "log": torch.tensor(list(log), dtype=torch.float64)}, tmp)
+def load_run_weights(run: Path, module: nn.Module, what: str, legacy: str) -> nn.Module:
+    """`module` with the trained weights of the finished method run `run` (its
+    `model.safetensors`, or the `legacy` file of an earlier ualpr), in eval mode."""
+    from ualpr.training.checkpoints import MODEL_NAME, apply_state, load_safetensors
+
+    path = Path(run) / MODEL_NAME
+    if not path.is_file() and (Path(run) / legacy).is_file():
+        path = Path(run) / legacy
+    apply_state(module, load_safetensors(path, what), path, f"not this run's {what}: they")
+    return module.eval()
 
 
-def finish_student(out: Path, student: nn.Module, record: dict[str, Any],
-                   log: Sequence[float]) -> None:
-    """Write the trained student's weights, then mark the run's record complete."""
-    from safetensors.torch import save_file
+class TrainingClouds:
+    """The training clouds a student learns on, as STUN and the distilled ensemble do: a new
+    order every epoch (from (seed, epoch)), batches of `batch_size` (a last single cloud is
+    skipped: batch norm cannot train on one), this process's share of each, and the teacher
+    run's augmentation (the same clouds go to the teacher and the student)."""
 
-    with atomic_path(Path(out) / STUDENT_WEIGHTS) as tmp:
-        save_file({k: v.detach().cpu().contiguous() for k, v in student.state_dict().items()},
-                  str(tmp))
-    record.update(complete=True, log=[{"epoch": i + 1, "loss": v} for i, v in enumerate(log)])
-    write_method_json(Path(out), record)
+    def __init__(self, dataset: Any, batch_size: int, seed: int, augment: Any,
+                 ctx: Any) -> None:
+        self.dataset, self.batch_size, self.seed = dataset, batch_size, seed
+        self.augment, self.ctx = augment, ctx
 
+    def batches(self, epoch: int) -> list[np.ndarray]:
+        """Epoch `epoch`'s batches of cloud indices (epochs count from 1)."""
+        from ualpr.training.loop import share
 
-def load_student_weights(run: Path, student: nn.Module) -> nn.Module:
-    """`student` with the weights of the finished run `run`, in eval mode."""
-    from ualpr.training.checkpoints import apply_state, load_safetensors
+        order = np.random.default_rng([self.seed, epoch - 1]).permutation(len(self.dataset))
+        out = []
+        for s in range(0, len(order), self.batch_size):
+            idx = order[s:s + self.batch_size]
+            if len(idx) >= 2:
+                out.append(share(idx, self.ctx))
+        return out
 
-    path = Path(run) / STUDENT_WEIGHTS
-    apply_state(student, load_safetensors(path, "student weights"), path,
-                "not this run's student weights: they")
-    return student.eval()
+    def clouds(self, idx: np.ndarray, epoch: int, step: int) -> torch.Tensor:
+        """The augmented clouds of one batch, on the training device."""
+        clouds = torch.stack([self.dataset[int(i)][0] for i in idx])
+        return self.augment(clouds, epoch - 1, step).to(self.ctx.device)

@@ -28,17 +28,18 @@ from ualpr.methods.base import Method, NetworkFactory, TrainRequest, parse_optio
 from ualpr.methods.embedding import module_fingerprint
 from ualpr.methods.heads import OnDescriptor, descriptor_dim
 from ualpr.methods.runs import (
+    STUDENT_WEIGHTS,
+    TrainingClouds,
     find_training_set,
-    finish_student,
     load_network,
-    load_student_weights,
+    load_run_weights,
     read_method_json,
     refuse_to_overwrite,
-    resume_student,
-    save_student_state,
     single_run,
-    write_method_json,
+    train_method_run,
 )
+from ualpr.training.distributed import DistContext
+from ualpr.training.loop import Objective, Schedule
 
 
 class STUNStudent(OnDescriptor):
@@ -65,6 +66,40 @@ def stun_loss(teacher: torch.Tensor, student: torch.Tensor, var: torch.Tensor) -
     """sum_d (t - s)^2 / (2 var + 1e-6) + 0.5 log var, averaged over the batch."""
     per_dim = (teacher - student) ** 2 / (2 * var + 1e-6) + 0.5 * torch.log(var)
     return per_dim.sum(-1).mean()
+
+
+class STUNLoss(nn.Module):
+    """`stun_loss` as a loss module: `(teacher, student, variance) -> (loss, stats)`."""
+
+    def forward(self, teacher: torch.Tensor, student: torch.Tensor,
+                var: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        loss = stun_loss(teacher, student, var)
+        return loss, {"loss": float(loss.detach()),
+                      "teacher_distance": float(((teacher - student) ** 2).sum(-1).mean()),
+                      "variance": float(var.detach().mean())}
+
+
+class STUNObjective(Objective):
+    """The student learns the frozen teacher's descriptor and a variance, on the teacher's
+    augmented training clouds."""
+
+    def __init__(self, student: STUNStudent, teacher: nn.Module, clouds: TrainingClouds,
+                 ctx: DistContext) -> None:
+        super().__init__(student, ctx)
+        self.teacher = teacher
+        self.clouds = clouds
+        self.loss_fn = STUNLoss()
+
+    def batches(self, epoch: int) -> list[np.ndarray]:
+        return self.clouds.batches(epoch)
+
+    def loss(self, batch: np.ndarray, epoch: int,
+             step: int) -> tuple[torch.Tensor, dict[str, float]]:
+        clouds = self.clouds.clouds(batch, epoch, step)
+        with torch.no_grad():
+            t = self.teacher(clouds)
+        mu, var = self.step_module(clouds)
+        return self.loss_fn(t, mu, var)
 
 
 @dataclass
@@ -145,29 +180,31 @@ class STUN(Method):
 
 
 def load_student(run: Path) -> STUNStudent:
-    record = read_method_json(run, "stun", {"teacher": str, "dim": int})
+    record = read_method_json(run, "stun")
     if not record.get("complete"):
         raise UalprError(f"{run}: STUN training has not finished; re-run it with --resume")
     net = load_network(record["teacher"])  # the architecture; weights come from the student
     normalized = bool(record.get("train", {}).get("normalized_head", False))
-    return load_student_weights(run, STUNStudent(net, record["dim"], normalized))
+    return load_run_weights(run, STUNStudent(net, record["dim"], normalized), "student weights",
+                            STUDENT_WEIGHTS)
 
 
 def train_stun(request: TrainRequest, opts: STUNTrainOptions) -> None:
-    """Distil the frozen teacher into a student with a variance head; resumable per epoch."""
+    """Distil the frozen teacher into a student with a variance head, through the one
+    training loop (resumable per epoch)."""
     from ualpr.data.clouds import CloudDataset
     from ualpr.training import load_config
     from ualpr.training.augmentation import TrainAugmentation
     from ualpr.training.checkpoints import CONFIG_NAME
-    from ualpr.training.distributed import resolve_device
+    from ualpr.training.distributed import init_distributed
 
     out = Path(request.out)
     refuse_to_overwrite(out, request.resume)
     out.mkdir(parents=True, exist_ok=True)
     teacher_run = Path(request.teacher).resolve()
-    device = resolve_device(request.device or "auto")
+    ctx = init_distributed(request.device or "auto")
     seed = request.seed or 0
-    teacher = load_network(teacher_run).to(device).eval()
+    teacher = load_network(teacher_run).to(ctx.device).eval()
     augment = TrainAugmentation(load_config(teacher_run / CONFIG_NAME).augmentation, seed)
     if not opts.augment:
         augment.cfg = augment.cfg.model_copy(update={"enabled": False})
@@ -176,7 +213,7 @@ def train_stun(request: TrainRequest, opts: STUNTrainOptions) -> None:
     training = find_training_set(request.data, teacher_run)
     dataset = CloudDataset(training, cache=True)
     torch.manual_seed(seed)
-    dim = descriptor_dim(teacher, dataset[0][0][None].to(device))
+    dim = descriptor_dim(teacher, dataset[0][0][None].to(ctx.device))
     if opts.init == "scratch":
         from ualpr.models import build_model
 
@@ -184,35 +221,14 @@ def train_stun(request: TrainRequest, opts: STUNTrainOptions) -> None:
         net = build_model(model.name, **model.kwargs)  # fresh weights from the seed above
     else:
         net = copy.deepcopy(teacher)
-    student = STUNStudent(net, dim, opts.normalized_head).to(device)
+    student = STUNStudent(net, dim, opts.normalized_head).to(ctx.device)
     for p in student.parameters():
         p.requires_grad_(True)
-    optim = torch.optim.Adam(student.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
-    state_path = out / "stun_state.pt"
-    log = resume_student(state_path, student, optim, device, request.resume)
+    objective = STUNObjective(student, teacher, TrainingClouds(dataset, opts.batch_size, seed,
+                                                               augment, ctx), ctx)
     record = {"method": "stun", "teacher": str(teacher_run),
               "teacher_fingerprint": module_fingerprint(teacher), "dim": dim,
-              "train": asdict(opts), "seed": seed, "complete": False}
-    write_method_json(out, record)
-    for epoch in range(len(log), opts.epochs):
-        rng = np.random.default_rng([seed, epoch])
-        order = rng.permutation(len(dataset))
-        student.train()
-        losses = []
-        for step, s in enumerate(range(0, len(order), opts.batch_size)):
-            idx = order[s:s + opts.batch_size]
-            if len(idx) < 2:  # batch norm cannot train on a single cloud
-                continue
-            clouds = torch.stack([dataset[int(i)][0] for i in idx])
-            clouds = augment(clouds, epoch, step).to(device)
-            with torch.no_grad():
-                t = teacher(clouds)
-            mu, var = student(clouds)
-            loss = stun_loss(t, mu, var)
-            optim.zero_grad()
-            loss.backward()
-            optim.step()
-            losses.append(float(loss.detach()))
-        log.append(float(np.mean(losses)) if losses else float("nan"))
-        save_student_state(state_path, student, optim, log)
-    finish_student(out, student, record, log)
+              "train": asdict(opts), "seed": seed}
+    train_method_run(out, objective, Schedule(opts.epochs, opts.lr, opts.weight_decay), record,
+                     seed=seed, resume=request.resume, progress=request.progress,
+                     desc="stun epoch")

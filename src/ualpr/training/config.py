@@ -59,6 +59,8 @@ class LossConfig(_Strict):
     name: Literal["batch_hard_triplet"] = "batch_hard_triplet"
     margin: float = Field(0.2, gt=0.0)
     swap: bool = True
+    members: int = Field(1, ge=1, le=64, description="the descriptor holds this many members "
+                         "side by side (a packed ensemble); each gets its own loss")
 
 
 class AugmentationConfig(_Strict):

@@ -1,12 +1,12 @@
-"""The training loop: geographic batch-hard triplets, augmentation, checkpoints, resume, DDP.
+"""The base network's training: geographic batch-hard triplets on pairs of positives.
 
-`train(cfg, data_dir, run_dir)` trains one network and leaves in `run_dir`: `config.yaml` (the
-resolved config), `checkpoints/epoch_NNN.pt` (one per epoch, the last few kept), `metrics.csv`
-(one row per epoch) and `model.pt` (final weights). It is deterministic on CPU for a given seed
-(and thread count; `ualpr.reproducibility` removes two hazards of MKL first):
-the model is initialised after `torch.manual_seed(seed)`, and each epoch reseeds torch and derives
-the sampler's and the augmentation's Generators from (seed, epoch), so resuming from epoch k's
-checkpoint replays epochs k+1.. exactly as an uninterrupted run would.
+`train(cfg, data_dir, run_dir)` trains one network with `TripletObjective` through the one
+training loop (`ualpr.training.loop.fit`) and leaves in `run_dir`: `config.yaml` (the resolved
+config), `checkpoints/epoch_NNN.{safetensors,json}` (one per epoch, the last few kept),
+`metrics.csv` (one row per epoch), `environment.json` and `model.safetensors` (final weights).
+It is deterministic on CPU for a given seed (and thread count; `ualpr.reproducibility` removes
+two hazards of MKL first): the model is initialised after `torch.manual_seed(seed)`, and the
+loop reseeds torch and the sampler's and augmentation's generators from (seed, epoch).
 
 Launched by torchrun, each process trains on a slice of every global batch; embeddings are
 gathered for mining and the loss is scaled by the world size, because DDP averages gradients
@@ -15,48 +15,30 @@ while each process back-propagates only through its own slice.
 
 from __future__ import annotations
 
-import csv
 import importlib.util
-import io
 import json
-import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
-from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
-from tqdm import tqdm
 
 from ualpr.data.clouds import CloudDataset, collate_clouds
 from ualpr.data.sets import TrainingSet, load_training_set
 from ualpr.errors import ConfigError, DataFormatError
-from ualpr.fileio import remove_stale_temps, write_bytes_atomic, write_text_atomic
+from ualpr.fileio import remove_stale_temps, write_text_atomic
 from ualpr.models import build_model
 from ualpr.reproducibility import prepare_cpu_math
 from ualpr.training import checkpoints as ckpt
 from ualpr.training.augmentation import TrainAugmentation
 from ualpr.training.config import TrainConfig, load_config
 from ualpr.training.distributed import DistContext, gather, gather_with_grad, init_distributed
-from ualpr.training.losses import MaskedLoss, build_loss
+from ualpr.training.loop import EpochCallback, Objective, Schedule, fit
+from ualpr.training.losses import build_loss
 from ualpr.training.mining import GeographicMasks
 from ualpr.training.sampler import PairBatchSampler
-
-METRIC_COLUMNS = (
-    "epoch", "batch_size", "lr", "batches", "loss", "non_zero_rate", "num_triplets",
-    "mean_pos_dist", "mean_neg_dist", "embedding_norm", "seconds",
-)
-
-EpochCallback = Callable[[int, dict[str, float]], None]
-
-
-def epoch_seed(seed: int, epoch: int) -> int:
-    """A torch seed for one epoch, independent of what happened in earlier epochs."""
-    return int(np.random.SeedSequence([seed, epoch]).generate_state(1, np.uint64)[0] >> 1)
 
 
 def training_pickle_path(cfg: TrainConfig, data_dir: Path) -> Path:
@@ -82,51 +64,85 @@ def compute_loss(
     clouds: torch.Tensor,
     labels: torch.Tensor,
     masks: GeographicMasks,
-    loss_fn: MaskedLoss,
+    loss_fn: nn.Module,
     ctx: DistContext,
+    members: int = 1,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Loss on the global batch from this process's slice (the whole batch in one process).
 
     The returned loss is scaled so that DDP's gradient averaging yields the gradient of the
     global-batch loss; the stats describe the global batch and agree on every process.
+    `members` > 1: the descriptor holds that many members side by side (a packed ensemble),
+    each learning from its own loss, as separately trained members would (one loss on the
+    joined descriptor would train one network, not an ensemble).
     """
     embeddings = gather_with_grad(model(clouds), ctx)
     all_labels = gather(labels.to(ctx.device), ctx)
     pos, neg = masks(all_labels)
-    groups = getattr(getattr(model, "module", model), "descriptor_groups", 1)
-    if groups == 1:
+    if members == 1:
         loss, stats = loss_fn(embeddings, pos, neg)
         return loss * ctx.world_size, stats
-    # A packed ensemble: each member learns from its own loss, as separately trained members
-    # would (one loss on the joined descriptor would train one network, not an ensemble).
-    parts = [loss_fn(e, pos, neg) for e in embeddings.chunk(groups, dim=1)]
+    parts = [loss_fn(e, pos, neg) for e in embeddings.chunk(members, dim=1)]
     loss = torch.stack([p[0] for p in parts]).mean()
-    stats = {k: sum(p[1][k] for p in parts) / groups for k in parts[0][1]}
+    stats = {k: sum(p[1][k] for p in parts) / members for k in parts[0][1]}
     return loss * ctx.world_size, stats
 
 
-@dataclass
-class _EpochStats:
-    sums: dict[str, float] = field(default_factory=dict)
-    batches: int = 0
+class TripletObjective(Objective):
+    """Batch-hard triplets over batches of positive pairs, with the config's augmentation; the
+    batch grows when too few triplets still violate the margin."""
 
-    def add(self, stats: dict[str, float]) -> None:
-        self.batches += 1
-        for k, v in stats.items():
-            self.sums[k] = self.sums.get(k, 0.0) + v
+    def __init__(self, cfg: TrainConfig, model: nn.Module, training_set: TrainingSet,
+                 ctx: DistContext) -> None:
+        super().__init__(model, ctx)
+        self.cfg = cfg
+        self.masks = GeographicMasks(training_set)
+        self.sampler = PairBatchSampler(
+            self.masks, len(training_set), cfg.train.batch_size, cfg.train.batch_size_limit,
+            cfg.train.batch_expansion_rate, seed=cfg.seed, rank=ctx.rank,
+            world_size=ctx.world_size,
+        )
+        self.loss_fn = build_loss(cfg.loss.name, cfg.loss.margin, cfg.loss.swap)
+        self.augment = TrainAugmentation(cfg.augmentation, cfg.seed)
+        self.loader = DataLoader(CloudDataset(training_set, cache=cfg.data.cache),
+                                 batch_sampler=self.sampler, collate_fn=collate_clouds,
+                                 num_workers=cfg.data.num_workers,
+                                 pin_memory=ctx.device.type == "cuda")
 
-    def mean(self, key: str) -> float:
-        return self.sums.get(key, 0.0) / max(self.batches, 1)
+    def batches(self, epoch: int) -> Iterable[tuple[torch.Tensor, torch.Tensor]]:
+        self.sampler.set_epoch(epoch)
+        return self.loader
 
+    def loss(self, batch: tuple[torch.Tensor, torch.Tensor], epoch: int,
+             step: int) -> tuple[torch.Tensor, dict[str, float]]:
+        clouds, labels = batch
+        clouds = self.augment(clouds, epoch, step, offset=self.ctx.rank * len(clouds))
+        clouds = clouds.to(self.ctx.device, non_blocking=True)
+        return compute_loss(self.step_module, clouds, labels, self.masks, self.loss_fn,
+                            self.ctx, self.cfg.loss.members)
 
-def _write_metrics(run_dir: Path, history: list[dict[str, float]]) -> None:
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=METRIC_COLUMNS, extrasaction="ignore")
-    writer.writeheader()
-    for row in history:
-        writer.writerow({k: (int(v) if k in ("epoch", "batch_size", "batches") else f"{v:.6g}")
-                         for k, v in row.items() if k in METRIC_COLUMNS})
-    write_text_atomic(run_dir / "metrics.csv", buf.getvalue())
+    def epoch_info(self) -> dict[str, float]:
+        return {"batch_size": self.sampler.batch_size}
+
+    def end_epoch(self, epoch: int, row: dict[str, float]) -> None:
+        if row.get("non_zero_rate", 0.0) < self.cfg.train.batch_expansion_threshold:
+            self.sampler.expand_batch()
+
+    def state(self) -> dict[str, Any]:
+        return {"sampler": self.sampler.state_dict()}
+
+    def load_state(self, state: dict[str, Any], where: Path) -> None:
+        ckpt.apply_state(self.sampler, state.get("sampler"), where, "the sampler's state")
+
+    def postfix(self, stats: dict[str, float]) -> dict[str, str]:
+        return {"loss": f"{stats['loss']:.3f}", "nz": f"{stats['non_zero_rate']:.2f}",
+                "pos": f"{stats['mean_pos_dist']:.2f}", "neg": f"{stats['mean_neg_dist']:.2f}",
+                "bs": str(self.sampler.batch_size)}
+
+    def summary(self, row: dict[str, float]) -> str:
+        return (f"loss {row['loss']:.4f} non-zero {row['non_zero_rate']:.2f} pos "
+                f"{row['mean_pos_dist']:.3f} neg {row['mean_neg_dist']:.3f} batch "
+                f"{int(row['batch_size'])}")
 
 
 def _tensorboard(run_dir: Path, enabled: bool) -> Any:
@@ -149,21 +165,22 @@ def _record_environment(run_dir: Path, start_epoch: int, world_size: int) -> Non
     write_text_atomic(path, json.dumps(sessions, indent=2) + "\n")
 
 
-def _prepare_run_dir(cfg: TrainConfig, run_dir: Path, resume: bool) -> int:
-    """Write or check `config.yaml`; the epoch to resume after (0 for a fresh run)."""
+def _prepare_run_dir(cfg: TrainConfig, run_dir: Path, resume: bool) -> bool:
+    """Write or check `config.yaml`; whether there is a run to resume."""
     config_path = run_dir / ckpt.CONFIG_NAME
     remove_stale_temps(run_dir)  # what a killed run was writing when it died
-    done = ckpt.list_checkpoints(run_dir)
-    if resume and not config_path.is_file() and not done \
-            and not (run_dir / ckpt.MODEL_NAME).exists():
+    started = (bool(ckpt.list_checkpoints(run_dir)) or bool(ckpt.legacy_checkpoints(run_dir))
+               or (run_dir / ckpt.MODEL_NAME).exists()
+               or (run_dir / ckpt.LEGACY_MODEL_NAME).exists())
+    if resume and not config_path.is_file() and not started:
         resume = False  # killed before its config was written: nothing to resume, start afresh
     if not resume:
-        if done or (run_dir / ckpt.MODEL_NAME).exists():
+        if started:
             raise ConfigError(f"--out {run_dir}: already holds a training run; pass --resume "
                               "to continue it or choose another folder")
         run_dir.mkdir(parents=True, exist_ok=True)
         write_text_atomic(config_path, cfg.to_yaml())
-        return 0
+        return False
     if not config_path.is_file():
         raise ConfigError(f"--resume: {run_dir} holds no {ckpt.CONFIG_NAME}; nothing to resume")
     saved = load_config(config_path)
@@ -172,7 +189,7 @@ def _prepare_run_dir(cfg: TrainConfig, run_dir: Path, resume: bool) -> int:
         diff = sorted(k for k in new if old.get(k) != new.get(k))
         raise ConfigError(f"--resume: the config differs from {config_path} in {', '.join(diff)}; "
                           "resume with the run's own config")
-    return done[-1][0] if done else 0
+    return True
 
 
 def check_positive_pairs(training_set: TrainingSet) -> None:
@@ -198,7 +215,8 @@ def train(
     on_epoch_end: EpochCallback | None = None,
     model_factory: Callable[[], nn.Module] | None = None,
 ) -> Path:
-    """Train per `cfg` on the benchmark folder `data_dir`; returns the path of `model.pt`.
+    """Train per `cfg` on the benchmark folder `data_dir`; returns the path of the final
+    weights (`model.safetensors`).
 
     `on_epoch_end(epoch, stats)` runs after each epoch's checkpoint is written (an exception
     there stops training like a kill would). `model_factory` replaces `build_model` (tests).
@@ -210,117 +228,29 @@ def train(
     if len(training_set) < 4:
         raise DataFormatError(f"{training_set.name}: only {len(training_set)} training tuples")
     check_positive_pairs(training_set)
-    start_epoch = _prepare_run_dir(cfg, run_dir, resume) if ctx.is_main else 0
+    resuming = _prepare_run_dir(cfg, run_dir, resume) if ctx.is_main else resume
     if ctx.is_main:
-        _record_environment(run_dir, start_epoch, ctx.world_size)
+        done = ckpt.list_checkpoints(run_dir) if resuming else []
+        _record_environment(run_dir, done[-1][0] if done else 0, ctx.world_size)
     if ctx.distributed:
-        holder = [start_epoch]
+        holder = [resuming]
         torch.distributed.broadcast_object_list(holder, src=0)
-        start_epoch = int(holder[0])
+        resuming = bool(holder[0])
 
     torch.manual_seed(cfg.seed)
-    if model_factory is not None:
-        model = model_factory()
-    else:
-        model = build_model(cfg.model.name, **cfg.model.kwargs)
-    model = model.to(ctx.device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.train.lr,
-                                 weight_decay=cfg.train.weight_decay)
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, cfg.train.milestones,
-                                                     cfg.train.gamma)
-    masks = GeographicMasks(training_set)
-    sampler = PairBatchSampler(
-        masks, len(training_set), cfg.train.batch_size, cfg.train.batch_size_limit,
-        cfg.train.batch_expansion_rate, seed=cfg.seed, rank=ctx.rank, world_size=ctx.world_size,
-    )
-    history: list[dict[str, float]] = []
-    if start_epoch:
-        path = ckpt.checkpoint_path(run_dir, start_epoch)
-        state = ckpt.load_checkpoint(path, ctx.device, keys=(
-            "model", "optimizer", "scheduler", "sampler", "history"))
-        ckpt.apply_state(model, state["model"], path, "the model's weights")
-        ckpt.apply_state(optimizer, state["optimizer"], path, "the optimiser's state")
-        ckpt.apply_state(scheduler, state["scheduler"], path, "the scheduler's state")
-        ckpt.apply_state(sampler, state["sampler"], path, "the sampler's state")
-        if not (isinstance(state["history"], list)
-                and all(isinstance(r, dict) for r in state["history"])):
-            raise DataFormatError(f"{path}: 'history' is not a list of epoch records")
-        history = list(state["history"])
-    net: nn.Module = model
-    if ctx.distributed:
-        net = DistributedDataParallel(
-            model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None
-        )
-    loss_fn = build_loss(cfg.loss.name, cfg.loss.margin, cfg.loss.swap)
-    augment = TrainAugmentation(cfg.augmentation, cfg.seed)
-    dataset = CloudDataset(training_set, cache=cfg.data.cache)
-    loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=collate_clouds,
-                        num_workers=cfg.data.num_workers,
-                        pin_memory=ctx.device.type == "cuda")
+    model = model_factory() if model_factory is not None else build_model(cfg.model.name,
+                                                                          **cfg.model.kwargs)
+    objective = TripletObjective(cfg, model.to(ctx.device), training_set, ctx)
+    schedule = Schedule(cfg.train.epochs, cfg.train.lr, cfg.train.weight_decay,
+                        tuple(cfg.train.milestones), cfg.train.gamma)
     writer = _tensorboard(run_dir, cfg.tensorboard) if ctx.is_main else None
-
-    for epoch in range(start_epoch + 1, cfg.train.epochs + 1):
-        torch.manual_seed(epoch_seed(cfg.seed, epoch))
-        sampler.set_epoch(epoch)
-        net.train()
-        epoch_stats = _EpochStats()
-        t0 = time.perf_counter()
-        bar = tqdm(loader, desc=f"epoch {epoch}/{cfg.train.epochs}", leave=False,
-                   disable=not (progress and ctx.is_main), dynamic_ncols=True)
-        for step, (clouds, labels) in enumerate(bar):
-            clouds = augment(clouds, epoch, step, offset=ctx.rank * len(clouds))
-            clouds = clouds.to(ctx.device, non_blocking=True)
-            loss, stats = compute_loss(net, clouds, labels, masks, loss_fn, ctx)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            epoch_stats.add(stats)
-            bar.set_postfix(loss=f"{stats['loss']:.3f}", nz=f"{stats['non_zero_rate']:.2f}",
-                            pos=f"{stats['mean_pos_dist']:.2f}",
-                            neg=f"{stats['mean_neg_dist']:.2f}", bs=sampler.batch_size)
-        bar.close()
-        row = {
-            "epoch": epoch, "batch_size": sampler.batch_size,
-            "lr": optimizer.param_groups[0]["lr"], "batches": epoch_stats.batches,
-            **{k: epoch_stats.mean(k) for k in (
-                "loss", "non_zero_rate", "num_triplets", "mean_pos_dist", "mean_neg_dist",
-                "embedding_norm")},
-            "seconds": time.perf_counter() - t0,
-        }
-        scheduler.step()
-        if row["non_zero_rate"] < cfg.train.batch_expansion_threshold:
-            sampler.expand_batch()
-        history.append(row)
-        if ctx.is_main:
-            ckpt.save_checkpoint(ckpt.checkpoint_path(run_dir, epoch), {
-                "epoch": epoch, "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                "sampler": sampler.state_dict(), "history": history,
-            })
-            ckpt.prune_checkpoints(run_dir, cfg.keep_checkpoints)
-            _write_metrics(run_dir, history)
-            if writer is not None:
-                for k, v in row.items():
-                    if k != "epoch":
-                        writer.add_scalar(f"train/{k}", v, epoch)
-            if progress:
-                tqdm.write(f"epoch {epoch}: loss {row['loss']:.4f} non-zero "
-                           f"{row['non_zero_rate']:.2f} pos {row['mean_pos_dist']:.3f} neg "
-                           f"{row['mean_neg_dist']:.3f} batch {row['batch_size']} "
-                           f"({row['seconds']:.1f} s)")
-        if on_epoch_end is not None:
-            on_epoch_end(epoch, row)
-
-    if writer is not None:
-        writer.close()
-    final = run_dir / ckpt.MODEL_NAME
-    if ctx.is_main:
-        buf = io.BytesIO()
-        torch.save(model.state_dict(), buf)
-        write_bytes_atomic(final, buf.getvalue())
-    if ctx.distributed:
-        torch.distributed.barrier()
-    return final
+    try:
+        fit(objective, run_dir, schedule, seed=cfg.seed, resume=resuming, progress=progress,
+            keep_checkpoints=cfg.keep_checkpoints, on_epoch_end=on_epoch_end, writer=writer)
+    finally:
+        if writer is not None:
+            writer.close()
+    return run_dir / ckpt.MODEL_NAME
 
 
 def train_from_files(
