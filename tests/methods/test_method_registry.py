@@ -22,7 +22,8 @@ def test_the_five_methods_are_registered() -> None:
 
 def test_every_method_has_a_config_and_every_config_parses() -> None:
     files = sorted(CONFIGS.glob("*.yaml"))
-    assert {f.stem for f in files} == set(method_names())
+    shipped = {n for n in method_names() if method_class(n).__module__.startswith("ualpr.")}
+    assert {f.stem for f in files} == shipped  # (a test may have registered one of its own)
     for f in files:
         config = load_method_config(f)
         assert config.name == f.stem

@@ -113,6 +113,15 @@ def load_benchmark_config(path: str | Path) -> BenchmarkConfig:
             raise ConfigError(f"{path}: {key}: {cfg.path(value)} does not exist")
 
     must_exist(cfg.network, "network")
+    for name, entry in cfg.methods.items():
+        if entry.config is not None:  # first: it may name the file of a method of one's own
+            must_exist(entry.config, f"methods.{name}.config")
+            if load_method_config(cfg.path(entry.config)).name != name:
+                raise ConfigError(f"{path}: methods.{name}.config names another method")
+        try:
+            method_class(name)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: methods: {exc}") from None
     if cfg.architectures is not None:
         if method_with_role(list(cfg.methods), "reference") is None:
             raise ConfigError(f"{path}: architectures: needs a reference ensemble (role "
@@ -124,15 +133,6 @@ def load_benchmark_config(path: str | Path) -> BenchmarkConfig:
     if cfg.data.root is not None and not cfg.path(cfg.data.root).is_dir():
         raise ConfigError(f"{path}: data.root: dataset root {cfg.path(cfg.data.root)} "
                           "is not a folder")
-    for name, entry in cfg.methods.items():
-        try:
-            method_class(name)
-        except ConfigError as exc:
-            raise ConfigError(f"{path}: methods: {exc}") from None
-        if entry.config is not None:
-            must_exist(entry.config, f"methods.{name}.config")
-            if load_method_config(cfg.path(entry.config)).name != name:
-                raise ConfigError(f"{path}: methods.{name}.config names another method")
     for m in cfg.ablation.ensemble_sizes:
         if m < 1:
             raise ConfigError(f"{path}: ablation.ensemble_sizes: sizes must be >= 1, got {m}")

@@ -168,9 +168,9 @@ class BenchmarkRunner:
             _, train_opts = _method_config(self.cfg, name)
             out = runs_dir / name
             step = f"train/{train_set}{tag}/{name}"
-            inputs = {"config": config.read_text(), "train": train_opts, "data": data_key,
-                      "seed": self.cfg.seed}
             cls = method_class(name)
+            inputs = {"config": config.read_text(), "train": train_opts, "data": data_key,
+                      "seed": self.cfg.seed, "method_code": method_code(cls)}
             teacher = None
             if name != self.baseline:
                 teacher = runs_dir / cls.teacher_method
@@ -221,7 +221,8 @@ class BenchmarkRunner:
         out = self.out / "results" / train_set / label
         inputs = {"train": train_key, "runs": [str(r) for r in runs], "options": options,
                   "sets": {s.name: self._set_digest(s) for s in sets},
-                  "intervals": self.cfg.intervals.model_dump()}
+                  "intervals": self.cfg.intervals.model_dump(),
+                  "method_code": method_code(method_class(method))}
 
         def run() -> dict:
             m = method_class(method).from_runs(runs, options, device=_device(self.cfg.device))
@@ -349,6 +350,18 @@ def training_order(methods: list[str], baseline: str) -> list[str]:
             raise ConfigError(f"methods: circular teachers among {', '.join(todo)}")
         order.append(ready[0])
     return order
+
+
+def method_code(cls: type) -> str:
+    """A hash of the file that defines a method outside ualpr (a method of one's own), so that
+    editing it redoes its steps as a change to ualpr's code does; '' for ualpr's own (the code
+    hash of every step covers them)."""
+    import inspect
+
+    path = Path(inspect.getfile(cls)).resolve()
+    if path.is_relative_to(Path(__file__).resolve().parents[1]):
+        return ""
+    return file_digest(path)
 
 
 def _device(device: str) -> str:
