@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from ualpr.data.prepare import PrepareOptions, prepare
-from ualpr.data.rawsim import DriveConfig, simulate_drive, write_kitti
 from ualpr.data.synthetic.lidar import LidarConfig
+from ualpr.data.synthetic.recordings import DriveConfig, simulate_drive, write_kitti
 
 
 def main() -> None:
