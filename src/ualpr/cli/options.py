@@ -66,9 +66,21 @@ def probability(text: str) -> float:
 
 
 def device(text: str) -> str:
-    """A torch device a method can run on: cpu, cuda or cuda:N (checked for a GPU later)."""
-    import re
+    """A device to run networks on: auto, cpu, cuda or cuda:N (`ualpr.devices`; whether it
+    exists here is checked when it is resolved, before any work)."""
+    from ualpr.devices import check_device
+    from ualpr.errors import ConfigError
 
-    if not re.fullmatch(r"cpu|cuda(:[0-9]{1,3})?", text):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a device (cpu, cuda or cuda:N)")
-    return text
+    try:
+        return check_device(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_device_option(parser: argparse.ArgumentParser, default: str | None = "auto",
+                      what: str = "the networks") -> None:
+    """The one `--device` option of every command that runs a network."""
+    shown = "the config's" if default is None else default
+    parser.add_argument("--device", type=device, default=default, metavar="DEVICE",
+                        help=f"where {what} run: auto (CUDA when present), cpu, cuda or cuda:N "
+                             f"(default: {shown})")
