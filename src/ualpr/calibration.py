@@ -46,7 +46,8 @@ from scipy.stats import beta
 
 from ualpr.errors import UalprError
 
-__all__ = ["Calibration", "calibrate_threshold", "candidate_counts", "clopper_pearson_upper",
+__all__ = ["Calibration", "CorrectnessCurve", "calibrate_threshold", "candidate_counts",
+           "clopper_pearson_upper", "fit_correctness",
            "evaluate_threshold", "min_accepted"]
 
 BOUND = "clopper-pearson, fixed-sequence (learn-then-test)"
@@ -187,3 +188,75 @@ def candidate_counts(n: int, first: int, step: float = GRID_STEP) -> list[int]:
             counts.append(math.ceil(x))
         x *= step
     return [*counts, n]
+
+
+# --------------------------------------------------------------------------- P(correct | U)
+@dataclass(frozen=True)
+class CorrectnessCurve:
+    """P(correct | uncertainty): isotonic regression of correctness on uncertainty (more
+    uncertain, never more likely right), fitted on calibration queries by pool-adjacent-
+    violators and read by linear interpolation between its knots, clipped at the ends (what
+    sklearn's `IsotonicRegression(increasing=False, out_of_bounds="clip")` predicts).
+
+    Unlike the threshold it carries no guarantee: it is the calibration set's frequency of being
+    right near a given uncertainty, which a SLAM back end can use as a closure's weight.
+    """
+
+    knots: tuple[float, ...]
+    values: tuple[float, ...]
+    num_queries: int
+
+    def __call__(self, uncertainty: np.ndarray | float) -> np.ndarray:
+        return np.interp(np.asarray(uncertainty, np.float64), self.knots, self.values)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"knots": list(self.knots), "values": list(self.values),
+                "num_queries": self.num_queries, "fit": "isotonic (decreasing in U)"}
+
+    @classmethod
+    def from_dict(cls, values: Any) -> CorrectnessCurve:
+        if not isinstance(values, dict):
+            raise UalprError("a correctness curve is a JSON object with knots and values")
+        try:
+            knots = tuple(float(v) for v in values["knots"])
+            probs = tuple(float(v) for v in values["values"])
+            n = int(values.get("num_queries", 0))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise UalprError(f"not a correctness curve: {exc}") from None
+        ok = (len(knots) == len(probs) >= 1 and np.all(np.isfinite(knots))
+              and np.all(np.diff(knots) > 0) and all(0.0 <= p <= 1.0 for p in probs)
+              and np.all(np.diff(probs) <= 1e-12))
+        if not ok:
+            raise UalprError("not a correctness curve: knots must increase and values be "
+                             "probabilities that never increase")
+        return cls(knots, probs, n)
+
+
+def fit_correctness(correct: np.ndarray, uncertainty: np.ndarray) -> CorrectnessCurve:
+    """The isotonic P(correct | U) of calibration queries (see `CorrectnessCurve`)."""
+    c, u = _check(correct, uncertainty)
+    if len(u) == 0:
+        raise UalprError("no calibration queries to fit P(correct | U) on")
+    knots, inverse, counts = np.unique(u, return_inverse=True, return_counts=True)
+    sums = np.bincount(inverse.reshape(-1), weights=c.astype(np.float64))
+    # pool adjacent violators on a non-increasing fit: blocks of (sum, weight), merged while
+    # a block's mean exceeds its predecessor's
+    block_sum: list[float] = []
+    block_weight: list[float] = []
+    block_len: list[int] = []
+    for s, w in zip(sums, counts.astype(np.float64)):
+        block_sum.append(s)
+        block_weight.append(w)
+        block_len.append(1)
+        while len(block_sum) > 1 and (block_sum[-1] / block_weight[-1]
+                                      > block_sum[-2] / block_weight[-2]):
+            s2, w2, n2 = block_sum.pop(), block_weight.pop(), block_len.pop()
+            block_sum[-1] += s2
+            block_weight[-1] += w2
+            block_len[-1] += n2
+    fitted = np.repeat(np.array(block_sum) / np.array(block_weight), block_len)
+    # keep the ends of each constant run only (the same interpolation, fewer knots)
+    keep = np.ones(len(knots), bool)
+    if len(knots) > 2:
+        keep[1:-1] = (fitted[1:-1] != fitted[:-2]) | (fitted[1:-1] != fitted[2:])
+    return CorrectnessCurve(tuple(knots[keep].tolist()), tuple(fitted[keep].tolist()), len(u))

@@ -16,7 +16,7 @@ from ualpr import __version__
 from ualpr.errors import UalprError
 
 _COMMANDS = ("generate", "prepare", "train", "evaluate", "benchmark", "runtime", "calibrate",
-             "combine")
+             "combine", "deploy")
 
 
 class _UsageError(Exception):

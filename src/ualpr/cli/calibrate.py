@@ -6,7 +6,8 @@
 Reads the `queries.csv` of `ualpr evaluate` (or folders holding one), pools their rows as
 calibration data and writes `DIR/threshold.json`: accept a match when its uncertainty <= the
 threshold, so that with probability >= 1 - delta at least `target` of the accepted matches are
-right on data like the calibration's (`ualpr.calibration`, docs/localization.md). `--holdout`
+right on data like the calibration's (`ualpr.calibration`, docs/localization.md), and the
+isotonic P(correct | U) of the same queries (`p_correct`, read by `ualpr.Localizer`). `--holdout`
 keeps a random share of the distinct queries out of the calibration to report the precision and
 coverage the threshold gets on them.
 """
@@ -25,6 +26,7 @@ from ualpr.calibration import (
     Calibration,
     calibrate_threshold,
     evaluate_threshold,
+    fit_correctness,
     min_accepted,
 )
 from ualpr.cli.options import non_negative, probability, seed
@@ -138,6 +140,8 @@ def handler(args: argparse.Namespace) -> int:
         **{k: _finite(v) for k, v in cal.to_dict().items()},
         "accept": "uncertainty <= threshold", "score": args.score, "column": column,
         "method": method, "tables": [str(p.resolve()) for p in csvs],
+        # P(correct | U) on the same queries: the probability a deployed closure carries
+        "p_correct": fit_correctness(c[~held], unc[~held]).to_dict(),
     }
     if held.any():
         precision, coverage, accepted = evaluate_threshold(c[held], unc[held], cal.threshold)

@@ -98,6 +98,13 @@ class PrepareOptions:
     on_bad_scan: Literal["error", "skip"] = "error"
     seed: int = 0
 
+    def submap_config(self) -> pp.SubmapConfig:
+        """The per-scan submap recipe of these options (`ualpr.data.recipe`): a single scan
+        made the way `prepare` makes each of its submaps."""
+        return pp.SubmapConfig(self.min_range_m, self.max_range_m, self.crop_m, self.ground,
+                               self.ground_threshold_m, self.sensor_height_m, pp.POINTS,
+                               min_points=0)
+
     def resolved(self) -> PrepareOptions:
         """A copy with the protocol defaults filled in and every value checked."""
         insession = self.protocol == "in-session"
@@ -291,11 +298,7 @@ def clean_scan(
     pts = points if finite.all() else points[finite]
     reach = min(options.max_range_m, options.crop_m + options.accumulate_m / 2)
     pts = pts[pp.range_mask(pts, options.min_range_m, reach)]
-    if len(pts) and options.ground == "ransac":
-        pts = pts[pp.remove_ground_ransac(pts, rng, options.ground_threshold_m,
-                                          options.sensor_height_m)]
-    elif len(pts) and options.ground == "height":
-        pts = pts[pp.remove_ground_height(pts, threshold_m=options.ground_threshold_m)]
+    pts = pts[pp.ground_mask(pts, rng, options.submap_config())]
     return pts, int((~finite).sum())
 
 

@@ -203,7 +203,7 @@ class SubmapConfig:
     min_range_m: float = 0.1
     max_range_m: float = 80.0
     crop_m: float = 25.0
-    ground: Literal["ransac", "height"] = "ransac"
+    ground: Literal["ransac", "height", "none"] = "ransac"
     ground_threshold_m: float = 0.2
     sensor_height_m: float | None = 1.9
     points: int = POINTS
@@ -221,13 +221,21 @@ def make_submap(
     """
     # range limits and crop together (a point-wise test, so the order does not matter)
     pts = points[range_mask(points, config.min_range_m, min(config.max_range_m, config.crop_m))]
-    if config.ground == "ransac":
-        keep = remove_ground_ransac(pts, rng, config.ground_threshold_m, config.sensor_height_m)
-    else:
-        keep = remove_ground_height(pts, threshold_m=config.ground_threshold_m)
+    keep = ground_mask(pts, rng, config)
     if keep.sum() >= config.min_points:
         pts = pts[keep]
     # else: an open field or empty car park; the ground is all there is, keep it
     if len(pts) == 0:
         raise ValueError("no points within the crop")
     return downsample_to(pts, rng, config.points)
+
+
+def ground_mask(points: np.ndarray, rng: np.random.Generator, config: SubmapConfig) -> np.ndarray:
+    """Mask of the points kept by the recipe's ground removal (`ransac`, `height` or `none`);
+    the one ground step of `make_submap` and `ualpr prepare`."""
+    if len(points) == 0 or config.ground == "none":
+        return np.ones(len(points), bool)
+    if config.ground == "ransac":
+        return remove_ground_ransac(points, rng, config.ground_threshold_m,
+                                    config.sensor_height_m)
+    return remove_ground_height(points, threshold_m=config.ground_threshold_m)

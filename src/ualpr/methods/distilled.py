@@ -39,6 +39,7 @@ from ualpr.methods.runs import (
     STUDENT_WEIGHTS,
     TrainingClouds,
     find_training_set,
+    linked_run,
     load_network,
     load_run_weights,
     read_method_json,
@@ -238,7 +239,7 @@ def load_student(run: Path) -> MultiHeadNetwork:
             and type(hidden) is int and hidden > 0):
         raise DataFormatError(f"{Path(run) / 'method.json'}: 'members' or 'train.hidden' is "
                               "not what a distilled run records")
-    net = load_network(record["members"][0])
+    net = load_network(linked_run(run, record["members"][0]))
     return load_run_weights(run, MultiHeadNetwork(net, record["dim"], record["heads"], hidden),
                             "student weights", STUDENT_WEIGHTS)
 

@@ -38,6 +38,7 @@ from ualpr.methods.embedding import module_fingerprint
 from ualpr.methods.heads import OnDescriptor, descriptor_dim
 from ualpr.methods.runs import (
     find_training_set,
+    linked_run,
     load_network,
     load_run_weights,
     read_method_json,
@@ -244,7 +245,7 @@ def load_ppe_network(run: Path) -> PPENetwork:
                                            "dim": int, "hidden": int, "normalize": bool})
     if not record.get("complete", True):  # runs of an earlier ualpr have no such key
         raise UalprError(f"{run}: PPE training has not finished; re-run it with --resume")
-    backbone = load_network(record["teacher"])
+    backbone = load_network(linked_run(run, record["teacher"]))
     if module_fingerprint(backbone) != record["teacher_fingerprint"]:
         raise UalprError(f"{run}: its teacher run {record['teacher']} has changed since the head "
                          "was trained; retrain the head")

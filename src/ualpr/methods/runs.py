@@ -2,12 +2,15 @@
 
 A standard, dropout or ensemble-member run is a training run folder of `ualpr train` (config,
 checkpoints, `load_trained_model`). PPE and STUN runs add a `method.json` naming the method and
-the teacher run they were trained from, next to their own weights.
+the teacher run they were trained from, next to their own weights. Those links are absolute
+paths, or paths relative to the run folder in a copy made by `copy_runs` (a map bundle).
 """
 
 from __future__ import annotations
 
 import json
+import os
+import shutil
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +24,8 @@ from ualpr.errors import ConfigError, DataFormatError, UalprError
 from ualpr.fileio import read_json, write_text_atomic
 
 METHOD_JSON = "method.json"
+LINK_FIELDS = ("teacher", "members")  # method.json fields that name other run folders
+COPY_SKIPS = ("checkpoints", "tensorboard", ".tmp-*")  # not needed to evaluate a run
 STUDENT_WEIGHTS = "student.safetensors"  # the students of an earlier ualpr (now model.safetensors)
 
 
@@ -203,3 +208,76 @@ class TrainingClouds:
         """The augmented clouds of one batch, on the training device."""
         clouds = torch.stack([self.dataset[int(i)][0] for i in idx])
         return self.augment(clouds, epoch - 1, step).to(self.ctx.device)
+
+
+# --------------------------------------------------------------------------- links and copies
+def linked_run(run: str | Path, value: str) -> Path:
+    """A run folder named in `run`'s method.json: absolute, or relative to `run`."""
+    path = Path(value)
+    return path if path.is_absolute() else Path(run) / path
+
+
+def _links(run: Path) -> dict[str, list[Path]]:
+    """The run folders `run`'s method.json names, per field (empty for a training run)."""
+    path = run / METHOD_JSON
+    if not path.is_file():
+        return {}
+    record = read_json(path, "method record")
+    out = {}
+    for name in LINK_FIELDS:
+        value = record.get(name)
+        values = value if isinstance(value, list) else [value] if isinstance(value, str) else []
+        out[name] = [linked_run(run, v) for v in values if isinstance(v, str)]
+    return out
+
+
+def run_recipe(run: str | Path, _depth: int = 0) -> Any:
+    """The input recipe (`ualpr.data.recipe.InputRecipe`) of a run: its own `recipe.json`, else
+    its first ensemble member's, else that of the run its method.json names (a PPE head, a STUN
+    student and a distilled student see the clouds their teacher was trained on)."""
+    from ualpr.data.recipe import read_recipe, unknown_recipe
+
+    run = Path(run)
+    recipe = read_recipe(run)
+    if recipe is not None:
+        return recipe
+    members = sorted((p for p in run.glob("member_*") if p.is_dir()),
+                     key=lambda p: (len(p.name), p.name))
+    linked = [p for paths in _links(run).values() for p in paths[:1]]
+    for nxt in (members[:1] or linked)[:1]:
+        if _depth < 8:
+            return run_recipe(nxt, _depth + 1)
+    return unknown_recipe(f"{run}: no recipe.json (trained before ualpr recorded recipes, or "
+                          "on submaps made elsewhere)")
+
+
+def copy_runs(runs: Sequence[str | Path], dest: str | Path) -> list[Path]:
+    """Copy run folders, and every run their method.json names, under `dest` (`run_0`,
+    `run_1`, ... and `linked_0`, ...), rewriting the links as relative paths, so the copy works
+    wherever `dest` is moved. Checkpoints and logs are left out. Returns the copies of `runs`."""
+    dest = Path(dest)
+    copied: dict[Path, Path] = {}
+
+    def copy(run: Path, name: str) -> Path:
+        run = run.resolve()
+        if run in copied:
+            return copied[run]
+        if not run.is_dir():
+            raise UalprError(f"{run}: run folder not found")
+        target = dest / name
+        shutil.copytree(run, target, ignore=shutil.ignore_patterns(*COPY_SKIPS))
+        copied[run] = target
+        links = _links(run)
+        if any(links.values()):
+            path = target / METHOD_JSON
+            record = read_json(path, "method record")
+            for field, paths in links.items():
+                rel = [os.path.relpath(copy(p, f"linked_{len(copied)}"), target) for p in paths]
+                if isinstance(record.get(field), list):
+                    record[field] = rel
+                elif rel:
+                    record[field] = rel[0]
+            write_method_json(target, record)
+        return target
+
+    return [copy(Path(r), f"run_{i}") for i, r in enumerate(runs)]

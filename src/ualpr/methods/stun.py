@@ -31,6 +31,7 @@ from ualpr.methods.runs import (
     STUDENT_WEIGHTS,
     TrainingClouds,
     find_training_set,
+    linked_run,
     load_network,
     load_run_weights,
     read_method_json,
@@ -183,7 +184,8 @@ def load_student(run: Path) -> STUNStudent:
     record = read_method_json(run, "stun")
     if not record.get("complete"):
         raise UalprError(f"{run}: STUN training has not finished; re-run it with --resume")
-    net = load_network(record["teacher"])  # the architecture; weights come from the student
+    # the architecture; the weights come from the student
+    net = load_network(linked_run(run, record["teacher"]))
     normalized = bool(record.get("train", {}).get("normalized_head", False))
     return load_run_weights(run, STUNStudent(net, record["dim"], normalized), "student weights",
                             STUDENT_WEIGHTS)

@@ -26,6 +26,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from ualpr.data.clouds import CloudDataset, collate_clouds
+from ualpr.data.recipe import recipe_of_training_data
 from ualpr.data.sets import TrainingSet, load_training_set
 from ualpr.errors import ConfigError, DataFormatError
 from ualpr.fileio import remove_stale_temps, write_text_atomic
@@ -232,6 +233,8 @@ def train(
     if ctx.is_main:
         done = ckpt.list_checkpoints(run_dir) if resuming else []
         _record_environment(run_dir, done[-1][0] if done else 0, ctx.world_size)
+        # how the training submaps were made travels with the weights (ualpr.localize)
+        recipe_of_training_data(training_pickle_path(cfg, Path(data_dir))).write(run_dir)
     if ctx.distributed:
         holder = [resuming]
         torch.distributed.broadcast_object_list(holder, src=0)

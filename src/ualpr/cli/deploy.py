@@ -1,0 +1,199 @@
+"""The deployment commands: from trained runs to loop closures on raw recordings.
+
+    ualpr map build    --method NAME --runs RUN... --input REC --format F --out MAP
+    ualpr loop-closure --method NAME --runs RUN... --input REC --format F --out DIR
+                       [--exclude-seconds 30] [--threshold threshold.json]
+    ualpr localize     --map MAP --input REC --format F --out DIR
+
+Raw recordings are read by the readers of `ualpr prepare` (KITTI, MulRan, generic) and each scan
+is preprocessed by the run's input recipe (docs/localization.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from ualpr.cli.options import add_device_option, count, non_negative, positive, seed
+from ualpr.data.raw import FORMATS
+
+K_DEFAULT = 5
+
+
+def _recording_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--input", "-i", required=True, type=Path, metavar="RECORDING",
+                   help="one raw recording (a KITTI sequence, a MulRan run, a generic folder)")
+    p.add_argument("--format", required=True, choices=FORMATS, help="its layout")
+    p.add_argument("--poses", type=Path, default=None,
+                   help="pose file when not in its default place (KITTI poses.txt, generic CSV)")
+
+
+def _method_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--method", required=True,
+                   help="a method name (standard, ensemble, ...) or a configs/methods YAML")
+    p.add_argument("--runs", nargs="+", required=True, type=Path, metavar="RUN",
+                   help="its run folder(s), as `ualpr train --method` wrote them")
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    add_device_option(p)
+    p.add_argument("--seed", type=seed, default=0, help="seed of the preprocessing (default 0)")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+
+
+def _session_args(p: argparse.ArgumentParser, radius: str, default_m: float) -> None:
+    p.add_argument("--out", "-o", required=True, type=Path, metavar="DIR",
+                   help="where closures.csv, route.png, summary.json and evaluation/ go")
+    p.add_argument("--k", type=count, default=K_DEFAULT,
+                   help=f"candidates per scan in closures.csv (default {K_DEFAULT})")
+    p.add_argument(f"--{radius}", type=positive, default=default_m, dest="radius_m",
+                   help=f"a closure is right within this distance of the poses (default "
+                        f"{default_m:g} m, as `ualpr evaluate`)")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    m = subparsers.add_parser("map", help="build a portable map bundle from a raw recording",
+                              description="Map bundles for `ualpr localize` and `ualpr.Localizer`.")
+    msub = m.add_subparsers(dest="map_command", metavar="ACTION")
+    b = msub.add_parser(
+        "build", help="embed every scan of a recording into a map bundle",
+        description="Embed every scan of a raw recording with a trained method (its input "
+                    "recipe applied) into a portable map bundle: weights, descriptors, poses, "
+                    "recipe and threshold in one folder with no absolute paths.")
+    _method_args(b)
+    _recording_args(b)
+    b.add_argument("--out", "-o", required=True, type=Path, metavar="MAP",
+                   help="the bundle folder (must not exist or be empty)")
+    b.add_argument("--threshold", type=Path, default=None, metavar="FILE",
+                   help="threshold.json of `ualpr calibrate` to store in the bundle")
+    _common(b)
+    b.set_defaults(func=build_map)
+    m.set_defaults(func=lambda args: (m.print_help(), 2)[1])
+
+    lc = subparsers.add_parser(
+        "loop-closure", help="online loop closure on a raw recording",
+        description="Online loop closure: each scan of a raw recording queries every earlier "
+                    "scan older than --exclude-seconds (default 30 s, a robot's window; "
+                    "`ualpr evaluate` defaults to the paper's 90 s), then joins the map. Writes "
+                    "closures.csv, route.png, summary.json and, from the poses, the benchmark's "
+                    "metrics in evaluation/.")
+    _method_args(lc)
+    _recording_args(lc)
+    _session_args(lc, "revisit-m", 10.0)
+    lc.add_argument("--exclude-seconds", type=non_negative, default=30.0,
+                    help="scans this recent are never candidates (default 30 s)")
+    lc.add_argument("--threshold", type=Path, default=None, metavar="FILE",
+                    help="threshold.json of `ualpr calibrate` (without it nothing is accepted)")
+    _common(lc)
+    lc.set_defaults(func=run_loop_closure)
+
+    lo = subparsers.add_parser(
+        "localize", help="localise a raw recording against a map bundle",
+        description="Every scan of a raw recording against a map bundle of `ualpr map build`. "
+                    "Writes closures.csv, route.png, summary.json and, from the poses, the "
+                    "cross-run metrics in evaluation/.")
+    lo.add_argument("--map", required=True, type=Path, metavar="MAP", help="a map bundle")
+    _recording_args(lo)
+    _session_args(lo, "positive-m", 25.0)
+    lo.add_argument("--threshold", type=Path, default=None, metavar="FILE",
+                    help="a threshold.json replacing the bundle's")
+    _common(lo)
+    lo.set_defaults(func=run_localize)
+
+
+# --------------------------------------------------------------------------- handlers
+def _recording(args: argparse.Namespace) -> Any:
+    from ualpr.data.raw import read_recording
+
+    return read_recording(args.format, args.input, args.poses)
+
+
+def _localizer(args: argparse.Namespace) -> Any:
+    from ualpr.devices import resolve_device
+    from ualpr.localize import Localizer
+
+    device = resolve_device(args.device)
+    loc = Localizer.from_runs(args.method, args.runs, device=str(device))
+    loc.seed = args.seed
+    if args.threshold is not None:
+        loc.set_threshold(args.threshold)
+    return loc
+
+
+def _source(args: argparse.Namespace, recording: Any) -> dict[str, Any]:
+    return {"recording": recording.name, "format": args.format, "scans": len(recording)}
+
+
+def build_map(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+
+    from ualpr.errors import UalprError
+    from ualpr.localize.bundle import BUNDLE_JSON
+    from ualpr.localize.session import _progress as progress_bar
+    from ualpr.localize.session import yaw_of
+
+    if (args.out / BUNDLE_JSON).exists() or (args.out.exists() and not args.out.is_dir()):
+        raise UalprError(f"--out {args.out}: already holds a map or a file; choose another")
+    loc = _localizer(args)
+    rec = _recording(args)
+    positions = rec.positions()
+    with progress_bar(len(rec), "map build", not args.quiet and sys.stderr.isatty()) as bar:
+        for i, path in enumerate(rec.paths):
+            yaw = yaw_of(rec.poses[i])
+            cloud = loc.prepare(rec.load(path), yaw=yaw, where=str(path))
+            with torch.inference_mode():
+                emb = loc.method.embed(torch.from_numpy(cloud)[None])
+            loc.add(None, position=positions[i], time_s=float(rec.timestamps[i]), yaw=yaw,
+                    pose=rec.poses[i], name=path.stem, embedding=emb)
+            bar.update(1)
+    loc.save(args.out, source=_source(args, rec))
+    span = np.ptp(positions, axis=0) if len(positions) else np.zeros(2)
+    print(f"map of {len(loc)} scans of {rec.name} ({loc.method.name}, route spans "
+          f"{span[0]:.0f} x {span[1]:.0f} m), "
+          + ("uncalibrated" if loc.threshold is None else f"accept U <= {loc.threshold:.6g}"))
+    print(f"  -> {args.out}")
+    return 0
+
+
+def _arguments(args: argparse.Namespace) -> dict[str, Any]:
+    return {k: (str(v) if isinstance(v, Path) else
+                [str(x) for x in v] if isinstance(v, list) else v)
+            for k, v in vars(args).items() if k != "func"}
+
+
+def run_loop_closure(args: argparse.Namespace) -> int:
+    from ualpr.fileio import check_output_dir
+    from ualpr.localize.session import loop_closure, summary_lines, write_session
+
+    check_output_dir(args.out)
+    loc = _localizer(args)
+    rec = _recording(args)
+    result = loop_closure(loc, rec, exclude_s=args.exclude_seconds, k=args.k,
+                          progress=not args.quiet and sys.stderr.isatty())
+    summary = write_session(args.out, result, loc, radius_m=args.radius_m,
+                            arguments={"command": "loop-closure", **_arguments(args)})
+    print("\n".join(summary_lines(summary, args.out)))
+    return 0
+
+
+def run_localize(args: argparse.Namespace) -> int:
+    from ualpr.devices import resolve_device
+    from ualpr.fileio import check_output_dir
+    from ualpr.localize import Localizer
+    from ualpr.localize.session import localize_recording, summary_lines, write_session
+
+    check_output_dir(args.out)
+    loc = Localizer.load(args.map, device=str(resolve_device(args.device)))
+    loc.seed = args.seed
+    if args.threshold is not None:
+        loc.set_threshold(args.threshold)
+    rec = _recording(args)
+    result = localize_recording(loc, rec, k=args.k,
+                                progress=not args.quiet and sys.stderr.isatty())
+    summary = write_session(args.out, result, loc, radius_m=args.radius_m,
+                            arguments={"command": "localize", **_arguments(args)})
+    print("\n".join(summary_lines(summary, args.out)))
+    return 0

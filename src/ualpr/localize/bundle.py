@@ -1,0 +1,216 @@
+"""A portable map bundle: one folder that `Localizer.load` needs nothing beside.
+
+    MAP/bundle.json      format "ualpr-map", version, ualpr version, method and options, the
+                         run folders (relative), the input recipe, threshold + calibration,
+                         P(correct | U), place radius, entry count, where the map came from
+    MAP/runs/run_0/...   copies of the method's run folders (safetensors weights, config,
+                         method.json, recipe.json) and of the runs they name, links relative
+    MAP/descriptors.npz  mean (M, N, L) float32 [and variance]
+    MAP/entries.npz      names (N,), positions (N, 2) northing/easting, yaw (N,) rad,
+                         time_s (N,), poses (N, 4, 4) (NaN where unknown)
+
+No path in it is absolute, so a bundle built on one machine loads after being copied anywhere.
+The folder is written beside its destination and renamed into place, so a killed build leaves
+no half map. A bundle of another format version is refused on one line.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import shutil
+import zipfile
+from collections.abc import Mapping
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+import numpy as np
+import torch
+
+from ualpr import __version__
+from ualpr.data.recipe import InputRecipe
+from ualpr.embeddings import Embeddings
+from ualpr.errors import UalprError
+
+BUNDLE_JSON = "bundle.json"
+FORMAT = "ualpr-map"
+VERSION = 1
+DESCRIPTORS = "descriptors.npz"
+ENTRIES = "entries.npz"
+LEGACY_JSON = "map.json"  # format 0: an earlier ualpr's map (absolute run paths, no weights)
+
+
+def save_bundle(loc: Any, directory: str | Path,
+                source: Mapping[str, Any] | None = None) -> Path:
+    """Write `loc` as a bundle at `directory` (which must not hold a map already)."""
+    from ualpr.methods.runs import copy_runs
+
+    directory = Path(directory)
+    if (directory / BUNDLE_JSON).exists() or (directory / LEGACY_JSON).exists():
+        raise UalprError(f"{directory}: already holds a map; choose another folder or delete it")
+    if directory.exists() and (not directory.is_dir() or any(directory.iterdir())):
+        raise UalprError(f"{directory}: exists and is not an empty folder")
+    runs = loc.record.get("runs") or []
+    if not runs:
+        raise UalprError("this localiser records no run folders (built from a method object); "
+                         "build it with Localizer.from_runs to save a bundle")
+    if len(loc) == 0:
+        raise UalprError("the map is empty: add entries before saving it")
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = directory.parent / f".tmp-{directory.name}-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        copies = copy_runs([Path(r) for r in runs], tmp / "runs")
+        db = loc.database
+        arrays = {"mean": db.mean.cpu().numpy()}
+        if db.variance is not None:
+            arrays["variance"] = db.variance.cpu().numpy()
+        with open(tmp / DESCRIPTORS, "wb") as f:
+            np.savez(f, **arrays)
+        with open(tmp / ENTRIES, "wb") as f:
+            np.savez(f, names=np.array(loc.names, dtype=str), positions=loc.positions,
+                     yaw=loc.yaws, time_s=loc.times_s, poses=loc.poses)
+        record = {
+            "format": FORMAT, "version": VERSION, "ualpr_version": __version__,
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "method": loc.method.name, "options": loc.record.get("options", {}),
+            "runs": [c.relative_to(tmp).as_posix() for c in copies],
+            "recipe": None if loc.recipe is None else loc.recipe.to_dict(),
+            "place_radius_m": loc.place_radius_m, "entries": len(loc),
+            "members": int(db.num_members), "dim": int(db.mean.shape[2]),
+            "threshold": loc.threshold, "score": loc.score, "calibration": loc.calibration,
+            "p_correct": None if loc.p_correct is None else loc.p_correct.to_dict(),
+            "source": dict(source or {}),
+        }
+        (tmp / BUNDLE_JSON).write_text(json.dumps(record, indent=1) + "\n")
+        if directory.exists():
+            directory.rmdir()  # empty, checked above
+        os.replace(tmp, directory)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return directory
+
+
+def read_bundle_record(directory: str | Path) -> dict[str, Any]:
+    """`bundle.json`, checked for its format and version (one-line refusals)."""
+    directory = Path(directory)
+    path = directory / BUNDLE_JSON
+    if not path.is_file():
+        if (directory / LEGACY_JSON).is_file():
+            raise UalprError(f"{directory}: a map of an earlier ualpr (map.json, format 0: "
+                             "absolute run paths, no weights); rebuild it with `ualpr map build`")
+        raise UalprError(f"{directory}: not a map bundle (no {BUNDLE_JSON})")
+    try:
+        record = json.loads(path.read_text())
+    except OSError as exc:
+        raise UalprError(f"{path}: cannot read the map bundle: {exc.strerror}") from None
+    except (ValueError, RecursionError) as exc:
+        raise UalprError(f"{path}: the map bundle is not valid JSON: {exc}") from None
+    if not isinstance(record, dict) or record.get("format") != FORMAT:
+        raise UalprError(f"{path}: not a ualpr map bundle (format is not {FORMAT!r})")
+    version = record.get("version")
+    if version != VERSION:
+        newer = isinstance(version, int) and not isinstance(version, bool) and version > VERSION
+        raise UalprError(f"{path}: map bundle format version {version!r}"
+                         + (" was written by a newer ualpr" if newer else " is not known")
+                         + f"; this ualpr ({__version__}) reads version {VERSION}")
+    return record
+
+
+def _inside(directory: Path, rel: Any, what: str) -> Path:
+    """A relative path of the bundle that stays inside it (a crafted bundle cannot point out)."""
+    if not isinstance(rel, str) or not rel:
+        raise UalprError(f"{directory / BUNDLE_JSON}: {what} must be a relative path")
+    p = PurePosixPath(rel)
+    if p.is_absolute() or ".." in p.parts or "\\" in rel:
+        raise UalprError(f"{directory / BUNDLE_JSON}: {what} {rel!r} points outside the bundle")
+    return directory / Path(*p.parts)
+
+
+def load_bundle(directory: str | Path, localizer: type, device: str = "auto") -> Any:
+    """The `localizer` (the `Localizer` class) a bundle holds: the method from its copied
+    runs, the stored map."""
+    from ualpr.devices import resolve_device
+    from ualpr.methods import load_method_config
+
+    directory = Path(directory)
+    record = read_bundle_record(directory)
+    where = directory / BUNDLE_JSON
+    runs = record.get("runs")
+    if not isinstance(runs, list) or not runs:
+        raise UalprError(f"{where}: 'runs' must list the bundle's run folders")
+    paths = [_inside(directory, r, "a run folder") for r in runs]
+    config = load_method_config(str(record.get("method")))
+    options = record.get("options") or {}
+    if not isinstance(options, dict):
+        raise UalprError(f"{where}: 'options' must be an object")
+    method = config.cls.from_runs(paths, {**config.options, **options},
+                                  device=resolve_device(device))
+    recipe = (None if record.get("recipe") is None
+              else InputRecipe.from_dict(record["recipe"], f"{where}: recipe"))
+    radius = record.get("place_radius_m", 25.0)
+    if not (isinstance(radius, (int, float)) and math.isfinite(radius) and radius > 0):
+        raise UalprError(f"{where}: place_radius_m must be a positive number")
+    loc = localizer(method, recipe, place_radius_m=float(radius),
+                    record={"method": config.name, "options": options,
+                            "runs": [str(p) for p in paths], "bundle": str(directory)})
+    emb, entries = _read_arrays(directory, record)
+    loc.add_embeddings(emb, entries["positions"], entries["names"].tolist(),
+                       times_s=entries["time_s"], yaws=entries["yaw"], poses=entries["poses"])
+    loc.threshold = record.get("threshold")
+    if loc.threshold is not None and not (isinstance(loc.threshold, (int, float))
+                                          and math.isfinite(loc.threshold)):
+        raise UalprError(f"{where}: threshold must be a finite number or null")
+    loc.score = record.get("score", "native")
+    if loc.score not in ("native", "similarity"):
+        raise UalprError(f"{where}: score must be 'native' or 'similarity'")
+    loc.calibration = record.get("calibration")
+    if record.get("p_correct") is not None:
+        from ualpr.calibration import CorrectnessCurve
+
+        try:
+            loc.p_correct = CorrectnessCurve.from_dict(record["p_correct"])
+        except UalprError as exc:
+            raise UalprError(f"{where}: p_correct: {exc}") from None
+    return loc
+
+
+def _read_arrays(directory: Path, record: Mapping[str, Any],
+                 ) -> tuple[Embeddings, dict[str, np.ndarray]]:
+    def npz(name: str, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+        path = directory / name
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                missing = [k for k in keys if k not in z]
+                if missing:
+                    raise UalprError(f"{path}: missing array(s) {', '.join(missing)}")
+                return {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise UalprError(f"{path}: cannot read: {exc}") from None
+
+    d = npz(DESCRIPTORS, ("mean",))
+    e = npz(ENTRIES, ("names", "positions", "yaw", "time_s", "poses"))
+    mean = d["mean"]
+    n = record.get("entries")
+    if mean.ndim != 3 or mean.dtype.kind != "f" or mean.shape[1] != n:
+        raise UalprError(f"{directory / DESCRIPTORS}: mean must be (M, {n}, L) floats, got "
+                         f"{mean.shape} {mean.dtype}")
+    var = d.get("variance")
+    if var is not None and (var.shape != mean.shape or var.dtype.kind != "f"):
+        raise UalprError(f"{directory / DESCRIPTORS}: variance does not match mean")
+    shapes = {"names": (n,), "positions": (n, 2), "yaw": (n,), "time_s": (n,),
+              "poses": (n, 4, 4)}
+    for key, shape in shapes.items():
+        if e[key].shape != shape or (key != "names" and e[key].dtype.kind != "f") or \
+                (key == "names" and e[key].dtype.kind != "U"):
+            raise UalprError(f"{directory / ENTRIES}: {key} must be {shape}, got "
+                             f"{e[key].shape} {e[key].dtype}")
+    if not np.isfinite(mean).all() or not np.isfinite(e["positions"]).all():
+        raise UalprError(f"{directory}: NaN or infinite descriptors or positions")
+    emb = Embeddings(torch.from_numpy(mean.astype(np.float32)),
+                     None if var is None else torch.from_numpy(var.astype(np.float32)))
+    return emb, e
