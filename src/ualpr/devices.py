@@ -8,8 +8,11 @@ the `torch.device` to use. Both fail with one line naming what is wrong.
 from __future__ import annotations
 
 import re
+from typing import Annotated
 
 import torch
+from pydantic import AfterValidator
+from pydantic_core import PydanticCustomError
 
 from ualpr.errors import ConfigError
 
@@ -23,6 +26,18 @@ def check_device(spec: str) -> str:
     if not _SPELLING.match(text):
         raise ConfigError(f"unknown device {spec!r}: use {DEVICE_CHOICES}")
     return text
+
+
+def _config_device(value: str) -> str:
+    try:
+        return check_device(value)
+    except ConfigError as exc:
+        raise PydanticCustomError("device", str(exc)) from None
+
+
+# The `device:` field of a config file: any spelling `check_device` accepts, refused on the
+# config's one line ("FILE: key 'device': unknown device ...") otherwise.
+DeviceSpec = Annotated[str, AfterValidator(_config_device)]
 
 
 def resolve_device(spec: str | torch.device = "auto", local_rank: int = 0) -> torch.device:

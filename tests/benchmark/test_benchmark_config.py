@@ -40,6 +40,7 @@ def test_shipped_configs_validate():
     (("standard: {}", "standard: {}, nonsense: {}"), "unknown method 'nonsense'"),
     (("network: ", "network: /nope/"), "does not exist"),
     (("data: {worlds:", "data: {root: /nope, worlds:"), "exactly one of data.worlds or data.root"),
+    (("name: t", "name: t\ndevice: gpu"), "key 'device': unknown device 'gpu'"),
 ])
 def test_bad_config_is_one_line_error(tmp_path, edit, message):
     path = _write(tmp_path, BASE.replace(*edit))

@@ -35,7 +35,8 @@ def test_paper_configs_carry_the_paper_settings() -> None:
     ({"train": {"epochs": 0, "lr": 1e-3}}, "'train.epochs'"),
     ({"train": {"lr": 1e-3}}, "missing key 'train.epochs'"),
     ({"augmentation": {"flip_p": 0.9}}, "'augmentation.flip_p'"),
-    ({"device": "tpu"}, "'device'"),
+    ({"device": "tpu"}, "key 'device': unknown device 'tpu': use auto, cpu, cuda or cuda:N"),
+    ({"device": "cuda:"}, "key 'device': unknown device"),
     ({"train": {"epochs": 1, "lr": 1e-3, "batch_size": 32, "batch_size_limit": 16}},
      "batch_size_limit"),
 ])
@@ -52,3 +53,9 @@ def test_unreadable_files(tmp_path) -> None:
     (tmp_path / "bad.yaml").write_text("a: [1,\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(tmp_path / "bad.yaml")
+
+
+@pytest.mark.parametrize("device", ["auto", "cpu", "cuda", "cuda:1"])
+def test_every_device_spelling_is_accepted(device: str) -> None:
+    """Whether the device exists is checked when training starts, not when the file is read."""
+    assert parse_config({**BASE, "device": device}, "cfg.yaml").device == device

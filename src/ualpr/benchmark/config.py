@@ -8,11 +8,12 @@ errors naming the key or the file.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ualpr.configfile import read_yaml, validate
+from ualpr.devices import DeviceSpec
 from ualpr.errors import ConfigError
 from ualpr.evaluation.bootstrap import BootstrapOptions
 
@@ -76,7 +77,7 @@ class BenchmarkConfig(_Strict):
     name: str
     description: str = ""
     seed: int = Field(0, ge=0, lt=2 ** 63)
-    device: Literal["auto", "cpu", "cuda"] = "auto"
+    device: DeviceSpec = Field("auto", description="auto, cpu, cuda or cuda:N")
     data: DataSection
     network: str = Field(description="training config of the base network (configs/train/)")
     train_on: list[str] = Field(min_length=1, description="training sets (training_queries_*)")

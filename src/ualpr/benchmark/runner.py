@@ -55,6 +55,10 @@ class BenchmarkRunner:
         self.baseline: str = baseline
         self.reference: str | None = method_with_role(list(cfg.methods), "reference")
         training_order(list(cfg.methods), baseline)  # a missing teacher fails before any work
+        from ualpr.devices import resolve_device
+
+        # where evaluation and the run-time table run; a missing GPU fails before any work
+        self.device = resolve_device(cfg.device)
         self.cfg = cfg
         self.out = Path(out)
         self.log = log
@@ -225,7 +229,7 @@ class BenchmarkRunner:
                   "method_code": method_code(method_class(method))}
 
         def run() -> dict:
-            m = method_class(method).from_runs(runs, options, device=_device(self.cfg.device))
+            m = method_class(method).from_runs(runs, options, device=self.device)
             evaluate_method_on_sets(m, sets, out, cache_dir=self.out / "cache",
                                     bootstrap=self.cfg.intervals.options())
             return {}
@@ -362,14 +366,6 @@ def method_code(cls: type) -> str:
     if path.is_relative_to(Path(__file__).resolve().parents[1]):
         return ""
     return file_digest(path)
-
-
-def _device(device: str) -> str:
-    if device == "auto":
-        import torch
-
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return device
 
 
 def _share_run(link: Path, standard_run: Path) -> None:

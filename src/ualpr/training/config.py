@@ -14,6 +14,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ualpr.configfile import read_yaml, validate
+from ualpr.devices import DeviceSpec
 
 
 class _Strict(BaseModel):
@@ -76,7 +77,7 @@ class AugmentationConfig(_Strict):
 
 class TrainConfig(_Strict):
     seed: int = Field(0, ge=0, lt=2 ** 63)
-    device: Literal["auto", "cpu", "cuda"] = "auto"
+    device: DeviceSpec = Field("auto", description="auto, cpu, cuda or cuda:N")
     data: DataConfig
     model: ModelConfig
     train: OptimConfig

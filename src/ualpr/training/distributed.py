@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
-from ualpr.errors import ConfigError
+from ualpr.devices import resolve_device
 
 
 @dataclass(frozen=True)
@@ -34,21 +34,11 @@ class DistContext:
         return self.rank == 0
 
 
-def resolve_device(choice: str, local_rank: int = 0) -> torch.device:
-    """`auto` picks CUDA when available; `cuda` without a GPU is a ConfigError, not a crash."""
-    if choice == "auto":
-        choice = "cuda" if torch.cuda.is_available() else "cpu"
-    if choice == "cuda":
-        if not torch.cuda.is_available():
-            raise ConfigError("device 'cuda' asked for, but no CUDA device is available")
-        return torch.device("cuda", local_rank % torch.cuda.device_count())
-    if choice == "cpu":
-        return torch.device("cpu")
-    raise ConfigError(f"unknown device {choice!r} (expected auto, cpu or cuda)")
-
-
 def init_distributed(device_choice: str) -> DistContext:
-    """Join the process group torchrun describes, or return a single-process context."""
+    """Join the process group torchrun describes, or return a single-process context.
+
+    `device_choice` is any `ualpr.devices` spelling; `auto` and `cuda` take the process's
+    LOCAL_RANK-th GPU."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", str(rank)))
