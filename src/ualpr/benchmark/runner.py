@@ -377,13 +377,18 @@ def _share_run(link: Path, standard_run: Path) -> None:
 
 
 def run_benchmark(config_path: str | Path, out: str | Path, progress: bool = True,
-                  log: Callable[[str], None] = print, seed: int | None = None) -> Path:
-    """Run the benchmark of `config_path` into `out`; `seed` replaces the config's."""
+                  log: Callable[[str], None] = print, seed: int | None = None,
+                  device: str | None = None) -> Path:
+    """Run the benchmark of `config_path` into `out`; `seed` and `device` (auto, cpu, cuda or
+    cuda:N) replace the config's."""
     from ualpr.benchmark.config import load_benchmark_config
+    from ualpr.devices import check_device
 
     cfg = load_benchmark_config(config_path)
     if seed is not None:
         cfg = cfg.model_copy(update={"seed": seed})
+    if device is not None:
+        cfg = cfg.model_copy(update={"device": check_device(device)})
     check_output_dir(out)
     remove_stale_temps(out)  # what a killed run was writing when it died
     saved = Path(out) / "benchmark_config.yaml"

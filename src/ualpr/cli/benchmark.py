@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ualpr.cli.options import seed
+from ualpr.cli.options import add_device_option, seed
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -18,15 +18,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=seed, default=None,
                    help="train with this seed instead of the config's (one --out per seed; "
                         "`ualpr combine` averages them)")
+    add_device_option(p, default=None, what="training, evaluation and the run-time table")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     from ualpr.benchmark.runner import run_benchmark
+    from ualpr.devices import resolve_device
     from ualpr.fileio import check_output_dir
 
+    if args.device is not None:  # a missing GPU is refused before any work (the config's
+        resolve_device(args.device)  # device is, once the config is read)
     check_output_dir(args.out)
-    report = run_benchmark(args.config, args.out, progress=not args.quiet, seed=args.seed)
+    report = run_benchmark(args.config, args.out, progress=not args.quiet, seed=args.seed,
+                           device=args.device)
     print(f"report: {report} (and {report.with_suffix('.html')})")
     return 0

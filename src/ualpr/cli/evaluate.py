@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ualpr.cli.options import device, positive, seed
+from ualpr.cli.options import add_device_option, positive, seed
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -52,8 +52,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                           "members, or their parent folder)")
     src.add_argument("--cache", type=Path, metavar="DIR",
                      help="descriptor cache (default: OUT/descriptor_cache)")
-    src.add_argument("--device", type=device, default="cpu",
-                     help="device for the networks: cpu, cuda or cuda:N (default cpu)")
+    add_device_option(src, what="the method's networks (with --runs)")
     proto = p.add_argument_group("protocol")
     proto.add_argument("--k", type=int, default=25, help="largest K of Recall@K (default 25)")
     proto.add_argument("--exclude-seconds", type=float, default=90.0,
@@ -81,6 +80,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def handler(args: argparse.Namespace) -> int:
     from ualpr.data.sets import load_evaluation_set
+    from ualpr.devices import resolve_device
     from ualpr.errors import UalprError
     from ualpr.evaluation.bootstrap import BootstrapOptions
     from ualpr.evaluation.pipeline import summary_lines, write_evaluation
@@ -93,7 +93,8 @@ def handler(args: argparse.Namespace) -> int:
         load_method,
     )
 
-    # options and the output place first, before anything is loaded
+    # options, the device and the output place first, before anything is loaded
+    device = str(resolve_device(args.device))
     protocol = ProtocolOptions(args.k, args.exclude_seconds, args.revisit_m, args.boundary,
                                args.positive_m)
     bootstrap = BootstrapOptions(args.bootstrap, args.bootstrap_seed, args.block_seconds)
@@ -105,7 +106,7 @@ def handler(args: argparse.Namespace) -> int:
     def show(evaluation) -> None:  # noqa: ANN001
         print("\n".join(summary_lines(evaluation)))
 
-    arguments = {k: v for k, v in vars(args).items() if k != "func"}
+    arguments = {**{k: v for k, v in vars(args).items() if k != "func"}, "device": device}
     if args.descriptors is not None:
         if args.runs:
             raise UalprError("give either --descriptors (scored by --method's matcher) or "
@@ -121,12 +122,12 @@ def handler(args: argparse.Namespace) -> int:
         raise UalprError("nothing to evaluate: give --descriptors D.npz or --method NAME --runs")
     if args.data is not None:
         evaluate_method_on_folder(args.method, args.runs or [], args.data, args.out,
-                                  sets=args.sets, cache_dir=args.cache, device=args.device,
+                                  sets=args.sets, cache_dir=args.cache, device=device,
                                   protocol=protocol, bootstrap=bootstrap, show=show)
         return 0
     s = load_evaluation_set(args.database_pickle, args.query_pickle, args.insession_pickle,
                             args.root)
-    method = load_method(args.method, args.runs or [], args.device)
+    method = load_method(args.method, args.runs or [], device)
     evaluation = evaluate_method(method, s, cache_dir=args.cache or args.out / "descriptor_cache",
                                  protocol=protocol, bootstrap=bootstrap)
     write_evaluation(args.out, evaluation, {"command": "evaluate", **arguments})

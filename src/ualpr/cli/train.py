@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from ualpr.cli.options import index, seed
+from ualpr.cli.options import add_device_option, index, seed
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -23,8 +23,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="benchmark folder holding training_queries_<name>.pickle")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder to write")
     p.add_argument("--seed", type=seed, default=None, help="override the config's seed")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None,
-                   help="override the config's device (auto: CUDA when available)")
+    add_device_option(p, default=None, what="training and its networks")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in RUN_DIR from its last checkpoint")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -40,10 +39,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from ualpr.devices import resolve_device
     from ualpr.errors import ConfigError
     from ualpr.fileio import check_output_dir
     from ualpr.training.trainer import train_from_files
 
+    if args.device is not None:  # a missing GPU is refused before any work (else: the config's,
+        resolve_device(args.device)  # resolved with the process's rank when training starts)
     check_output_dir(args.out)
     if args.method is not None:
         from pathlib import Path
