@@ -54,15 +54,18 @@ def environment_info() -> dict:
     }
 
 
-def machine_name() -> str:
-    """A human name for the processor (and GPU if used), for Table III's caption."""
+def machine_name(device: str | None = None) -> str:
+    """A human name for the processor or GPU timed, for Table III's caption: the GPU of a
+    `device` like "cuda:0", the processor for "cpu", and without one the first GPU if any."""
     import os
     import platform
 
     import torch
 
-    if torch.cuda.is_available():
-        return torch.cuda.get_device_name(0)
+    if device is None and torch.cuda.is_available():
+        device = "cuda:0"
+    if device is not None and str(device).startswith("cuda") and torch.cuda.is_available():
+        return torch.cuda.get_device_name(torch.device(device))
     name = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

@@ -368,7 +368,7 @@ CASES = [
      "--seed"),
     # ---------------------------------------------------------------- runtime
     ("runtime-device-bogus", lambda b, t: ["runtime", "--device", "bogus"], "--device"),
-    ("runtime-device-cuda", lambda b, t: ["runtime", "--device", "cuda"], "--device"),
+    ("runtime-device-missing", lambda b, t: ["runtime", "--device", "cuda:9999"], "cuda:9999"),
     ("runtime-json-under-file", lambda b, t: ["runtime", "--json", str(b["file"] / "r.json"),
                                               "--queries", "1", "--rounds", "1"], "is a file"),
     ("runtime-json-is-folder", lambda b, t: ["runtime", "--json", str(t), "--queries", "1"],

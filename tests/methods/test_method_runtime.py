@@ -21,6 +21,8 @@ def test_measure_runtime_times_every_method(capsys: pytest.CaptureFixture[str]) 
                            queries=1, rounds=1, warmup=1)
     assert [r.label for r in rows] == [label for label, _, _ in DEFAULT_ROWS]
     assert all(r.ms_per_query > 0 and r.samples == 1 for r in rows)
+    assert all(r.ms_per_query_p25 == r.ms_per_query == r.ms_per_query_p75 for r in rows)
+    assert {r.device for r in rows} == {"cpu"}
     assert set(ratios(rows)) == {"ratio_ppe", "ratio_stun", "ratio_dropout5", "ratio_ensemble5"}
 
 
@@ -56,3 +58,13 @@ def test_rows_build_the_network_their_method_trains(monkeypatch: pytest.MonkeyPa
                            database_size=20, queries=1, rounds=1, warmup=1)
     assert [r.label for r in rows] == ["standard", "packed2"]
     assert ({**wide, "groups": 2}, 32) in built and ({}, 16) in built
+
+
+def test_the_spread_is_the_interquartile_range_of_the_queries() -> None:
+    from ualpr.methods.runtime import synthetic_clouds
+
+    (row,) = measure_runtime([("standard", "standard", 1)], model_kwargs=TINY,
+                             clouds=synthetic_clouds(8, 256), database_size=20, queries=3,
+                             rounds=2, warmup=1, device="cpu")
+    assert row.samples == 6 and row.device == "cpu"
+    assert 0 < row.ms_per_query_p25 <= row.ms_per_query <= row.ms_per_query_p75

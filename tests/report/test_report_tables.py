@@ -165,3 +165,16 @@ def test_error_type_differences_are_not_bolded_when_nothing_improves():
         cells.append(CellResult("a", method, "loop", False, m))
     t = error_type_table(cells, ["loop"], "standard")
     assert t.rows[1][2].value == 0.0 and not t.bold
+
+
+def test_runtime_table_shows_the_interquartile_range_where_the_rows_have_it():
+    rows = [{"method": "standard", "queries_per_s": 50.0, "ms_per_query": 20.0,
+             "ms_per_query_p25": 19.5, "ms_per_query_p75": 21.25, "device": "cuda:0"},
+            {"method": "ensemble5", "queries_per_s": 12.5, "ms_per_query": 80.0}]  # format 2
+    table = runtime_table(rows, "GPU")
+    text = to_markdown(table)
+    assert "| standard | 50.0 | 20.0 [19.5, 21.2] |" in text  # median [p25, p75]
+    assert "| ensemble5 | 12.5 | 80.0 |" in text
+    assert "interquartile range" in table.note
+    assert to_csv(table).splitlines()[1] == "standard,50.0000,20.0000,19.5000,21.2500"
+    assert "interquartile" not in runtime_table(rows[1:], "cpu").note

@@ -192,7 +192,9 @@ def _runtime_means(runs: Sequence[Path]) -> list[dict]:
             return []
         for row in json.loads(path.read_text()):
             key = row.get("name", row["method"])
-            rows.setdefault(key, {**row, "ms": []})["ms"].append(float(row["ms_per_query"]))
+            first = {k: v for k, v in row.items()  # one run's quartiles are no mean's
+                     if k not in ("ms_per_query_p25", "ms_per_query_p75")}
+            rows.setdefault(key, {**first, "ms": []})["ms"].append(float(row["ms_per_query"]))
     return [{**r, "ms_per_query": sum(r["ms"]) / len(r["ms"])} for r in rows.values()]
 
 

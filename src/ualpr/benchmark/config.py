@@ -55,10 +55,14 @@ class ArchitecturesSection(_Strict):
 
 
 class RuntimeSection(_Strict):
+    """Table III, timed on the benchmark's `device` (`ualpr.methods.runtime`): the median and
+    interquartile range of `queries` x `rounds` queries per method (the defaults are those of
+    `ualpr runtime`)."""
+
     enabled: bool = True
     database: int = Field(1000, ge=1, le=10_000_000)
-    queries: int = Field(10, ge=1, le=100_000)
-    rounds: int = Field(3, ge=1, le=1000)
+    queries: int = Field(50, ge=1, le=100_000)
+    rounds: int = Field(5, ge=1, le=1000)
 
 
 class IntervalsSection(_Strict):

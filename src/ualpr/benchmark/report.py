@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -35,6 +35,9 @@ from ualpr.report.tables import (
     runtime_table,
 )
 
+if TYPE_CHECKING:
+    import torch
+
 
 class BenchmarkRunner(Protocol):
     """What the report reads of a benchmark run (`ualpr.benchmark.runner.BenchmarkRunner`)."""
@@ -45,6 +48,7 @@ class BenchmarkRunner(Protocol):
     started: float
     baseline: str
     reference: str | None
+    device: torch.device  # where evaluation and the run-time table ran
 
     @property
     def data_dir(self) -> Path: ...
@@ -240,7 +244,7 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
                                                               level=level)))
     tables.append(("degeneracy", degeneracy_table(checks, names)))
     if runtime:
-        tables.append(("table3_runtime", runtime_table(runtime, machine_name())))
+        tables.append(("table3_runtime", runtime_table(runtime, machine_name(str(runner.device)))))
         tables.append(("cost_benefit", cost_benefit_table(cells, runtime, base, ref,
                                                           level=level)))
     if ablation:
@@ -275,7 +279,8 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
                            seed=runner.cfg.seed, bootstrap=runner.cfg.intervals.options(),
                            baseline=runner.baseline, reference=runner.reference, checks=checks,
                            sets=_set_summaries(runner, results, sets), runtime_ms=runtime_ms,
-                           machine=machine_name(), step_seconds=_step_seconds(runner))
+                           machine=machine_name(str(runner.device)),
+                           step_seconds=_step_seconds(runner))
     write_results(runner.out / "results.json", doc)
     flagged = [f"{m} on {ts} ({c['reason']})" for (_, m, ts), c in checks.items()
                if c.get("degenerate")]

@@ -255,17 +255,18 @@ class BenchmarkRunner:
             overrides = cls.network_overrides(train)
             rows.append((*row, overrides) if overrides else row)
         path = self.out / "runtime.json"
-        inputs = {"rows": rows, "model": net.model_dump(mode="json"), "format": 2,
-                  "runtime": self.cfg.runtime.model_dump()}
+        inputs = {"rows": rows, "model": net.model_dump(mode="json"), "format": 3,
+                  "runtime": self.cfg.runtime.model_dump(), "device": str(self.device)}
 
         def run() -> dict:
             measured = measure_runtime(rows, model=net.name, model_kwargs=net.kwargs,
                                        database_size=self.cfg.runtime.database,
                                        queries=self.cfg.runtime.queries,
-                                       rounds=self.cfg.runtime.rounds)
+                                       rounds=self.cfg.runtime.rounds, device=self.device)
             table = [{"method": r.label, "name": r.method, "queries_per_s": r.queries_per_second,
-                      "ms_per_query": r.ms_per_query, "ms_embed": r.ms_embed,
-                      "ms_match": r.ms_match} for r in measured]
+                      "ms_per_query": r.ms_per_query, "ms_per_query_p25": r.ms_per_query_p25,
+                      "ms_per_query_p75": r.ms_per_query_p75, "ms_embed": r.ms_embed,
+                      "ms_match": r.ms_match, "device": r.device} for r in measured]
             write_text_atomic(path, json.dumps(table, indent=2) + "\n")
             return {}
 

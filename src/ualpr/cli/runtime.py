@@ -1,16 +1,22 @@
 """`ualpr runtime`: queries per second and ms per query of every method (the paper's Table III).
 
-Everything is timed on this machine in one run, at batch 1, including retrieval against a
-database of `--database-size` entries; the last line is JSON with `ratio_<method>` relative to
-Standard (e.g. `ratio_ensemble5`, `ratio_dropout5`, `ratio_ppe`, `ratio_stun`).
+Everything is timed on this machine and `--device` in one run, at batch 1, including retrieval
+against a database of `--database-size` entries on that device; each row is the median over
+`--queries` x `--rounds` queries with their interquartile range. The last line is JSON with
+`ratio_<method>` relative to Standard (e.g. `ratio_ensemble5`, `ratio_dropout5`, `ratio_ppe`,
+`ratio_stun`).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from typing import TYPE_CHECKING
 
-from ualpr.cli.options import count
+from ualpr.cli.options import add_device_option, count
+
+if TYPE_CHECKING:
+    import torch
 
 
 def _row(text: str) -> tuple[str, str, int]:
@@ -38,14 +44,6 @@ def _model(text: str) -> str:
     return text
 
 
-def _device(text: str) -> str:
-    if text != "cpu":
-        raise argparse.ArgumentTypeError(
-            f"{text!r}: ualpr runtime times on the CPU only (cpu); GPU timings are not "
-            "implemented, so any other device would report CPU numbers under its name")
-    return text
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "runtime", help="time every uncertainty method per query",
@@ -57,12 +55,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--model", type=_model, default="minkloc3d",
                    help="base network (default: minkloc3d)")
     p.add_argument("--database-size", type=count, default=1000)
-    p.add_argument("--queries", type=count, default=10, help="queries per round and method")
-    p.add_argument("--rounds", type=count, default=3, help="interleaved rounds over the methods")
+    p.add_argument("--queries", type=count, default=50,
+                   help="queries per round and method (default: 50)")
+    p.add_argument("--rounds", type=count, default=5,
+                   help="interleaved rounds over the methods (default: 5)")
     p.add_argument("--points", type=count, default=4096, help="points per synthetic cloud")
     p.add_argument("--threads", type=count, default=None, help="torch intra-op threads")
-    p.add_argument("--device", type=_device, default="cpu",
-                   help="cpu, the only device timed (the paper's numbers are GPU)")
+    add_device_option(p, what="the networks, the database and the matching")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the rows as JSON")
     p.set_defaults(func=_run)
 
@@ -72,6 +71,7 @@ def _run(args: argparse.Namespace) -> int:
 
     import torch
 
+    from ualpr.devices import resolve_device
     from ualpr.fileio import check_output_file, remove_stale_temps, write_text_atomic
     from ualpr.methods.runtime import (
         DEFAULT_ROWS,
@@ -82,6 +82,7 @@ def _run(args: argparse.Namespace) -> int:
         with_baseline,
     )
 
+    device = resolve_device(args.device)  # a missing GPU is refused before any work
     if args.json:  # before the minutes of timing, not after them
         check_output_file(args.json, "--json")
         remove_stale_temps(Path(args.json).parent, recursive=False, of=Path(args.json).name)
@@ -91,14 +92,24 @@ def _run(args: argparse.Namespace) -> int:
     clouds = synthetic_clouds(max(args.queries, 8), args.points)
     result = measure_runtime(rows, model=args.model, clouds=clouds,
                              database_size=args.database_size, queries=args.queries,
-                             rounds=args.rounds)
+                             rounds=args.rounds, device=device)
     print(f"batch 1, database {args.database_size}, {torch.get_num_threads()} threads, "
-          f"{args.device}")
+          f"{_device_name(device)}; median and interquartile range of "
+          f"{args.queries} x {args.rounds} queries")
     print(format_table(result))
     summary = ratios(result)
     if args.json:
-        payload = {"rows": [{**r.__dict__, "queries_per_second": r.queries_per_second}
+        payload = {"device": str(device),
+                   "rows": [{**r.__dict__, "queries_per_second": r.queries_per_second}
                             for r in result], **summary}
         write_text_atomic(args.json, json.dumps(payload, indent=2) + "\n")
     print(json.dumps(summary))
     return 0
+
+
+def _device_name(device: torch.device) -> str:
+    if device.type != "cuda":
+        return str(device)
+    import torch
+
+    return f"{device} ({torch.cuda.get_device_name(device)})"

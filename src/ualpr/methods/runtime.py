@@ -5,8 +5,13 @@ retrieve its top-25 from a database of `database_size` entries with the method's
 Networks are freshly initialised (time does not depend on the weights). The database is made by
 embedding a few clouds with the method and tiling them (plus noise) to the wanted size, so its
 shapes, variances included, are the method's. Methods are timed in interleaved rounds and
-summarised by the median: each query is run by every method in turn, in a rotating order, so
-the load of a busy shared machine falls on all methods alike.
+summarised by the median and the interquartile range (25th-75th percentile) of their per-query
+times: each query is run by every method in turn, in a rotating order, so the load of a busy
+shared machine falls on all methods alike.
+
+Everything runs on one device (`ualpr.devices`): the networks, the database and the matching
+are there, a query's cloud starts in host memory (as a scan arrives), and the device is
+synchronised before every clock reading, so GPU times measure the work and not its queueing.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ualpr.devices import synchronize
 from ualpr.embeddings import Embeddings
 from ualpr.methods.base import Method, method_class
 
@@ -39,10 +45,13 @@ class RuntimeRow:
     label: str
     method: str
     size: int
-    ms_per_query: float
+    ms_per_query: float  # the median over every query of every round
     ms_embed: float
     ms_match: float
     samples: int
+    ms_per_query_p25: float = float("nan")  # the interquartile range of the per-query times
+    ms_per_query_p75: float = float("nan")
+    device: str = "cpu"
 
     @property
     def queries_per_second(self) -> float:
@@ -83,7 +92,8 @@ def network_factory(
     return make
 
 
-def _database(method: Method, clouds: torch.Tensor, size: int, seed: int) -> Embeddings:
+def _database(method: Method, clouds: torch.Tensor, size: int, seed: int,
+              device: torch.device) -> Embeddings:
     base = method.embed(clouds)
     g = torch.Generator().manual_seed(seed)
     reps = -(-size // len(base))
@@ -95,7 +105,21 @@ def _database(method: Method, clouds: torch.Tensor, size: int, seed: int) -> Emb
         var = var * torch.exp(0.01 * torch.randn(var.shape, generator=g))
     # positions on a 1 km square, for the scores that read where the retrieved places are
     positions = 1000.0 * torch.rand(size, 2, generator=g, dtype=torch.float64)
-    return Embeddings(mean, var, positions, place_radius_m=25.0)
+    return _on(Embeddings(mean, var, positions, place_radius_m=25.0), device)
+
+
+def _on(e: Embeddings, device: torch.device) -> Embeddings:
+    """`e` with its tensors on `device`."""
+    var = None if e.variance is None else e.variance.to(device)
+    pos = None if e.positions is None else e.positions.to(device)
+    return Embeddings(e.mean.to(device), var, pos, e.place_radius_m)
+
+
+def _to_device(method: Method, device: torch.device) -> Method:
+    """An `untrained` method (built on the CPU) with its networks moved to `device`."""
+    method.device = device
+    method.members = [m.to(device).eval() for m in method.members]
+    return method
 
 
 def measure_runtime(
@@ -105,12 +129,18 @@ def measure_runtime(
     model_kwargs: Mapping[str, Any] | None = None,
     clouds: torch.Tensor | None = None,
     database_size: int = 1000,
-    queries: int = 10,
-    rounds: int = 3,
+    queries: int = 50,
+    rounds: int = 5,
     warmup: int = 2,
     k: int = 25,
+    device: str | torch.device = "cpu",
 ) -> list[RuntimeRow]:
-    """Median ms per query (embed + match, batch 1) for every row, timed in interleaved rounds."""
+    """Median and interquartile range of the ms per query (embed + match, batch 1) for every
+    row on `device` (a `ualpr.devices` spelling or a torch device), timed in interleaved
+    rounds."""
+    from ualpr.devices import resolve_device
+
+    dev = resolve_device(device)
     make = network_factory(model, model_kwargs)
 
     def make_with(overrides: Mapping[str, Any]) -> Callable[..., nn.Module]:
@@ -118,19 +148,24 @@ def measure_runtime(
 
     if clouds is None:
         clouds = synthetic_clouds(max(queries, 8))
-    methods = {row[0]: method_class(row[1]).untrained(make_with(_overrides(row)), row[2])
+    methods = {row[0]: _to_device(method_class(row[1]).untrained(make_with(_overrides(row)),
+                                                                 row[2]), dev)
                for row in rows}
     for m in methods.values():
         m.batch_size = 1
-    dbs = {label: _database(m, clouds[:8], database_size, seed=1) for label, m in methods.items()}
+    dbs = {label: _database(m, clouds[:8], database_size, seed=1, device=dev)
+           for label, m in methods.items()}
     samples: dict[str, list[tuple[float, float]]] = {label: [] for label in methods}
 
     def one(label: str, cloud: torch.Tensor) -> tuple[float, float]:
         m = methods[label]
+        synchronize(dev)
         t0 = time.perf_counter()
-        q = m.embed(cloud[None])
+        q = _on(m.embed(cloud[None]), dev)
+        synchronize(dev)
         t1 = time.perf_counter()
         m.match(q, dbs[label], k)
+        synchronize(dev)
         t2 = time.perf_counter()
         return t1 - t0, t2 - t1
 
@@ -148,10 +183,11 @@ def measure_runtime(
     for label, name, size, *_ in rows:
         s = samples[label]
         total = [a + b for a, b in s]
+        p25, p75 = np.percentile(total, [25, 75])
         result.append(RuntimeRow(
             label, name, size, 1e3 * statistics.median(total),
             1e3 * statistics.median(a for a, _ in s), 1e3 * statistics.median(b for _, b in s),
-            len(s),
+            len(s), 1e3 * float(p25), 1e3 * float(p75), str(dev),
         ))
     return result
 
@@ -179,11 +215,13 @@ def ratios(rows: Sequence[RuntimeRow], baseline: str = "standard") -> dict[str, 
 
 
 def format_table(rows: Sequence[RuntimeRow], baseline: str = "standard") -> str:
+    """The rows as text: medians, and the interquartile range of the ms per query."""
     base = next((r.ms_per_query for r in rows if r.label == baseline), None)
-    lines = [f"{'method':<12} {'queries/s':>10} {'ms/query':>9} {'embed':>8} {'match':>8} "
-             f"{'x std':>6}"]
+    lines = [f"{'method':<12} {'queries/s':>10} {'ms/query':>9} {'IQR (p25-p75)':>17} "
+             f"{'embed':>8} {'match':>8} {'x std':>6}"]
     for r in rows:
         rel = f"{r.ms_per_query / base:6.2f}" if base else "     -"
+        iqr = f"{r.ms_per_query_p25:.2f}-{r.ms_per_query_p75:.2f}"
         lines.append(f"{r.label:<12} {r.queries_per_second:10.1f} {r.ms_per_query:9.2f} "
-                     f"{r.ms_embed:8.2f} {r.ms_match:8.2f} {rel}")
+                     f"{iqr:>17} {r.ms_embed:8.2f} {r.ms_match:8.2f} {rel}")
     return "\n".join(lines)

@@ -363,11 +363,20 @@ def degeneracy_table(checks: Mapping[tuple[str, str, str], Mapping[str, object]]
 
 
 def runtime_table(runtimes: Sequence[dict], machine: str) -> Table:
-    """Table III: queries per second and milliseconds per query at batch 1."""
-    rows = [[r["method"], float(r["queries_per_s"]), float(r["ms_per_query"])] for r in runtimes]
+    """Table III: queries per second and milliseconds per query at batch 1: the median, and
+    where the rows have it (`ms_per_query_p25` / `_p75`) the interquartile range in brackets."""
+    def ms(r: dict) -> Estimate:
+        return Estimate(float(r["ms_per_query"]), float(r.get("ms_per_query_p25", math.nan)),
+                        float(r.get("ms_per_query_p75", math.nan)))
+
+    rows: list[list[object]] = [[r["method"], float(r["queries_per_s"]), ms(r)]
+                                for r in runtimes]
+    note = "Embedding one query and retrieving it against the database."
+    if any(isinstance(r[2], Estimate) and r[2].has_interval for r in rows):
+        note += (" ms/query: the median over every timed query, [25th, 75th percentile] "
+                 "(its interquartile range) beside it.")
     return Table(f"Table III: run time per query at batch 1 on {machine}",
-                 ["method", "queries/s", "ms/query"], rows,
-                 note="Embedding one query and retrieving it against the database.")
+                 ["method", "queries/s", "ms/query"], rows, note=note)
 
 
 def cost_benefit_table(
