@@ -8,11 +8,12 @@ errors naming the key or the file.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ualpr.configfile import read_yaml, validate
+from ualpr.devices import DeviceSpec
 from ualpr.errors import ConfigError
 from ualpr.evaluation.bootstrap import BootstrapOptions
 
@@ -54,10 +55,14 @@ class ArchitecturesSection(_Strict):
 
 
 class RuntimeSection(_Strict):
+    """Table III, timed on the benchmark's `device` (`ualpr.methods.runtime`): the median and
+    interquartile range of `queries` x `rounds` queries per method (the defaults are those of
+    `ualpr runtime`)."""
+
     enabled: bool = True
     database: int = Field(1000, ge=1, le=10_000_000)
-    queries: int = Field(10, ge=1, le=100_000)
-    rounds: int = Field(3, ge=1, le=1000)
+    queries: int = Field(50, ge=1, le=100_000)
+    rounds: int = Field(5, ge=1, le=1000)
 
 
 class IntervalsSection(_Strict):
@@ -76,7 +81,7 @@ class BenchmarkConfig(_Strict):
     name: str
     description: str = ""
     seed: int = Field(0, ge=0, lt=2 ** 63)
-    device: Literal["auto", "cpu", "cuda"] = "auto"
+    device: DeviceSpec = Field("auto", description="auto, cpu, cuda or cuda:N")
     data: DataSection
     network: str = Field(description="training config of the base network (configs/train/)")
     train_on: list[str] = Field(min_length=1, description="training sets (training_queries_*)")

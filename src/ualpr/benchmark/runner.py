@@ -55,6 +55,10 @@ class BenchmarkRunner:
         self.baseline: str = baseline
         self.reference: str | None = method_with_role(list(cfg.methods), "reference")
         training_order(list(cfg.methods), baseline)  # a missing teacher fails before any work
+        from ualpr.devices import resolve_device
+
+        # where evaluation and the run-time table run; a missing GPU fails before any work
+        self.device = resolve_device(cfg.device)
         self.cfg = cfg
         self.out = Path(out)
         self.log = log
@@ -225,7 +229,7 @@ class BenchmarkRunner:
                   "method_code": method_code(method_class(method))}
 
         def run() -> dict:
-            m = method_class(method).from_runs(runs, options, device=_device(self.cfg.device))
+            m = method_class(method).from_runs(runs, options, device=self.device)
             evaluate_method_on_sets(m, sets, out, cache_dir=self.out / "cache",
                                     bootstrap=self.cfg.intervals.options())
             return {}
@@ -251,17 +255,18 @@ class BenchmarkRunner:
             overrides = cls.network_overrides(train)
             rows.append((*row, overrides) if overrides else row)
         path = self.out / "runtime.json"
-        inputs = {"rows": rows, "model": net.model_dump(mode="json"), "format": 2,
-                  "runtime": self.cfg.runtime.model_dump()}
+        inputs = {"rows": rows, "model": net.model_dump(mode="json"), "format": 3,
+                  "runtime": self.cfg.runtime.model_dump(), "device": str(self.device)}
 
         def run() -> dict:
             measured = measure_runtime(rows, model=net.name, model_kwargs=net.kwargs,
                                        database_size=self.cfg.runtime.database,
                                        queries=self.cfg.runtime.queries,
-                                       rounds=self.cfg.runtime.rounds)
+                                       rounds=self.cfg.runtime.rounds, device=self.device)
             table = [{"method": r.label, "name": r.method, "queries_per_s": r.queries_per_second,
-                      "ms_per_query": r.ms_per_query, "ms_embed": r.ms_embed,
-                      "ms_match": r.ms_match} for r in measured]
+                      "ms_per_query": r.ms_per_query, "ms_per_query_p25": r.ms_per_query_p25,
+                      "ms_per_query_p75": r.ms_per_query_p75, "ms_embed": r.ms_embed,
+                      "ms_match": r.ms_match, "device": r.device} for r in measured]
             write_text_atomic(path, json.dumps(table, indent=2) + "\n")
             return {}
 
@@ -364,14 +369,6 @@ def method_code(cls: type) -> str:
     return file_digest(path)
 
 
-def _device(device: str) -> str:
-    if device == "auto":
-        import torch
-
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return device
-
-
 def _share_run(link: Path, standard_run: Path) -> None:
     """A method whose sub-run is the Standard network (same config and seed) links to it."""
     if link.exists() or link.is_symlink():
@@ -381,13 +378,18 @@ def _share_run(link: Path, standard_run: Path) -> None:
 
 
 def run_benchmark(config_path: str | Path, out: str | Path, progress: bool = True,
-                  log: Callable[[str], None] = print, seed: int | None = None) -> Path:
-    """Run the benchmark of `config_path` into `out`; `seed` replaces the config's."""
+                  log: Callable[[str], None] = print, seed: int | None = None,
+                  device: str | None = None) -> Path:
+    """Run the benchmark of `config_path` into `out`; `seed` and `device` (auto, cpu, cuda or
+    cuda:N) replace the config's."""
     from ualpr.benchmark.config import load_benchmark_config
+    from ualpr.devices import check_device
 
     cfg = load_benchmark_config(config_path)
     if seed is not None:
         cfg = cfg.model_copy(update={"seed": seed})
+    if device is not None:
+        cfg = cfg.model_copy(update={"device": check_device(device)})
     check_output_dir(out)
     remove_stale_temps(out)  # what a killed run was writing when it died
     saved = Path(out) / "benchmark_config.yaml"
