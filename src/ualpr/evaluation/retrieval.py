@@ -12,11 +12,12 @@ from __future__ import annotations
 
 from typing import Literal
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
 from ualpr.embeddings import Embeddings, Matches
-from ualpr.errors import UalprError
+from ualpr.evaluation import faiss_backend
 
 __all__ = ["cosine_topk", "mean_cosine_match", "member_similarities", "stable_topk"]
 
@@ -116,12 +117,27 @@ def cosine_topk(
     q_cat, d_cat = _concat_unit(q), _concat_unit(d)
     members = q.shape[0]
     if backend == "faiss":
-        indices, scores = _faiss_topk(q_cat, d_cat, k)
-        return indices, scores / members
+        indices, scores = faiss_backend.search(faiss_backend.build_flat(_numpy(d_cat)),
+                                               _numpy(q_cat), k)
+        device = q_cat.device
+        return (torch.from_numpy(indices).long().to(device),
+                torch.from_numpy(scores).to(device) / members)
     if backend != "exact":
         raise ValueError(f"unknown retrieval backend {backend!r}: use 'exact' or 'faiss'")
+    return _exact_topk(q_cat, d_cat, k, members, chunk_size)
+
+
+def _exact_topk(
+    q_cat: torch.Tensor, d_cat: torch.Tensor, k: int, members: int, chunk_size: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Top-k of concatenated unit rows (`_concat_unit`): scores = inner product / `members`.
+
+    The one exact search, shared by `cosine_topk` and `index.SearchIndex` (which passes a
+    prefix of its row buffer as `d_cat`): `chunk_size` query rows at a time, `stable_topk`'s
+    tie order. `d_cat` is used as it is (its transpose is a view, never a copy of the map).
+    """
     indices, scores = [], []
-    d_t = d_cat.T.contiguous()
+    d_t = d_cat.T
     for begin in range(0, q_cat.shape[0], chunk_size):
         block = q_cat[begin : begin + chunk_size] @ d_t
         if members > 1:
@@ -135,18 +151,8 @@ def cosine_topk(
     return torch.cat(indices), torch.cat(scores)
 
 
-def _faiss_topk(
-    q_cat: torch.Tensor, d_cat: torch.Tensor, k: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    try:
-        import faiss
-    except ImportError as exc:
-        raise UalprError("faiss is not installed: pip install 'ualpr[faiss]'") from exc
-    index = faiss.IndexFlatIP(d_cat.shape[1])
-    index.add(d_cat.detach().cpu().float().contiguous().numpy())
-    scores, indices = index.search(q_cat.detach().cpu().float().contiguous().numpy(), k)
-    device = q_cat.device
-    return torch.from_numpy(indices).long().to(device), torch.from_numpy(scores).to(device)
+def _numpy(x: torch.Tensor) -> np.ndarray:
+    return x.detach().cpu().float().contiguous().numpy()
 
 
 def member_similarities(
