@@ -1,0 +1,150 @@
+"""Localisation at map scale: top-10 search in a 1,000,000-entry map; scan to decision to come.
+
+Search (`search_figures`): a `SearchIndex` of `entries` 256-d descriptors (MinkLoc3D's output
+size, `configs/train/minkloc3d.yaml`), M = 1, kind "auto" with its defaults, so past 50,000
+entries it is a faiss IVF index with `default_nlist` / `default_nprobe`. Queries come one at a
+time (batch 1), as a robot queries one scan at a time; the figure is the median per-query time.
+Recall@10 is against exact search over the same map and queries.
+
+The descriptors are structured, not uniform noise: a route of places whose descriptors drift
+smoothly along it (interpolated between random anchors every `ANCHOR_EVERY` places) plus a
+place-specific part, visited `VISITS` times with noise; queries are noisy copies of map entries
+(a revisit). On uniform random unit vectors in 256-d all distances concentrate, any point's
+"nearest neighbours" are barely nearer than the rest, and IVF recall there says nothing about a
+map of places; real place descriptors cluster by place, which is what an inverted file exploits.
+
+    PYTHONPATH=src .venv/bin/python benchmarks/bench_localize.py [--entries 1000000] [--skip-search]
+
+Prints the figures, then one JSON line (the last line) merging every part's figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+
+import numpy as np
+import torch
+
+from ualpr.evaluation.index import SearchIndex
+
+VISITS = 10  # traversals of the route in the map
+ANCHOR_EVERY = 10  # places between the random anchors the route's descriptors drift through
+PLACE_SPREAD = 0.8  # norm of the place-specific part (the smooth part has norm ~0.7-1)
+VISIT_NOISE = 0.5  # norm of the per-visit noise added to a place's descriptor
+QUERY_NOISE = 0.5  # norm of the noise turning a map entry into a query
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def route_descriptors(entries: int, dim: int, queries: int, seed: int = 0,
+                      chunk: int = 100_000) -> tuple[torch.Tensor, torch.Tensor]:
+    """(map (entries, dim), queries (queries, dim)) float32 unit descriptors of a revisited route.
+
+    Entry i is visit i // places of place i % places; a query is a map entry plus noise.
+    """
+    rng = np.random.default_rng(seed)
+    places = -(-entries // VISITS)
+    anchors = _unit(rng.standard_normal((places // ANCHOR_EVERY + 2, dim)))
+    t = ((np.arange(places) % ANCHOR_EVERY) / ANCHOR_EVERY)[:, None]
+    a = np.arange(places) // ANCHOR_EVERY
+    smooth = (1 - t) * anchors[a] + t * anchors[a + 1]
+    centre = _unit(smooth + PLACE_SPREAD * _unit(rng.standard_normal((places, dim)))).astype(
+        np.float32)
+    out = np.empty((entries, dim), dtype=np.float32)
+    for begin in range(0, entries, chunk):
+        end = min(begin + chunk, entries)
+        noise = _unit(rng.standard_normal((end - begin, dim), dtype=np.float32))
+        out[begin:end] = _unit(centre[np.arange(begin, end) % places] + VISIT_NOISE * noise)
+    pick = rng.choice(entries, queries, replace=False)
+    noise = _unit(rng.standard_normal((queries, dim), dtype=np.float32))
+    query = _unit(out[pick] + QUERY_NOISE * noise).astype(np.float32)
+    return torch.from_numpy(out), torch.from_numpy(query)
+
+
+def _per_query_ms(index: SearchIndex, query: torch.Tensor, k: int) -> list[float]:
+    times = []
+    for i in range(query.shape[0]):
+        one = query[i : i + 1]
+        start = time.perf_counter()
+        index.search(one, k)
+        times.append((time.perf_counter() - start) * 1e3)
+    return times
+
+
+def _peak_rss_mb() -> float:
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes vs KiB
+
+
+def search_figures(entries: int = 1_000_000, dim: int = 256, queries: int = 200, k: int = 10,
+                   exact_queries: int = 20, seed: int = 0) -> dict:
+    """Median per-query top-k time (batch 1) and recall@k of the default large-map index.
+
+    Keys: `search_1m_ms`, `search_1m_recall_at_10`, `search_1m_exact_ms` (exact search of the
+    same map, on the first `exact_queries` queries), `index_build_s` (add + IVF training),
+    `search_nlist`, `search_nprobe`, `search_kind`, `search_entries`, `peak_rss_mb` (the
+    process so far: the descriptors, the index's row buffer, the faiss index, the exact index).
+    """
+    data, query = route_descriptors(entries, dim, queries, seed)
+    index = SearchIndex(1, dim, "auto", seed=seed)
+    start = time.perf_counter()
+    index.add(data)
+    index.search(query[:1], k)  # the first search trains the IVF index
+    build_s = time.perf_counter() - start
+    times = _per_query_ms(index, query, k)
+    approx, _ = index.search(query, k)
+
+    exact = SearchIndex(1, dim, "exact")
+    exact.add(data)
+    del data
+    truth, _ = exact.search(query, k)
+    exact_times = _per_query_ms(exact, query[:exact_queries], k)
+    hits = [len(set(a) & set(b)) for a, b in zip(approx.tolist(), truth.tolist(), strict=True)]
+    return {
+        "search_1m_ms": float(np.median(times)),
+        "search_1m_recall_at_10": float(np.mean(hits) / k),
+        "search_1m_exact_ms": float(np.median(exact_times)),
+        "index_build_s": build_s,
+        "search_nlist": index.nlist,
+        "search_nprobe": index.nprobe,
+        "search_kind": index.kind_in_use,
+        "search_entries": len(index),
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--entries", type=int, default=1_000_000)
+    parser.add_argument("--queries", type=int, default=200)
+    parser.add_argument("--skip-search", action="store_true", help="skip the map-search part")
+    args = parser.parse_args(argv)
+    figures: dict = {}
+    if not args.skip_search:
+        search = search_figures(entries=args.entries, queries=args.queries)
+        print(f"search: {search['search_entries']:,} entries, {search['search_kind']} "
+              f"(nlist {search['search_nlist']}, nprobe {search['search_nprobe']}), "
+              f"built in {search['index_build_s']:.1f} s")
+        print(f"  top-10, one query at a time: {search['search_1m_ms']:.2f} ms median "
+              f"(exact {search['search_1m_exact_ms']:.1f} ms), "
+              f"recall@10 {search['search_1m_recall_at_10']:.3f}")
+        figures.update(search)
+
+    # ---- scan to decision: `decision_figures()` (written separately) is added here ----------
+    # decision = decision_figures(...); print its figures readably; figures.update(decision)
+    # ------------------------------------------------------------------------------------------
+
+    figures["peak_rss_mb"] = _peak_rss_mb()
+    print(f"peak RSS {figures['peak_rss_mb']:.0f} MB")
+    print(json.dumps(figures))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
