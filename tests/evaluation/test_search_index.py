@@ -218,3 +218,23 @@ def test_faiss_ivf_needs_enough_entries_for_its_nlist() -> None:
     index.add(torch.randn(20, 4))
     with pytest.raises(ValueError, match="nlist=50"):
         index.search(torch.randn(1, 4), 1)
+
+
+def test_faiss_ivf_rows_short_of_k_fall_back_to_an_exact_scan() -> None:
+    pytest.importorskip("faiss")
+    database = torch.from_numpy(_clustered(2000, 16, centres=40, noise=0.5, seed=10))
+    query = database[:50] + 0.05
+    exact = SearchIndex(1, 16, "exact")
+    exact.add(database)
+    index = SearchIndex(1, 16, "faiss-ivf", nlist=40, nprobe=1)  # one cell of ~50 entries
+    index.add(database)
+    for limit, k in ((30, 10), (None, 200)):  # a visited cell holds fewer than k ids < limit
+        idx, scores = index.search(query, k, limit=limit)
+        ref_idx, ref_scores = exact.search(query, k, limit=limit)
+        assert idx.shape == ref_idx.shape and int(idx.min()) >= 0
+        torch.testing.assert_close(scores, ref_scores, atol=1e-5, rtol=0)
+    idx, scores = index.search(query, 5)  # a full cell: IVF's answer, with exact's scores
+    assert idx.shape == (50, 5) and int(idx.min()) >= 0
+    ref = [[float(database[j] @ (query[i] / query[i].norm())) for j in row]
+           for i, row in enumerate(idx.tolist())]
+    torch.testing.assert_close(scores, torch.tensor(ref), atol=1e-5, rtol=0)
