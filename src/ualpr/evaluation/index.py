@@ -37,7 +37,6 @@ descriptors before relying on the defaults (`nlist=` / `nprobe=` override them).
 from __future__ import annotations
 
 import math
-from typing import Literal
 
 import torch
 
@@ -46,7 +45,6 @@ from ualpr.evaluation.retrieval import _as_members, _concat_unit, _exact_topk
 
 __all__ = ["SearchIndex", "default_nlist", "default_nprobe"]
 
-Kind = Literal["exact", "faiss-flat", "faiss-ivf", "auto"]
 KINDS = ("exact", "faiss-flat", "faiss-ivf", "auto")
 
 TRAIN_ROWS_PER_LIST = 64
