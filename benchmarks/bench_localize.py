@@ -1,4 +1,11 @@
-"""Localisation at map scale: top-10 search in a 1,000,000-entry map; scan to decision to come.
+"""Localisation at robot scale: a raw scan to a decision, and top-10 search in a 1M-entry map.
+
+Scan to decision (`decision_figures`): raw simulated scans of about 120,000 points (a 128-beam
+lidar), each made into the network's cloud by the input recipe (`Localizer.prepare`: crop,
+RANSAC ground removal, voxel downsampling to 4096 points, normalisation), embedded by Standard
+MinkLoc3D (`configs/train/minkloc3d.yaml`, untrained weights: the time does not depend on them)
+and matched with its uncertainty and decision against a 10,000-entry map (`Localizer.query`).
+The figure is the median over scans after a warm-up, with each part's median; goal <= 50 ms.
 
 Search (`search_figures`): a `SearchIndex` of `entries` 256-d descriptors (MinkLoc3D's output
 size, `configs/train/minkloc3d.yaml`), M = 1, kind "auto" with its defaults, so past 50,000
@@ -119,11 +126,66 @@ def search_figures(entries: int = 1_000_000, dim: int = 256, queries: int = 200,
     }
 
 
+def decision_figures(map_entries: int = 10_000, scans: int = 12, rounds: int = 3,
+                     warmup: int = 4) -> dict:
+    """Median ms per raw scan from points to an accepted / rejected top-1 (see the docstring)."""
+    from pathlib import Path
+
+    from ualpr.data.recipe import InputRecipe
+    from ualpr.data.synthetic.lidar import LidarConfig
+    from ualpr.data.synthetic.recordings import DriveConfig, simulate_drive
+    from ualpr.embeddings import Embeddings
+    from ualpr.localize import Localizer
+    from ualpr.methods import method_class
+    from ualpr.models import build_model
+    from ualpr.training import load_config
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs/train/minkloc3d.yaml")
+    torch.manual_seed(0)
+    method = method_class("standard")([build_model(cfg.model.name, **cfg.model.kwargs)])
+    loc = Localizer(method, InputRecipe(source="bench_localize"))
+    rng = np.random.default_rng(0)
+    dim = int(method.embed(torch.rand(1, 4096, 3) * 2 - 1).mean.shape[2])
+    mean = torch.from_numpy(rng.standard_normal((1, map_entries, dim)).astype(np.float32))
+    loc.add_embeddings(Embeddings(mean), rng.uniform(0, 1000, (map_entries, 2)),
+                       [f"e{i}" for i in range(map_entries)])
+    loc.set_threshold(-0.5)
+    lidar = LidarConfig(beams=128, columns=1200)
+    drive = DriveConfig(radius_m=40.0, laps=scans * 4.0 / (2 * np.pi * 40.0), step_m=4.0)
+    raw = [pts for _, _, pts in simulate_drive(drive, lidar)][:scans]
+    parts: dict[str, list[float]] = {"preprocess": [], "network": [], "search": []}
+    for r in range(rounds + 1):
+        for scan in raw if r else raw[:warmup]:
+            t0 = time.perf_counter()
+            cloud = loc.prepare(scan, yaw=0.0)
+            t1 = time.perf_counter()
+            with torch.inference_mode():
+                emb = loc.method.embed(torch.from_numpy(cloud)[None])
+            t2 = time.perf_counter()
+            hit = loc.query(emb, k=1)[0]
+            t3 = time.perf_counter()
+            assert hit.found
+            if r:
+                parts["preprocess"].append(t1 - t0)
+                parts["network"].append(t2 - t1)
+                parts["search"].append(t3 - t2)
+    total = np.add(np.add(parts["preprocess"], parts["network"]), parts["search"])
+    return {
+        "scan_to_decision_ms": 1000 * float(np.median(total)),
+        "scan_to_decision_p90_ms": 1000 * float(np.percentile(total, 90)),
+        **{f"{k}_ms": 1000 * float(np.median(v)) for k, v in parts.items()},
+        "scan_points": float(np.mean([len(s) for s in raw])), "decision_map_entries": len(loc),
+        "decision_scans_timed": len(total), "threads": torch.get_num_threads(),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--entries", type=int, default=1_000_000)
     parser.add_argument("--queries", type=int, default=200)
     parser.add_argument("--skip-search", action="store_true", help="skip the map-search part")
+    parser.add_argument("--skip-decision", action="store_true",
+                        help="skip the scan-to-decision part")
     args = parser.parse_args(argv)
     figures: dict = {}
     if not args.skip_search:
@@ -136,9 +198,14 @@ def main(argv: list[str] | None = None) -> int:
               f"recall@10 {search['search_1m_recall_at_10']:.3f}")
         figures.update(search)
 
-    # ---- scan to decision: `decision_figures()` (written separately) is added here ----------
-    # decision = decision_figures(...); print its figures readably; figures.update(decision)
-    # ------------------------------------------------------------------------------------------
+    if not args.skip_decision:
+        decision = decision_figures()
+        print(f"scan to decision: {decision['scan_points']:,.0f}-point raw scans, map of "
+              f"{decision['decision_map_entries']:,}, {decision['threads']} threads")
+        print(f"  {decision['scan_to_decision_ms']:.1f} ms median per scan = preprocessing "
+              f"{decision['preprocess_ms']:.1f} + network {decision['network_ms']:.1f} + "
+              f"search and decision {decision['search_ms']:.2f}")
+        figures.update(decision)
 
     figures["peak_rss_mb"] = _peak_rss_mb()
     print(f"peak RSS {figures['peak_rss_mb']:.0f} MB")

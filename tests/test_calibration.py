@@ -9,10 +9,12 @@ import pytest
 from scipy.stats import binom
 
 from ualpr.calibration import (
+    CorrectnessCurve,
     calibrate_threshold,
     candidate_counts,
     clopper_pearson_upper,
     evaluate_threshold,
+    fit_correctness,
     min_accepted,
 )
 from ualpr.cli import main
@@ -157,6 +159,9 @@ def test_cli_writes_threshold_json(tmp_path, capsys) -> None:
     assert record["method"] == "standard+spread" and record["score"] == "native"
     assert record["num_queries"] == 3000 and record["delta"] == 0.1
     assert record["precision"] >= 0.99 and 0 < record["coverage"] <= 1
+    curve = CorrectnessCurve.from_dict(record["p_correct"])
+    assert curve.num_queries == 3000
+    np.testing.assert_allclose(curve(u), fit_correctness(correct, u)(u))
     assert "threshold" in capsys.readouterr().out
     # --score similarity uses the other column: random, so no threshold reaches 99.9%
     code = main(["calibrate", str(run), "--score", "similarity", "--target", "0.999",
@@ -176,3 +181,29 @@ def test_cli_holdout_reports_held_out_precision(tmp_path) -> None:
     assert record["holdout"]["num_queries"] == 2000
     assert record["target_precision"] == 0.95
     assert record["holdout"]["precision"] >= 0.94
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_p_correct_is_sklearns_isotonic_regression(seed: int) -> None:
+    from sklearn.isotonic import IsotonicRegression
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 400))
+    u = np.round(rng.normal(size=n), 1 if seed % 2 else 8)  # with and without ties
+    correct = rng.random(n) < 1 / (1 + np.exp(3 * u))
+    curve = fit_correctness(correct, u)
+    want = IsotonicRegression(increasing=False, out_of_bounds="clip").fit(u, correct * 1.0)
+    x = np.linspace(-5, 5, 801)
+    np.testing.assert_allclose(curve(x), want.predict(x), atol=1e-12)
+    assert np.all(np.diff(curve(x)) <= 1e-12)  # more uncertain is never more likely right
+    again = CorrectnessCurve.from_dict(json.loads(json.dumps(curve.to_dict())))
+    np.testing.assert_array_equal(again(x), curve(x))
+
+
+def test_p_correct_refuses_what_is_not_a_curve() -> None:
+    with pytest.raises(UalprError, match="no calibration queries"):
+        fit_correctness(np.zeros(0, bool), np.zeros(0))
+    for bad in ({"knots": [0, 1], "values": [0.2, 0.8]}, {"knots": [1, 0], "values": [1, 0]},
+                {"knots": [0], "values": [1.5]}, {"knots": "x"}, []):
+        with pytest.raises(UalprError, match="correctness curve"):
+            CorrectnessCurve.from_dict(bad)

@@ -1,11 +1,15 @@
 """The main job, as the README's first command runs it: the demo benchmark measures something,
-and reproduces the committed results (`docs/results/demo.json`).
+reproduces the committed results (`docs/results/demo.json`), and its trained network closes
+loops on a raw KITTI-layout recording (docs/localization.md).
 
-Slow (about 20 minutes on 2 cores): CI runs it through `make test-slow`.
+Slow (about 20 minutes on 2 cores, one demo run shared by the tests here): CI runs it through
+`make test-slow`.
 """
 
 import csv
+import json
 import math
+import shutil
 import subprocess
 import sys
 import time
@@ -22,14 +26,20 @@ COMMITTED = REPO / "docs" / "results" / "demo.json"
 TOLERANCE = 1e-6
 
 
-@pytest.mark.slow
-def test_demo_benchmark_is_meaningful_and_reproduces_the_committed_results(tmp_path):
-    out = tmp_path / "demo"
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("demo") / "demo"
     start = time.perf_counter()
     subprocess.run([sys.executable, "-m", "ualpr", "benchmark", "--config",
                     str(REPO / "configs" / "benchmark" / "demo.yaml"), "--out", str(out), "-q"],
                    check=True, timeout=3600)
     print(f"demo benchmark: {time.perf_counter() - start:.0f} s")
+    return out
+
+
+@pytest.mark.slow
+def test_demo_benchmark_is_meaningful_and_reproduces_the_committed_results(demo):
+    out = demo
     with open(out / "tables" / "table1_native.csv") as f:
         rows = {r["method"]: r for r in csv.DictReader(f)}
     for row in rows.values():
@@ -44,3 +54,32 @@ def test_demo_benchmark_is_meaningful_and_reproduces_the_committed_results(tmp_p
     assert not changed, ("the demo's results differ from docs/results/demo.json (update it "
                          "deliberately, with the reason in the commit):\n"
                          + "\n".join(changed[:40]))
+
+
+@pytest.mark.slow
+def test_the_demo_network_closes_loops_on_a_raw_kitti_recording(demo, tmp_path):
+    """The walk-through of docs/localization.md: the demo's Standard run, a raw recording in
+    the KITTI layout, `ualpr loop-closure`, then a map bundle moved and `ualpr localize`."""
+    from ualpr.cli import main
+    from ualpr.data.synthetic.recordings import DriveConfig, write_recording
+
+    run = demo / "runs" / "oldtown" / "standard"
+    recipe = json.loads((run / "recipe.json").read_text())
+    assert recipe["known"] and recipe["frame"] == "map-aligned"  # the cross-run submaps
+    seq = write_recording(tmp_path / "kitti", "kitti", DriveConfig(laps=1.6)) / "sequences/00"
+    out = tmp_path / "closures"
+    assert main(["loop-closure", "--method", "standard", "--runs", str(run), "--input",
+                 str(seq), "--format", "kitti", "--out", str(out), "-q"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["exclude_s"] == 30.0 and summary["closures"]["scans_with_true_match"] > 10
+    for name in ("closures.csv", "route.png", "evaluation/queries.csv", "evaluation/metrics.json"):
+        assert (out / name).is_file(), name
+    assert main(["map", "build", "--method", "standard", "--runs", str(run), "--input",
+                 str(seq), "--format", "kitti", "--out", str(tmp_path / "a" / "map"), "-q"]) == 0
+    shutil.move(tmp_path / "a" / "map", tmp_path / "moved")
+    again = write_recording(tmp_path / "kitti2", "kitti", DriveConfig(laps=1.0), seed=1)
+    assert main(["localize", "--map", str(tmp_path / "moved"), "--input",
+                 str(again / "sequences" / "00"), "--format", "kitti", "--out",
+                 str(tmp_path / "loc"), "-q"]) == 0
+    quality = json.loads((tmp_path / "loc" / "summary.json").read_text())["closures"]
+    assert quality["top1_correct"] >= 0.5 * quality["scans"]  # the same road, driven again

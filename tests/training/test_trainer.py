@@ -10,6 +10,7 @@ import torch
 import yaml
 
 from ualpr.cli import main
+from ualpr.data.recipe import read_recipe
 from ualpr.errors import ConfigError, DataFormatError
 from ualpr.training import load_trained_model, parse_config, train
 from ualpr.training.checkpoints import list_checkpoints, load_checkpoint, load_state
@@ -106,6 +107,9 @@ def test_run_folder_outputs_and_load_trained_model(tiny_world, tmp_path) -> None
     _assert_same(model.state_dict(), _weights(run / "model.safetensors"))
     from_ckpt = load_trained_model(run, checkpoint=run / "checkpoints" / "epoch_002")
     _assert_same(from_ckpt.state_dict(), model.state_dict())
+    # the input recipe travels with the weights; these hand-made pickles do not say it
+    recipe = read_recipe(run)
+    assert recipe is not None and not recipe.known and "tiny" in recipe.source
     # nothing in a checkpoint is pickled: safetensors and JSON
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [
         "epoch_002.json", "epoch_002.safetensors"]
