@@ -410,6 +410,56 @@ CASES = [
 ]
 
 
+def _kitti(tmp: Path) -> Path:
+    """A raw recording of three simulated scans in the KITTI layout."""
+    from ualpr.data.synthetic.lidar import LidarConfig
+    from ualpr.data.synthetic.recordings import DriveConfig, simulate_drive, write_kitti
+
+    drive = simulate_drive(DriveConfig(laps=0.04, step_m=4.0),
+                           LidarConfig(beams=8, columns=90, mount_height_m=1.9))
+    return write_kitti(tmp / "kitti", "00", drive)
+
+
+def _loop(b: dict, t: Path, *more: str, runs: Path | None = None) -> list[str]:
+    return ["loop-closure", "--method", "standard", "--runs", str(runs or b["run"]),
+            "--input", str(_kitti(t)), "--format", "kitti", "--out", str(t / "o"), *more]
+
+
+def _bundle(t: Path, version: object) -> Path:
+    _write(t / "map" / "bundle.json", json.dumps({"format": "ualpr-map", "version": version}))
+    return t / "map"
+
+
+CASES += [
+    # the run was trained on hand-made pickles: its recipe is unknown, raw scans are refused
+    ("deploy-loop-closure-unknown-recipe", lambda b, t: _loop(b, t), "input recipe is unknown"),
+    ("deploy-loop-closure-no-run", lambda b, t: _loop(b, t, runs=t / "none"), "not found"),
+    ("deploy-loop-closure-no-recording", lambda b, t: [
+        "loop-closure", "--method", "standard", "--runs", str(b["run"]), "--input",
+        str(t / "none"), "--format", "kitti", "--out", str(t / "o")], "none"),
+    ("deploy-loop-closure-bad-device", lambda b, t: _loop(b, t, "--device", "cuda:x"),
+     "unknown device"),
+    ("deploy-loop-closure-nan-window", lambda b, t: _loop(b, t, "--exclude-seconds", "nan"),
+     "--exclude-seconds"),
+    ("deploy-loop-closure-out-is-file", lambda b, t: [
+        *_loop(b, t)[:-2], "--out", str(b["file"])], "is a file"),
+    ("deploy-loop-closure-bad-threshold", lambda b, t: _loop(
+        b, t, "--threshold", str(_write(t / "th.json", "{"))), "not valid JSON"),
+    ("deploy-map-build-out-is-file", lambda b, t: [
+        "map", "build", "--method", "standard", "--runs", str(b["run"]), "--input",
+        str(_kitti(t)), "--format", "kitti", "--out", str(b["file"])], "a file"),
+    ("deploy-localize-not-a-bundle", lambda b, t: [
+        "localize", "--map", str(t), "--input", str(_kitti(t)), "--format", "kitti",
+        "--out", str(t / "o")], "not a map bundle"),
+    ("deploy-localize-newer-bundle", lambda b, t: [
+        "localize", "--map", str(_bundle(t, 9)), "--input", str(_kitti(t)), "--format",
+        "kitti", "--out", str(t / "o")], "newer ualpr"),
+    ("deploy-localize-old-map", lambda b, t: [
+        "localize", "--map", str(_write(t / "old" / "map.json", "{}").parent), "--input",
+        str(_kitti(t)), "--format", "kitti", "--out", str(t / "o")], "ualpr map build"),
+]
+
+
 @pytest.mark.parametrize("argv,culprit", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
 def test_bad_input_is_one_line_and_exit_2(bench, tmp_path, capsys, argv, culprit):
     marker = Path("/tmp/ualpr-matrix-ran")

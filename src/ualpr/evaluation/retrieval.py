@@ -134,10 +134,12 @@ def _exact_topk(
 
     The one exact search, shared by `cosine_topk` and `index.SearchIndex` (which passes a
     prefix of its row buffer as `d_cat`): `chunk_size` query rows at a time, `stable_topk`'s
-    tie order. `d_cat` is used as it is (its transpose is a view, never a copy of the map).
+    tie order. The transpose is made contiguous as ualpr always did: a transposed view takes
+    another BLAS path for single-row chunks whose sums differ in the last bits, and the
+    committed benchmark results are bit-for-bit those of the contiguous product.
     """
     indices, scores = [], []
-    d_t = d_cat.T
+    d_t = d_cat.T.contiguous()
     for begin in range(0, q_cat.shape[0], chunk_size):
         block = q_cat[begin : begin + chunk_size] @ d_t
         if members > 1:
