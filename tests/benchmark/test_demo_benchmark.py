@@ -83,3 +83,32 @@ def test_the_demo_network_closes_loops_on_a_raw_kitti_recording(demo, tmp_path):
                  str(tmp_path / "loc"), "-q"]) == 0
     quality = json.loads((tmp_path / "loc" / "summary.json").read_text())["closures"]
     assert quality["top1_correct"] >= 0.5 * quality["scans"]  # the same road, driven again
+
+
+REAL = REPO.parent / "shared" / "real" / "hku_pair"
+
+
+@pytest.mark.slow
+def test_the_demo_network_on_real_recordings(demo, tmp_path):
+    """Real lidar (a Livox Avia, two handheld recordings of one place; development data that
+    is not in the repository): loop closure on the first, the second against a map of the
+    first through the transform between their worlds. The numbers go to docs, not asserts:
+    a network trained on generated worlds is not expected to do well here (issue 20)."""
+    if not (REAL / "HKU_1" / "poses.txt").is_file():
+        pytest.skip(f"real recordings not found at {REAL}")
+    from ualpr.cli import main
+
+    run = demo / "runs" / "oldtown" / "standard"
+    assert main(["loop-closure", "--method", "standard", "--runs", str(run), "--input",
+                 str(REAL / "HKU_1"), "--format", "kitti", "--out", str(tmp_path / "lc"),
+                 "-q"]) == 0
+    assert main(["map", "build", "--method", "standard", "--runs", str(run), "--input",
+                 str(REAL / "HKU_1"), "--format", "kitti", "--out", str(tmp_path / "map"),
+                 "-q"]) == 0
+    assert main(["localize", "--map", str(tmp_path / "map"), "--input", str(REAL / "HKU_2"),
+                 "--format", "kitti", "--transform", str(REAL / "T_HKU1world_from_HKU2world.txt"),
+                 "--out", str(tmp_path / "loc"), "-q"]) == 0
+    for mode in ("lc", "loc"):
+        summary = json.loads((tmp_path / mode / "summary.json").read_text())
+        print(mode, json.dumps({"closures": summary["closures"], "metrics": summary["metrics"]}))
+        assert summary["closures"]["scans_with_true_match"] > 50

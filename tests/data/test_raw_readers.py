@@ -215,3 +215,27 @@ def test_discover_refuses_non_recordings(tmp_path):
         discover_recordings("mulran", [tmp_path / "empty"])
     with pytest.raises(DataFormatError, match="input not found"):
         discover_recordings("kitti", [tmp_path / "missing"])
+
+
+def test_read_transform_takes_4x4_or_3x4_text_and_refuses_the_rest(tmp_path) -> None:
+    import numpy as np
+    import pytest
+
+    from ualpr.data.raw import read_transform
+    from ualpr.errors import DataFormatError
+
+    t = np.eye(4)
+    t[:3, 3] = [1.0, -2.0, 0.5]
+    path = tmp_path / "t.txt"
+    path.write_text("# p_map = T p_rec\n" + "\n".join(" ".join(map(str, r)) for r in t) + "\n")
+    np.testing.assert_array_equal(read_transform(path), t)
+    path.write_text(" ".join(map(str, t[:3].ravel())))
+    np.testing.assert_array_equal(read_transform(path), t)
+    for text, why in [("1 2 3", "12 or 16 numbers"), ("1 " * 16, "last row"),
+                      ("0 " * 12, "singular"), ("x " * 12, "cannot parse"),
+                      ("nan " * 12, "NaN")]:
+        path.write_text(text)
+        with pytest.raises(DataFormatError, match=why):
+            read_transform(path)
+    with pytest.raises(DataFormatError, match="cannot read"):
+        read_transform(tmp_path / "none.txt")

@@ -28,6 +28,9 @@ def _recording_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", required=True, choices=FORMATS, help="its layout")
     p.add_argument("--poses", type=Path, default=None,
                    help="pose file when not in its default place (KITTI poses.txt, generic CSV)")
+    p.add_argument("--transform", type=Path, default=None, metavar="FILE",
+                   help="a 4 x 4 rigid transform (text, '#' comments) applied to every pose: "
+                        "the recording's world into the map's (e.g. from ICP)")
 
 
 def _method_args(p: argparse.ArgumentParser) -> None:
@@ -105,9 +108,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 # --------------------------------------------------------------------------- handlers
 def _recording(args: argparse.Namespace) -> Any:
-    from ualpr.data.raw import read_recording
+    from ualpr.data.raw import read_recording, read_transform
 
-    return read_recording(args.format, args.input, args.poses)
+    rec = read_recording(args.format, args.input, args.poses)
+    if args.transform is not None:
+        rec.poses = read_transform(args.transform) @ rec.poses
+    return rec
 
 
 def _localizer(args: argparse.Namespace) -> Any:

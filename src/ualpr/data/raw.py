@@ -320,6 +320,26 @@ def checked_pose(path: Path, line_no: int, pose: np.ndarray, what: str = "pose")
     return pose
 
 
+def read_transform(path: str | Path) -> np.ndarray:
+    """A 4 x 4 rigid transform from a text file (16 numbers, or the top 12 of 3 x 4; lines
+    starting with '#' are comments), checked like a pose."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataFormatError(f"{path}: cannot read the transform: "
+                              f"{getattr(exc, 'strerror', None) or exc}") from None
+    cells = [c for line in text.splitlines() if not line.lstrip().startswith("#")
+             for c in line.replace(",", " ").split()]
+    if len(cells) not in (12, 16):
+        raise DataFormatError(f"{path}: a transform is 12 or 16 numbers, found {len(cells)}")
+    values = _floats(path, 1, cells)
+    pose = pose_from_3x4(values[:12])
+    if len(values) == 16 and not np.allclose(values[12:], [0, 0, 0, 1]):
+        raise DataFormatError(f"{path}: the last row of a rigid transform is 0 0 0 1")
+    return checked_pose(path, 1, pose, "transform")
+
+
 def pose_from_3x4(values: np.ndarray) -> np.ndarray:
     """A 4 x 4 pose from the 12 row-major values of its top 3 x 4 block."""
     pose = np.eye(4)
