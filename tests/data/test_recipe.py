@@ -59,15 +59,14 @@ def test_apply_is_make_submap_then_frame_then_normalisation() -> None:
     scan = _scan()
     sensor = InputRecipe()
     got = sensor.apply(scan, np.random.default_rng(3))
-    want = pp.normalise_pointnetvlad(pp.make_submap(scan.astype(np.float64),
-                                                   np.random.default_rng(3))[:, :3])
+    want = pp.normalise_pointnetvlad(pp.make_submap(scan, np.random.default_rng(3))[:, :3])
     np.testing.assert_allclose(got, want.astype(np.float32))
     assert got.shape == (4096, 3) and got.dtype == np.float32
     aligned = InputRecipe(frame="map-aligned")
     yaw = 0.7
     rotated = aligned.apply(scan, np.random.default_rng(3), yaw=yaw)
     c, s = np.cos(yaw), np.sin(yaw)
-    sub = pp.make_submap(scan.astype(np.float64), np.random.default_rng(3))[:, :3]
+    sub = pp.make_submap(scan, np.random.default_rng(3))[:, :3]
     turned = sub @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])  # x east, y north
     np.testing.assert_allclose(rotated, pp.normalise_pointnetvlad(turned), atol=1e-6)
     with pytest.raises(UalprError, match="map-aligned"):

@@ -98,11 +98,13 @@ def voxel_keys(points: np.ndarray, voxel_m: float) -> np.ndarray:
     return _Occupancy(points).keys(voxel_m)
 
 
-def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """Centroid of every occupied voxel (all columns averaged, features included), by key."""
+def voxel_downsample(points: np.ndarray, voxel_m: float,
+                     occupancy: _Occupancy | None = None) -> np.ndarray:
+    """Centroid of every occupied voxel (all columns averaged, features included), by key
+    (`occupancy`: the cloud's grid when the caller has it already)."""
     if len(points) == 0:
         return points.copy()
-    keys = voxel_keys(points, voxel_m)
+    keys = (occupancy or _Occupancy(points)).keys(voxel_m)
     order = np.argsort(keys, kind="stable")
     sorted_keys = keys[order]
     starts = np.flatnonzero(np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]]))
@@ -130,14 +132,15 @@ class _Occupancy:
         return int(np.count_nonzero(keys[1:] != keys[:-1])) + 1 if len(keys) else 0
 
 
-def smallest_voxel(points: np.ndarray, n: int = POINTS, start_voxel_m: float = 0.1) -> float:
+def smallest_voxel(points: np.ndarray, n: int = POINTS, start_voxel_m: float = 0.1,
+                   occupancy: _Occupancy | None = None) -> float:
     """About the smallest voxel size (>= `start_voxel_m`) that leaves at most `n` voxels.
 
     Occupancy falls roughly as a power of the voxel size, so secant steps in log-log space land
     within a few percent below `n` in three or four counts; one bisection step refines a
     landing far below. (Counting is the cost: each count sorts the cloud's voxel keys.)
     """
-    occupied = _Occupancy(points)
+    occupied = occupancy or _Occupancy(points)
     voxel, count = start_voxel_m, occupied(start_voxel_m)
     if count <= n:
         return voxel
@@ -174,7 +177,8 @@ def downsample_to(
     at most `n`, then pad by resampling points at random (the MulRan recipe)."""
     if len(points) == 0:
         raise ValueError("cannot make a submap from an empty scan")
-    out = voxel_downsample(points, smallest_voxel(points, n, start_voxel_m))
+    grid = _Occupancy(points)  # shift and extent once, for the search and the downsampling
+    out = voxel_downsample(points, smallest_voxel(points, n, start_voxel_m, grid), grid)
     if len(out) < n:
         extra = rng.choice(len(out), size=n - len(out), replace=True)
         out = np.concatenate([out, out[extra]])

@@ -28,8 +28,8 @@ from ualpr.errors import DataFormatError, UalprError
 
 RECIPE_JSON = "recipe.json"
 Frame = Literal["sensor", "map-aligned"]
-# A raw scan in metres spans metres to tens of metres; one whose every coordinate lies within
-# this box is a submap that was already normalised (PointNetVLAD's [-1, 1], MulRan's km).
+# A raw scan in metres spans metres to tens of metres; one whose every point lies within this
+# distance is a submap that was already normalised (PointNetVLAD's [-1, 1], MulRan's km).
 NORMALISED_EXTENT_M = 2.0
 MIN_POINTS_IN_CROP = 100
 
@@ -48,7 +48,7 @@ class InputRecipe:
 
     # ------------------------------------------------------------------ applying it
     def check_scan(self, scan: np.ndarray, where: str = "scan") -> np.ndarray:
-        """The finite (N, 3 + features) float64 points of a raw scan, or a one-line refusal of
+        """The finite (N, 3 + features) float points of a raw scan, or a one-line refusal of
         a cloud that is not a raw scan in metres this recipe can be applied to."""
         if not self.known:
             raise UalprError(f"{where}: the network's input recipe is unknown ({self.source}); "
@@ -58,22 +58,28 @@ class InputRecipe:
                                                                          np.number):
             raise UalprError(f"{where}: a raw scan is (N, 3) or (N, 4) numbers, got shape "
                              f"{points.shape} of {points.dtype}")
-        points = points.astype(np.float64, copy=False)
-        points = points[np.isfinite(points[:, :3]).all(axis=1)]
+        if not np.issubdtype(points.dtype, np.floating):
+            points = points.astype(np.float64)
+        xyz = points[:, :3]
+        if not np.isfinite(xyz).all():  # the usual case costs one pass, not a row mask
+            points = points[np.isfinite(xyz).all(axis=1)]
+            xyz = points[:, :3]
         if len(points) == 0:
             raise UalprError(f"{where}: the scan holds no finite points")
-        extent = float(np.abs(points[:, :3]).max())
+        r2 = np.einsum("ij,ij->i", xyz, xyz)
+        extent = float(np.sqrt(r2.max()))
         if extent <= NORMALISED_EXTENT_M:
-            raise UalprError(f"{where}: every coordinate is within {NORMALISED_EXTENT_M:g} m "
-                             f"(largest {extent:.3g}): this looks like an already normalised "
-                             "submap, not a raw scan in metres (use localize_clouds for those)")
-        r = np.sqrt((points[:, :3] ** 2).sum(axis=1))
+            raise UalprError(f"{where}: every point is within {NORMALISED_EXTENT_M:g} m of the "
+                             f"sensor (farthest {extent:.3g}): this looks like an already "
+                             "normalised submap, not a raw scan in metres (use localize_clouds "
+                             "for those)")
         reach = min(self.submap.crop_m, self.submap.max_range_m)
-        inside = int(((r > self.submap.min_range_m) & (r <= reach)).sum())
+        inside = int(np.count_nonzero((r2 > self.submap.min_range_m ** 2) & (r2 <= reach ** 2)))
         if inside < MIN_POINTS_IN_CROP:
             raise UalprError(f"{where}: only {inside} of {len(points)} points lie within "
-                             f"{reach:g} m of the sensor (median range {np.median(r):.3g}); "
-                             "expected a scan in metres in the sensor frame")
+                             f"{reach:g} m of the sensor (median range "
+                             f"{np.sqrt(np.median(r2)):.3g}); expected a scan in metres in the "
+                             "sensor frame")
         return points
 
     def apply(self, scan: np.ndarray, rng: np.random.Generator, yaw: float | None = None,
