@@ -176,3 +176,32 @@ def test_import_ualpr_stays_cheap() -> None:
     code = ("import sys, ualpr; assert 'torch' not in sys.modules; "
             "assert ualpr.Localizer.__name__ == 'Localizer'; assert 'torch' in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("name", ["ppe", "stun", "ensemble", "dropout"])
+def test_every_kind_of_method_grows_a_map_and_scores_like_its_matcher(name) -> None:
+    """Probabilistic (variance), multi-member and stochastic methods in a growing map give the
+    decision their own matcher gives on the whole database at once."""
+    from ualpr.data.recipe import InputRecipe
+    from ualpr.methods import method_class
+    from ualpr.models import build_model
+    from ualpr.training import load_config
+
+    cfg = load_config(Path(__file__).resolve().parents[2] / "configs/train/minkloc3d_smoke.yaml")
+
+    def make(seed: int, **overrides):
+        torch.manual_seed(seed)
+        return build_model(cfg.model.name, **{**cfg.model.kwargs, **overrides})
+
+    method = method_class(name).untrained(make, 2)
+    loc = ualpr.Localizer(method, InputRecipe())
+    clouds = torch.rand(5, 256, 3) * 2 - 1
+    emb = method.embed(clouds)
+    xy = np.arange(10.0).reshape(5, 2) * 30
+    for i in range(4):
+        loc.add_embeddings(emb.select([i]), xy[i:i + 1], [f"s{i}"], times_s=np.array([i * 1.0]))
+    assert (loc.database.variance is None) == (emb.variance is None)
+    hit = loc.query(emb.select([4]), k=2, before_s=2.5)[0]
+    want = method.match(emb.select([4]), emb.select([0, 1, 2]).with_positions(xy[:3], 25.0), 2)
+    assert [c.index for c in hit.candidates] == want.indices[0].tolist()
+    assert hit.uncertainty == pytest.approx(float(want.uncertainty[0]), rel=1e-5, abs=1e-7)
