@@ -192,7 +192,7 @@ class SearchIndex:
 
     def _exact(self, q_cat: torch.Tensor, k: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
         chunk = max(1, min(4096, EXACT_BLOCK // n))
-        return _exact_topk(q_cat, self._rows[:n], k, self.members, chunk)
+        return _exact_topk(q_cat, self._rows[:n], k, self.members, chunk, copy_transpose=False)
 
     def _check(self, x: torch.Tensor, name: str) -> torch.Tensor:
         x = _as_members(x, name)

@@ -128,18 +128,20 @@ def cosine_topk(
 
 
 def _exact_topk(
-    q_cat: torch.Tensor, d_cat: torch.Tensor, k: int, members: int, chunk_size: int
+    q_cat: torch.Tensor, d_cat: torch.Tensor, k: int, members: int, chunk_size: int,
+    copy_transpose: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Top-k of concatenated unit rows (`_concat_unit`): scores = inner product / `members`.
 
     The one exact search, shared by `cosine_topk` and `index.SearchIndex` (which passes a
     prefix of its row buffer as `d_cat`): `chunk_size` query rows at a time, `stable_topk`'s
-    tie order. The transpose is made contiguous as ualpr always did: a transposed view takes
-    another BLAS path for single-row chunks whose sums differ in the last bits, and the
-    committed benchmark results are bit-for-bit those of the contiguous product.
+    tie order. `cosine_topk` makes the transpose contiguous as ualpr always did (a transposed
+    view takes another BLAS path for single-row chunks, whose sums differ in the last bits, and
+    the committed benchmark results are bit-for-bit those of the contiguous product); a growing
+    map searched one scan at a time (`copy_transpose=False`) must not copy itself per query.
     """
     indices, scores = [], []
-    d_t = d_cat.T.contiguous()
+    d_t = d_cat.T.contiguous() if copy_transpose else d_cat.T
     for begin in range(0, q_cat.shape[0], chunk_size):
         block = q_cat[begin : begin + chunk_size] @ d_t
         if members > 1:
