@@ -150,7 +150,7 @@ def decision_figures(map_entries: int = 10_000, scans: int = 12, rounds: int = 3
     loc.add_embeddings(Embeddings(mean), rng.uniform(0, 1000, (map_entries, 2)),
                        [f"e{i}" for i in range(map_entries)])
     loc.set_threshold(-0.5)
-    lidar = LidarConfig(beams=128, columns=1200)
+    lidar = LidarConfig(beams=128, columns=1100)  # about 120,000 points per scan
     drive = DriveConfig(radius_m=40.0, laps=scans * 4.0 / (2 * np.pi * 40.0), step_m=4.0)
     raw = [pts for _, _, pts in simulate_drive(drive, lidar)][:scans]
     parts: dict[str, list[float]] = {"preprocess": [], "network": [], "search": []}

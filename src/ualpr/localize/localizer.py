@@ -13,8 +13,10 @@ clouds by the run's input recipe (`ualpr.data.recipe`, the code that made its tr
 submaps); `localize_clouds` takes clouds that are already preprocessed (benchmark submaps).
 A prediction is accepted when its uncertainty is at most the calibrated threshold; without one
 nothing is accepted, since an uncalibrated score says nothing about how often a match is wrong.
-Maps above `exact_limit` entries are searched through `ualpr.evaluation.index.SearchIndex`
-(faiss when installed): its top candidates are re-scored exactly by the method.
+Above `exact_limit` eligible entries, `ualpr.evaluation.index.SearchIndex` (unit rows kept
+normalised; faiss IVF past `FAISS_ABOVE` when installed) hands the top cosine candidates to the
+method's exact scoring; methods that rank otherwise (PPE) or whose uncertainty reads beyond
+the top-K (`needs_exact_database`) are always matched against every eligible entry.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from ualpr.methods.base import Method
 
 Score = Literal["native", "similarity"]
 CANDIDATES = 64  # entries the index hands to the method's exact scoring, at least
+FAISS_ABOVE = 50_000  # entries from which the index is faiss IVF (when faiss is installed)
 
 
 @dataclass(frozen=True)
@@ -110,7 +113,7 @@ class Localizer:
     def __init__(
         self, method: Method, recipe: InputRecipe | None = None, *,
         place_radius_m: float = 25.0, record: Mapping[str, Any] | None = None,
-        exact_limit: int = 50_000, seed: int = 0,
+        exact_limit: int = 2048, seed: int = 0,
     ) -> None:
         self.method = method
         self.recipe = recipe
@@ -363,7 +366,8 @@ class Localizer:
         if size == 0:
             return [NOTHING] * len(embeddings)
         rows = None if isinstance(allowed, int) else allowed
-        if size > self.exact_limit and rows is None:
+        if (size > self.exact_limit and rows is None and self.method.ranks_by_cosine
+                and not self.method.needs_exact_database):
             return [self._query_indexed(embeddings.select([i]), k, size)
                     for i in range(len(embeddings))]
         database = self._database(size if rows is None else len(self), rows)
@@ -373,13 +377,14 @@ class Localizer:
         return [self._result(found, i, back) for i in range(len(embeddings))]
 
     def _query_indexed(self, query: Embeddings, k: int, limit: int) -> Localization:
-        """Above `exact_limit`: the index's top candidates, scored exactly by the method."""
+        """Above `exact_limit`: the index's top cosine candidates (the ranking of every method
+        that ranks by mean cosine), scored exactly by the method."""
         from ualpr.evaluation.index import SearchIndex
 
         if self._index is None:
             assert self._mean is not None
             self._index = SearchIndex(self._mean.lead[0], self._mean.tail[0], "auto",
-                                      faiss_above=self.exact_limit, seed=self.seed)
+                                      faiss_above=FAISS_ABOVE, seed=self.seed)
         if len(self._index) < len(self):
             assert self._mean is not None
             start = len(self._index)

@@ -192,6 +192,7 @@ class PPE(Method):
     Options = PPEOptions
     TrainOptions = PPETrainOptions
     descriptor_arrays = ("variance",)
+    ranks_by_cosine = False  # by mutual likelihood score
 
     def __init__(self, members: Sequence[nn.Module], *, max_elements: int = 1 << 22,
                  **kwargs: Any) -> None:
