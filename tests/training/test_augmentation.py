@@ -126,3 +126,31 @@ def test_batch_transform_is_a_rotation_about_z_maybe_flipped(flip_p: float) -> N
         dets.append(np.linalg.det(m))
     flipped = np.mean(np.array(dets) < 0)
     assert flipped == 0.0 if flip_p == 0 else 0.35 < flipped < 0.65
+
+
+def test_per_sample_yaw_turns_each_cloud_by_its_own_angle() -> None:
+    """`sample_yaw_deg`: each cloud is the default augmentation of itself, turned about z by
+    an angle of its own (its own generator stream, so 0 leaves every other draw as before)."""
+    from ualpr.training.augmentation import rotation_z
+
+    clouds = torch.rand(6, 300, 3) * 2 - 1
+    base = AugmentationConfig(rotation_deg=0, flip_p=0)
+    plain = TrainAugmentation(base, seed=3)(clouds, epoch=2, step=1)
+    off = TrainAugmentation(base.model_copy(update={"sample_yaw_deg": 0.0}), seed=3)
+    assert torch.equal(off(clouds, epoch=2, step=1), plain)
+    full = TrainAugmentation(base.model_copy(update={"sample_yaw_deg": 180.0}), seed=3)
+    turned = full(clouds, epoch=2, step=1)
+    angles = []
+    for i in range(6):
+        # brute force: the angle of the 2-D rotation taking the plain cloud to the turned one
+        p, q = plain[i, :, :2].double().numpy(), turned[i, :, :2].double().numpy()
+        angle = np.arctan2((p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0]).sum(), (p * q).sum())
+        np.testing.assert_allclose(q, p @ rotation_z(angle)[:2, :2].T, atol=1e-5)
+        np.testing.assert_allclose(turned[i, :, 2], plain[i, :, 2], atol=1e-6)  # z unchanged
+        angles.append(angle)
+    assert len({round(a, 3) for a in angles}) == 6  # one angle per cloud
+    assert max(abs(a) for a in angles) > np.pi / 4  # not the default +-5 degrees
+    # global-batch positions seed it: a slice with its offset equals the whole batch's rows
+    torch.testing.assert_close(full(clouds[2:], epoch=2, step=1, offset=2), turned[2:])
+    with pytest.raises(ValueError):
+        AugmentationConfig(sample_yaw_deg=190)

@@ -5,7 +5,10 @@ Per sample (in this order): jitter (Gaussian sigma 0.001 clipped at 0.002), rand
 (Gaussian, sigma 0.01 per axis, as the released `RandomTranslation`), random block removal (with
 p 0.4 the points inside a random x-y rectangle covering 2-33 % of the cloud's extent are moved to
 the origin). Per batch: one rotation about z (uniform +-5 deg) and, with p 0.25 each, a flip of x or
-of y. The released code built its per-sample transform but never applied it; here the trainer calls
+of y. Optionally (`sample_yaw_deg`, off by default) a rotation about z per sample, from its own
+generator stream: 180 gives full-yaw training for scans in the sensor frame, where a revisit
+driven the other way is a half turn. The released code built its per-sample transform but never
+applied it; here the trainer calls
 `TrainAugmentation.__call__` on every training batch and a test checks the model sees the result.
 
 Randomness comes from Generators seeded with (seed, epoch, step, position in the global batch),
@@ -21,7 +24,7 @@ import torch
 
 from ualpr.training.config import AugmentationConfig
 
-_SAMPLE, _BATCH = 0, 1
+_SAMPLE, _BATCH, _YAW = 0, 1, 2  # generator streams (the yaw has its own: off, it draws none)
 
 
 def jitter(cloud: np.ndarray, rng: np.random.Generator, sigma: float, clip: float) -> np.ndarray:
@@ -79,6 +82,13 @@ class TrainAugmentation:
         remove_random_block(cloud, rng, c.block_removal_p)
         return cloud
 
+    def sample_yaw(self, epoch: int, step: int, position: int) -> np.ndarray:
+        """The rotation about z of one cloud, uniform within +-`sample_yaw_deg` (180: any
+        heading, so a place driven the other way looks like a place seen before)."""
+        rng = np.random.default_rng([self.seed, epoch, step, _YAW, position])
+        limit = math.radians(self.cfg.sample_yaw_deg)
+        return rotation_z(rng.uniform(-limit, limit))
+
     def batch_transform(self, rng: np.random.Generator) -> np.ndarray:
         """One 3x3 matrix for the whole batch: rotation about z, then an optional x or y flip."""
         c = self.cfg
@@ -100,6 +110,8 @@ class TrainAugmentation:
         for i in range(len(out)):
             rng = np.random.default_rng([self.seed, epoch, step, _SAMPLE, offset + i])
             out[i] = self.sample(out[i], rng)
+            if self.cfg.sample_yaw_deg > 0:
+                out[i] = out[i] @ self.sample_yaw(epoch, step, offset + i).T.astype(np.float32)
         matrix = self.batch_transform(np.random.default_rng([self.seed, epoch, step, _BATCH]))
         out = out @ matrix.T.astype(np.float32)
         return torch.from_numpy(np.ascontiguousarray(out, dtype=np.float32))

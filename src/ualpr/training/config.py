@@ -72,6 +72,8 @@ class AugmentationConfig(_Strict):
     translation_sigma: float = Field(0.01, ge=0.0)
     block_removal_p: float = Field(0.4, ge=0.0, le=1.0)
     rotation_deg: float = Field(5.0, ge=0.0, le=180.0)
+    sample_yaw_deg: float = Field(0.0, ge=0.0, le=180.0, description="a rotation about z per "
+                                  "sample, uniform within +-this (180: full yaw)")
     flip_p: float = Field(0.25, ge=0.0, le=0.5)
 
 
