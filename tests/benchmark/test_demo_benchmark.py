@@ -21,9 +21,16 @@ from ualpr.benchmark.results import comparable, differences, read_results
 
 REPO = Path(__file__).resolve().parents[2]
 COMMITTED = REPO / "docs" / "results" / "demo.json"
-# Training is deterministic for a thread count (docs/training.md), so a fresh run must give the
-# committed numbers; the tolerance only absorbs the last digits of a float's JSON form.
+# Training is deterministic for a thread count on one kind of CPU (docs/training.md), so a fresh
+# run there must give the committed numbers; the tolerance only absorbs the last digits of a
+# float's JSON form. On another kind of CPU (the committed file names the one it came from) MKL
+# and oneDNN take other kernels whose sums round differently, and training follows another
+# trajectory, like another seed: measured between an Intel Xeon and an AMD EPYC, the averages
+# over sets moved by up to 3.5 points (R@1, AuROC, AuER) and single cells by up to 7.7. There the
+# data must be identical and the averages within CROSS_MACHINE_POINTS.
 TOLERANCE = 1e-6
+CROSS_MACHINE_POINTS = 6.0
+HEADLINE = ("recall@1", "auroc", "auer")
 
 
 @pytest.fixture(scope="module")
@@ -50,10 +57,31 @@ def test_demo_benchmark_is_meaningful_and_reproduces_the_committed_results(demo)
     assert float(standard["oldtown R@1"]) >= 80.0  # the bar for a meaningful demo
     assert float(standard["oldtown AuROC"]) >= 70.0  # uncertainty well above chance
     fresh, committed = read_results(out / "results.json"), read_results(COMMITTED)
-    changed = differences(comparable(committed), comparable(fresh), TOLERANCE)
-    assert not changed, ("the demo's results differ from docs/results/demo.json (update it "
-                         "deliberately, with the reason in the commit):\n"
-                         + "\n".join(changed[:40]))
+    if fresh["machine"] == committed["machine"]:
+        changed = differences(comparable(committed), comparable(fresh), TOLERANCE)
+        assert not changed, ("the demo's results differ from docs/results/demo.json (update it "
+                             "deliberately, with the reason in the commit):\n"
+                             + "\n".join(changed[:40]))
+        return
+    print(f"demo results from {committed['machine']!r}, this is {fresh['machine']!r}: "
+          f"comparing the data exactly and the averages within {CROSS_MACHINE_POINTS} points")
+    same = {k: committed[k] == fresh[k] for k in ("format", "benchmark", "seed", "baseline",
+                                                  "bootstrap", "sets")}
+    assert all(same.values()), same
+    for train, methods in committed["cells"].items():
+        assert sorted(methods) == sorted(fresh["cells"][train])
+        for method, sets in methods.items():
+            for name, cell in sets.items():
+                new = fresh["cells"][train][method][name]
+                assert (cell["num_queries"], cell["num_no_match"]) == \
+                    (new["num_queries"], new["num_no_match"]), (method, name)
+    moved = [(train, method, group, key, round(values[key] - new_values[key], 2))
+             for train, methods in committed["averages"].items()
+             for method, groups in methods.items() for group, values in groups.items()
+             for key in HEADLINE
+             for new_values in [fresh["averages"][train][method][group]]
+             if abs(values[key] - new_values[key]) > CROSS_MACHINE_POINTS]
+    assert not moved, f"averages moved by more than {CROSS_MACHINE_POINTS} points: {moved}"
 
 
 @pytest.mark.slow
@@ -107,7 +135,7 @@ def test_the_demo_network_on_real_recordings(demo, tmp_path):
                  "-q"]) == 0
     assert main(["localize", "--map", str(tmp_path / "map"), "--input", str(REAL / "HKU_2"),
                  "--format", "kitti", "--transform", str(REAL / "T_HKU1world_from_HKU2world.txt"),
-                 "--out", str(tmp_path / "loc"), "-q"]) == 0
+                 "--positive-m", "5", "--out", str(tmp_path / "loc"), "-q"]) == 0  # 15 x 15 m
     for mode in ("lc", "loc"):
         summary = json.loads((tmp_path / mode / "summary.json").read_text())
         print(mode, json.dumps({"closures": summary["closures"], "metrics": summary["metrics"]}))
