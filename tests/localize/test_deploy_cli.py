@@ -88,8 +88,13 @@ def test_calibrated_loop_closure_accepts_and_reports_precision(closures, tmp_pat
 def test_map_build_moves_and_localizes_another_drive(tmp_path, loc_run, loop_recording,
                                                      loop_recording_again) -> None:
     built = tmp_path / "built" / "map"
+    threshold = {"threshold": -0.5, "score": "native", "method": "standard",
+                 "tables": [str(tmp_path / "results" / "queries.csv")]}
+    (tmp_path / "threshold.json").write_text(json.dumps(threshold))
     assert main(["map", "build", "--method", "standard", "--runs", str(loc_run), "--input",
-                 str(loop_recording), "--format", "kitti", "--out", str(built), "-q"]) == 0
+                 str(loop_recording), "--format", "kitti", "--out", str(built), "--threshold",
+                 str(tmp_path / "threshold.json"), "-q"]) == 0
+    assert str(tmp_path) not in (built / "bundle.json").read_text()  # nothing absolute
     moved = tmp_path / "robot" / "map"
     shutil.copytree(built, moved)
     shutil.rmtree(tmp_path / "built")

@@ -81,7 +81,8 @@ def save_bundle(loc: Any, directory: str | Path,
             "recipe": None if loc.recipe is None else loc.recipe.to_dict(),
             "place_radius_m": loc.place_radius_m, "entries": len(loc),
             "members": int(db.num_members), "dim": int(db.mean.shape[2]),
-            "threshold": loc.threshold, "score": loc.score, "calibration": loc.calibration,
+            "threshold": loc.threshold, "score": loc.score,
+            "calibration": _portable(loc.calibration),
             "p_correct": None if loc.p_correct is None else loc.p_correct.to_dict(),
             "source": dict(source or {}),
         }
@@ -93,6 +94,16 @@ def save_bundle(loc: Any, directory: str | Path,
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return directory
+
+
+def _portable(calibration: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """The calibration record without the absolute paths of its tables (their names stay)."""
+    if calibration is None:
+        return None
+    record = dict(calibration)
+    if isinstance(record.get("tables"), list):
+        record["tables"] = [Path(str(t)).name for t in record["tables"]]
+    return record
 
 
 def read_bundle_record(directory: str | Path) -> dict[str, Any]:
