@@ -445,6 +445,8 @@ CASES += [
         *_loop(b, t)[:-2], "--out", str(b["file"])], "is a file"),
     ("deploy-loop-closure-bad-threshold", lambda b, t: _loop(
         b, t, "--threshold", str(_write(t / "th.json", "{"))), "not valid JSON"),
+    ("deploy-loop-closure-threshold-not-utf8", lambda b, t: _loop(
+        b, t, "--threshold", str(_write(t / "th.json", b"\xff\xfe{}"))), "th.json"),
     ("deploy-map-build-out-is-file", lambda b, t: [
         "map", "build", "--method", "standard", "--runs", str(b["run"]), "--input",
         str(_kitti(t)), "--format", "kitti", "--out", str(b["file"])], "a file"),

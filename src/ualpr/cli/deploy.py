@@ -134,28 +134,18 @@ def _source(args: argparse.Namespace, recording: Any) -> dict[str, Any]:
 
 def build_map(args: argparse.Namespace) -> int:
     import numpy as np
-    import torch
 
     from ualpr.errors import UalprError
     from ualpr.localize.bundle import BUNDLE_JSON
-    from ualpr.localize.session import _progress as progress_bar
-    from ualpr.localize.session import yaw_of
+    from ualpr.localize.session import add_recording
 
     if (args.out / BUNDLE_JSON).exists() or (args.out.exists() and not args.out.is_dir()):
         raise UalprError(f"--out {args.out}: already holds a map or a file; choose another")
     loc = _localizer(args)
     rec = _recording(args)
-    positions = rec.positions()
-    with progress_bar(len(rec), "map build", not args.quiet and sys.stderr.isatty()) as bar:
-        for i, path in enumerate(rec.paths):
-            yaw = yaw_of(rec.poses[i])
-            cloud = loc.prepare(rec.load(path), yaw=yaw, where=str(path))
-            with torch.inference_mode():
-                emb = loc.method.embed(torch.from_numpy(cloud)[None])
-            loc.add(None, position=positions[i], time_s=float(rec.timestamps[i]), yaw=yaw,
-                    pose=rec.poses[i], name=path.stem, embedding=emb)
-            bar.update(1)
+    add_recording(loc, rec, progress=not args.quiet and sys.stderr.isatty())
     loc.save(args.out, source=_source(args, rec))
+    positions = rec.positions()
     span = np.ptp(positions, axis=0) if len(positions) else np.zeros(2)
     print(f"map of {len(loc)} scans of {rec.name} ({loc.method.name}, route spans "
           f"{span[0]:.0f} x {span[1]:.0f} m), "

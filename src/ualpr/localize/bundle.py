@@ -33,6 +33,7 @@ from ualpr import __version__
 from ualpr.data.recipe import InputRecipe
 from ualpr.embeddings import Embeddings
 from ualpr.errors import UalprError
+from ualpr.fileio import read_json
 
 BUNDLE_JSON = "bundle.json"
 FORMAT = "ualpr-map"
@@ -115,13 +116,8 @@ def read_bundle_record(directory: str | Path) -> dict[str, Any]:
             raise UalprError(f"{directory}: a map of an earlier ualpr (map.json, format 0: "
                              "absolute run paths, no weights); rebuild it with `ualpr map build`")
         raise UalprError(f"{directory}: not a map bundle (no {BUNDLE_JSON})")
-    try:
-        record = json.loads(path.read_text())
-    except OSError as exc:
-        raise UalprError(f"{path}: cannot read the map bundle: {exc.strerror}") from None
-    except (ValueError, RecursionError) as exc:
-        raise UalprError(f"{path}: the map bundle is not valid JSON: {exc}") from None
-    if not isinstance(record, dict) or record.get("format") != FORMAT:
+    record = read_json(path, "the map bundle")
+    if record.get("format") != FORMAT:
         raise UalprError(f"{path}: not a ualpr map bundle (format is not {FORMAT!r})")
     version = record.get("version")
     if version != VERSION:

@@ -21,7 +21,6 @@ the top-K (`needs_exact_database`) are always matched against every eligible ent
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -35,6 +34,7 @@ from ualpr.calibration import Calibration, CorrectnessCurve
 from ualpr.data.recipe import InputRecipe
 from ualpr.embeddings import Embeddings
 from ualpr.errors import UalprError
+from ualpr.fileio import read_json
 from ualpr.methods.base import Method
 
 Score = Literal["native", "similarity"]
@@ -223,7 +223,7 @@ class Localizer:
             self._time_sorted = False
         self.names.extend(str(x) for x in names)
 
-    def add(self, scan: np.ndarray, *, position: Sequence[float], time_s: float = math.nan,
+    def add(self, scan: np.ndarray | None, *, position: Sequence[float], time_s: float = math.nan,
             yaw: float | None = None, pose: np.ndarray | None = None, name: str = "",
             embedding: Embeddings | None = None) -> int:
         """Add one raw scan to the map (or its `embedding`, from `embed_scan`); its index."""
@@ -297,7 +297,7 @@ class Localizer:
         self.calibration = None
         self.p_correct = None
         if isinstance(threshold, (str, Path)):
-            record = _read_json(Path(threshold), "threshold file")
+            record = read_json(Path(threshold), "the threshold file")
             recorded = str(record.get("method", ""))
             from ualpr.methods import method_names
 
@@ -431,14 +431,3 @@ class Localizer:
 
         return load_bundle(directory, cls, device=device)
 
-
-def _read_json(path: Path, what: str) -> dict[str, Any]:
-    try:
-        record = json.loads(path.read_text())
-    except OSError as exc:
-        raise UalprError(f"{path}: cannot read the {what}: {exc.strerror}") from None
-    except (ValueError, RecursionError) as exc:
-        raise UalprError(f"{path}: the {what} is not valid JSON: {exc}") from None
-    if not isinstance(record, dict):
-        raise UalprError(f"{path}: the {what} must be a JSON object")
-    return record

@@ -121,6 +121,18 @@ def loop_closure(loc: Localizer, recording: Recording, *, exclude_s: float = 30.
                          _stack(embs), k, exclude_s, timer.seconds)
 
 
+def add_recording(loc: Localizer, recording: Recording, *, progress: bool = True) -> None:
+    """Every scan of `recording` into the map (`ualpr map build`), with its pose and time."""
+    timer, positions = _Timer(), recording.positions()
+    with _progress(len(recording), "map build", progress) as bar:
+        for i in range(len(recording)):
+            emb = _embed(loc, recording, i, timer)
+            loc.add(None, position=positions[i], time_s=float(recording.timestamps[i]),
+                    yaw=yaw_of(recording.poses[i]), pose=recording.poses[i],
+                    name=_scan_name(recording, i), embedding=emb)
+            bar.update(1)
+
+
 def localize_recording(loc: Localizer, recording: Recording, *, k: int = 5,
                        progress: bool = True) -> SessionResult:
     """Every scan of `recording` against the map `loc` holds (the map does not change)."""
