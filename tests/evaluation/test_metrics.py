@@ -239,3 +239,25 @@ def test_all_metrics_on_60k_are_fast() -> None:
     elapsed = time.perf_counter() - start
     assert all(np.isfinite(v) for v in out.values())
     assert elapsed < 0.5, f"{elapsed * 1000:.0f} ms"  # ~20 ms measured; generous for shared CPUs
+
+
+def test_expected_calibration_error_against_a_loop_over_equal_mass_bins() -> None:
+    from ualpr.evaluation.metrics import expected_calibration_error
+
+    rng = np.random.default_rng(3)
+    p = rng.uniform(size=103)
+    c = rng.uniform(size=103) < p ** 2
+    order = sorted(range(103), key=lambda i: p[i])
+    sizes = [7] * 13 + [6] * 2  # 103 = 13 * 7 + 2 * 6, the larger bins first
+    total, start = 0.0, 0
+    for size in sizes:
+        rows = order[start:start + size]
+        start += size
+        total += size * abs(np.mean([c[i] for i in rows]) - np.mean([p[i] for i in rows]))
+    assert expected_calibration_error(c, p) == pytest.approx(100 * total / 103, rel=1e-12)
+    # perfectly calibrated bins, and a maximally wrong forecaster
+    assert expected_calibration_error([1, 0, 1, 0], [0.5] * 4, bins=1) == 0.0
+    assert expected_calibration_error([1, 1, 0, 0], [0.0, 0.0, 1.0, 1.0], bins=2) == 100.0
+    assert np.isnan(expected_calibration_error([], []))
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        expected_calibration_error([1], [1.5])

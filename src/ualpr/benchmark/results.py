@@ -40,9 +40,9 @@ DIRECTION = {key: d for key, _, d in TABLE1_METRICS}
 MACHINE_DEPENDENT = ("code", "runtime_ms", "machine", "step_seconds")
 # Metrics of metrics.json kept per cell (beside the interval metrics and their variants).
 CELL_METRICS = ("recall@1", "recall@5", "recall@1%", "auroc", "auer", "auer_released", "aupr",
-                "fpr@95tpr", "auroc_incorrect_match", "auer_incorrect_match", "auroc_no_match",
-                "auer_no_match", "num_queries", "num_correct", "num_incorrect_match",
-                "num_no_match")
+                "ece", "fpr@95tpr", "auroc_incorrect_match", "auer_incorrect_match",
+                "auroc_no_match", "auer_no_match", "num_queries", "num_correct",
+                "num_incorrect_match", "num_no_match")
 
 
 def _plain(value: Any) -> Any:

@@ -27,6 +27,7 @@ __all__ = [
     "auroc",
     "error_rejection_curve",
     "error_type_split",
+    "expected_calibration_error",
     "fpr_at_95tpr",
     "recall_at_k",
     "recall_at_one_percent",
@@ -368,3 +369,22 @@ def error_type_split(
         out[f"auroc_{name}"] = auroc(c[keep], u[keep]) if present else float("nan")
         out[f"auer_{name}"] = auer(c[keep], u[keep]) if present else float("nan")
     return out
+
+
+def expected_calibration_error(correct: ArrayLike, p_correct: ArrayLike, bins: int = 15) -> float:
+    """Expected calibration error (%) of probabilities of being correct, over `bins` equal-mass
+    bins: sum_b (n_b / N) |mean(correct_b) - mean(p_b)|, the queries sorted by p (stable; bins
+    of equal size up to one query, as `np.array_split` cuts them). Only for methods whose
+    uncertainty is a probability; NaN without queries."""
+    c, p = _validate(correct, p_correct)
+    if bins < 1:
+        raise ValueError(f"bins must be >= 1, got {bins}")
+    if ((p < 0) | (p > 1)).any():
+        raise ValueError("p_correct must lie in [0, 1]")
+    if c.size == 0:
+        return float("nan")
+    order = np.argsort(p, kind="stable")
+    total = 0.0
+    for part in np.array_split(order, min(bins, c.size)):
+        total += len(part) * abs(float(c[part].mean()) - float(p[part].mean()))
+    return 100.0 * total / c.size

@@ -24,6 +24,7 @@ from ualpr import __version__
 from ualpr.data.sets import CrossRunSet, EvaluationSet
 from ualpr.embeddings import Embeddings
 from ualpr.evaluation.bootstrap import BootstrapOptions, summary_intervals
+from ualpr.evaluation.metrics import expected_calibration_error
 from ualpr.evaluation.protocols import Matcher, ProtocolOptions, summarize
 from ualpr.evaluation.table import QueryTable
 from ualpr.fileio import write_text_atomic
@@ -47,11 +48,18 @@ def evaluate(
     s: EvaluationSet, embeddings: Embeddings, paths: list[str], matcher: Matcher | None,
     protocol: ProtocolOptions = ProtocolOptions(),
     bootstrap: BootstrapOptions = BootstrapOptions(), *, exact_database: bool = False,
+    error_probability: bool = False,
 ) -> Evaluation:
     """The set's protocol on embeddings of `paths`, ranked and scored by `matcher` (None: mean
-    cosine); `exact_database`: the matcher's uncertainty reads more than its top-1."""
+    cosine); `exact_database`: the matcher's uncertainty reads more than its top-1;
+    `error_probability`: the uncertainty is P(top-1 wrong), so its calibration is measured too
+    (`ece`: expected calibration error of 1 - U, 15 equal-mass bins, in %)."""
     table = protocol.run(s, embeddings, paths, matcher, exact_database=exact_database)
-    return Evaluation(s, table, {**summarize(table), **summary_intervals(table, bootstrap)})
+    summary = {**summarize(table), **summary_intervals(table, bootstrap)}
+    if error_probability:
+        summary["ece"] = (expected_calibration_error(table.correct, 1.0 - table.uncertainty)
+                          if len(table) else float("nan"))
+    return Evaluation(s, table, summary)
 
 
 def json_value(value: Any) -> Any:

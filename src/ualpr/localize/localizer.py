@@ -412,9 +412,18 @@ class Localizer:
             uncertainty=u, similarity=-float(found.similarity_uncertainty[i]),
             accepted=self.threshold is not None and u <= self.threshold,
             threshold=self.threshold,
-            p_correct=None if self.p_correct is None else float(self.p_correct(u)),
+            p_correct=self._p_correct(u),
             candidates=tuple(candidates),
         )
+
+    def _p_correct(self, u: float) -> float | None:
+        """P(correct): the calibration's curve where fitted, else 1 - U for a method whose
+        native uncertainty is P(top-1 wrong) (a learned error model), else unknown."""
+        if self.p_correct is not None:
+            return float(self.p_correct(u))
+        if self.score == "native" and self.method.uncertainty_is_error_probability:
+            return 1.0 - u
+        return None
 
     # ------------------------------------------------------------------ on disk
     def save(self, directory: str | Path, *, source: Mapping[str, Any] | None = None) -> Path:

@@ -151,6 +151,9 @@ class Method(ABC):
     # The uncertainty reads more than the top-1 (the top-K, the second place): the in-session
     # protocol must match each query against exactly its own database.
     needs_exact_database: ClassVar[bool] = False
+    # The uncertainty is P(top-1 wrong) (a learned error model): its calibration is reported
+    # (`ece` in metrics.json) and a localizer reads P(correct) = 1 - U off it.
+    uncertainty_is_error_probability: ClassVar[bool] = False
     # The top-K are the entries of highest mean member cosine similarity, so a cosine index
     # (`ualpr.evaluation.index`) may preselect a large map's candidates (PPE ranks by MLS).
     ranks_by_cosine: ClassVar[bool] = True

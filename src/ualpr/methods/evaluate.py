@@ -50,7 +50,8 @@ def evaluate_method(method: Method, s: EvaluationSet, *, cache_dir: str | Path |
     paths = s.paths()
     embeddings = method.embed_paths(s.root, paths, cache_dir=cache_dir)
     return evaluate(s, embeddings, paths, method.match, protocol, bootstrap,
-                    exact_database=method.needs_exact_database)
+                    exact_database=method.needs_exact_database,
+                    error_probability=method.uncertainty_is_error_probability)
 
 
 def _record(protocol: ProtocolOptions, bootstrap: BootstrapOptions,

@@ -25,7 +25,8 @@ from ualpr.fileio import read_json, write_text_atomic
 
 METHOD_JSON = "method.json"
 LINK_FIELDS = ("teacher", "members")  # method.json fields that name other run folders
-COPY_SKIPS = ("checkpoints", "tensorboard", ".tmp-*")  # not needed to evaluate a run
+# not needed to evaluate a run (a learned run's fold networks and training evidence included)
+COPY_SKIPS = ("checkpoints", "tensorboard", ".tmp-*", "folds", "evidence.npz")
 STUDENT_WEIGHTS = "student.safetensors"  # the students of an earlier ualpr (now model.safetensors)
 
 
