@@ -1,4 +1,7 @@
 import math
+import re
+import shutil
+import subprocess
 
 import numpy as np
 import pytest
@@ -7,8 +10,12 @@ from ualpr.report.document import Report, write_report
 from ualpr.report.figures import error_rejection_curves, rejection_map
 from ualpr.report.tables import (
     CellResult,
+    Table,
     cost_benefit_table,
+    degeneracy_table,
+    difference_table,
     error_type_table,
+    latex_caption,
     main_table,
     runtime_table,
     to_csv,
@@ -178,3 +185,105 @@ def test_runtime_table_shows_the_interquartile_range_where_the_rows_have_it():
     assert "interquartile range" in table.note
     assert to_csv(table).splitlines()[1] == "standard,50.0000,20.0000,19.5000,21.2500"
     assert "interquartile" not in runtime_table(rows[1:], "cpu").note
+
+
+def _awkward_cells():
+    """Set and method names with LaTeX's special characters, one novel set."""
+    rng = np.random.default_rng(3)
+    cells = []
+    for method in ("standard", "ens_5 & co"):
+        for ts in ("night_50%", "loop#1"):
+            m = {k: float(rng.uniform(0, 100)) for k in (
+                "recall@1", "auroc", "auer", "auroc_similarity", "auer_similarity")}
+            cells.append(CellResult("home_env", method, ts, ts == "loop#1", m))
+    return cells
+
+
+def _columns(line: str) -> int:
+    """The columns of one LaTeX table row: unescaped `&` separators plus one."""
+    return len(re.findall(r"(?<!\\)&", line)) + 1
+
+
+def test_latex_is_booktabs_with_grouped_headers_a_label_and_escaped_names():
+    table = main_table(_awkward_cells(), ["night_50%", "loop#1"], "standard")
+    tex = to_latex(table)
+    lines = tex.splitlines()
+    assert "\\hline" not in tex
+    assert [lines.count(rule) for rule in ("\\toprule", "\\midrule", "\\bottomrule")] == [1, 1, 1]
+    # the caption is the title without "Table I:", and a label is there without being asked
+    caption = next(line for line in lines if line.startswith("\\caption{"))
+    assert caption == "\\caption{place recognition and uncertainty per test set}"
+    assert "\\label{tab:place-recognition-and-uncertainty-per-test-set}" in lines
+    assert "\\label{tab:table1_native}" in to_latex(table, label="table1_native")
+    # two header rows: each set's name over its R@1 / AuROC / AuER, with a rule under it
+    top = lines.index("\\toprule")
+    groups, rules, labels = lines[top + 1:top + 4]
+    assert groups == (" &  & \\multicolumn{3}{c}{night\\_50\\%} & \\multicolumn{3}{c}{loop\\#1} "
+                      "& \\multicolumn{3}{c}{average} \\\\")
+    assert rules == "\\cmidrule(lr){3-5} \\cmidrule(lr){6-8} \\cmidrule(lr){9-11}"
+    assert labels == "trained on & method" + " & R@1 & AuROC & AuER" * 3 + " \\\\"
+    assert lines[top + 4] == "\\midrule"
+    # every body row has as many columns as the header: `&` in a name is escaped
+    body = lines[top + 5:lines.index("\\bottomrule")]
+    assert len(body) == 2 and all(_columns(row) == 11 for row in body)
+    assert body[1].startswith("home\\_env & ens\\_5 \\& co & ")
+    assert "night_50" not in tex.replace("night\\_50", "")  # no bare underscore left
+
+
+def test_every_grouped_table_spans_its_columns():
+    cells = _cells()
+    for table in (main_table(cells, ["a", "b", "c_loop"], "standard"),
+                  error_type_table(cells, ["c_loop"], "standard"),
+                  difference_table(cells, ["a", "b", "c_loop"], "standard")):
+        assert sum(span for _, span in table.groups) == len(table.header)
+        assert len(table.subheader) == len(table.header)
+        header = to_latex(table).split("\\toprule\n", 1)[1].split("\n\\midrule", 1)[0]
+        assert "\\cmidrule(lr){3-" in header and _columns(header.splitlines()[-1]) == len(
+            table.header)
+    tex = to_latex(error_type_table(cells, ["c_loop"], "standard"))
+    assert "\\multicolumn{2}{c}{incorrect match} & \\multicolumn{2}{c}{no match}" in tex
+    # a table without groups keeps its one flat header row
+    flat = to_latex(Table("Ensemble size ablation", ["members", "R@1"], [["M=2", 50.0]]))
+    assert "\\multicolumn" not in flat and "members & R@1 \\\\" in flat
+    assert "\\label{tab:ensemble-size-ablation}" in flat
+
+
+def test_latex_captions_drop_only_the_table_number():
+    assert latex_caption("Table I bis: similarity-based uncertainty") == \
+        "similarity-based uncertainty"
+    assert latex_caption("Table III: run time per query at batch 1 on cpu") == \
+        "run time per query at batch 1 on cpu"
+    assert latex_caption("Table of contents: not a number") == "Table of contents: not a number"
+    assert latex_caption("Uncertainty gain per cost") == "Uncertainty gain per cost"
+
+
+LATEX_ENGINE = shutil.which("pdflatex") or shutil.which("lualatex")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(LATEX_ENGINE is None,
+                    reason="no LaTeX engine (pdflatex or lualatex) on PATH to compile the tables")
+def test_latex_tables_compile(tmp_path):
+    cells = _replicated_cells(5.0)
+    runtime = [{"method": "standard", "name": "standard", "queries_per_s": 50.0,
+                "ms_per_query": 20.0},
+               {"method": "ensemble5", "name": "ensemble", "queries_per_s": 14.0,
+                "ms_per_query": 70.0}]
+    tables = [main_table(cells, ["x", "y"], "standard"),
+              main_table(_awkward_cells(), ["night_50%", "loop#1"], "standard"),
+              error_type_table(_cells(), ["c_loop"], "standard"),
+              difference_table(cells, ["x", "y"], "standard"),
+              runtime_table(runtime, "cpu"),
+              cost_benefit_table(cells, runtime, "standard", "ensemble"),
+              cost_benefit_table(_replicated_cells(0.0), runtime, "standard", "ensemble"),
+              degeneracy_table({("a", "stun", "x"): {"checked": True, "spearman_l1": 0.95,
+                                                     "degenerate": True}}, ["x", "y"])]
+    body = "\n".join(to_latex(t, label=f"t{i}") for i, t in enumerate(tables))
+    (tmp_path / "doc.tex").write_text(
+        "\\documentclass{article}\n\\usepackage[margin=1cm,landscape]{geometry}\n"
+        "\\usepackage{booktabs,amssymb}\n\\begin{document}\n" + body + "\n\\end{document}\n",
+        encoding="utf-8")
+    done = subprocess.run([LATEX_ENGINE, "-interaction=nonstopmode", "-halt-on-error", "doc.tex"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout[-3000:]
+    assert (tmp_path / "doc.pdf").stat().st_size > 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -88,12 +89,20 @@ def _value(cell: object) -> object:
 
 @dataclass
 class Table:
+    """`groups` / `subheader`, where set, are a two-level header for LaTeX: (label, span) pairs
+    over the columns ('' for an ungrouped run) and the short label of every column under them
+    (Markdown, CSV and HTML keep the flat `header`). `footnotes` maps a cell to the marker
+    shown after its value (the note says what it means)."""
+
     title: str
     header: list[str]
     rows: list[list[object]]
     bold: set[tuple[int, int]] = field(default_factory=set)
     marked: set[tuple[int, int]] = field(default_factory=set)  # novel-environment cells
     note: str = ""
+    groups: list[tuple[str, int]] = field(default_factory=list)
+    subheader: list[str] = field(default_factory=list)
+    footnotes: dict[tuple[int, int], str] = field(default_factory=dict)
 
 
 # Direction of each metric: +1 higher is better, -1 lower is better.
@@ -205,7 +214,9 @@ def main_table(
     header = ["trained on", "method"]
     for name in [*test_sets, "average"]:
         header += [f"{name} {label}" for _, label, _ in TABLE1_METRICS]
-    table = Table(title, header, [])
+    table = Table(title, header, [], groups=_metric_groups([*test_sets, "average"]),
+                  subheader=["trained on", "method"]
+                  + [label for _ in [*test_sets, "average"] for _, label, _ in TABLE1_METRICS])
     compare = baseline if baseline in index.methods else None
     for env in index.train_envs:
         start = len(table.rows)
@@ -234,6 +245,11 @@ def main_table(
     return table
 
 
+def _metric_groups(names: Sequence[str], per: int = len(TABLE1_METRICS)) -> list[tuple[str, int]]:
+    """The two-level header of a table with two label columns, then `per` columns per name."""
+    return [("", 2)] + [(name, per) for name in names]
+
+
 def _has_intervals(table: Table) -> bool:
     return any(isinstance(v, Estimate) and v.has_interval for row in table.rows for v in row)
 
@@ -255,7 +271,9 @@ def error_type_table(
     the paired interval of that difference and its verdict."""
     index = CellIndex(cells)
     header = ["trained on", "method"] + [label for _, label, _ in ERROR_TYPE_METRICS]
-    table = Table("Table II: uncertainty by error type, relative to " + baseline, header, [])
+    table = Table("Table II: uncertainty by error type, relative to " + baseline, header, [],
+                  groups=_metric_groups(["incorrect match", "no match"], per=2),
+                  subheader=["trained on", "method", "AuROC", "AuER", "AuROC", "AuER"])
     for env in index.train_envs:
         if baseline not in index.methods:
             continue
@@ -307,7 +325,9 @@ def difference_table(
     for _, group in groups:
         header += [f"Δ{label} ({group})" for _, label, _ in TABLE1_METRICS]
     table = Table(f"Differences to {baseline} (mean over test sets, native uncertainty)",
-                  header, [])
+                  header, [], groups=_metric_groups([group for _, group in groups]),
+                  subheader=["trained on", "method"]
+                  + [f"Δ{label}" for _ in groups for _, label, _ in TABLE1_METRICS])
     for env in index.train_envs:
         if baseline not in index.methods:
             continue
@@ -456,11 +476,14 @@ def _cell_text(value: object) -> str:
     return text
 
 
+def _marks(table: Table, r: int, c: int) -> str:
+    """The novel-environment dagger and the footnote marker of a cell, as plain text."""
+    return ("†" if (r, c) in table.marked else "") + table.footnotes.get((r, c), "")
+
+
 def to_markdown(table: Table) -> str:
     def cell(r: int, c: int, v: object) -> str:
-        text = _fmt(v)
-        if (r, c) in table.marked:
-            text += "†"
+        text = _fmt(v) + _marks(table, r, c)
         text = f"**{text}**" if (r, c) in table.bold else text
         if isinstance(v, Estimate) and not math.isnan(v.value):
             text += _interval_text(v) + MARKS[v.verdict]
@@ -475,21 +498,61 @@ def to_markdown(table: Table) -> str:
     return "\n".join(lines) + "\n"
 
 
+# One pass over the characters, so an escape's own braces and backslashes are never re-escaped.
+_LATEX = {
+    "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "_": r"\_", "#": r"\#", "$": r"\$",
+    "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",
+    "Δ": r"$\Delta$", "ρ": r"$\rho$", "†": r"$^\dagger$", "‡": r"$^\ddagger$",
+    "▲": r"$^{\blacktriangle}$", "▼": r"$^{\blacktriangledown}$", "±": r"$\pm$", "–": "--",
+    "−": "$-$", "×": r"$\times$", "✗": r"$\times$", "≤": r"$\leq$", "≥": r"$\geq$",
+}
+
+
 def _latex_escape(text: str) -> str:
-    for a, b in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("_", r"\_"),
-                 ("#", r"\#"), ("Δ", r"$\Delta$"), ("†", r"$^\dagger$"), ("@", "@"),
-                 ("▲", r"$^{\blacktriangle}$"), ("▼", r"$^{\blacktriangledown}$"),
-                 ("±", r"$\pm$"), ("–", "--"), ("−", "$-$")):
-        text = text.replace(a, b)
-    return text
+    return "".join(_LATEX.get(ch, ch) for ch in text)
+
+
+# "Table I: ", "Table I bis: ", "Table III: ": LaTeX numbers its tables itself.
+_TABLE_NUMBER = re.compile(r"^Table\s+[IVXLCDM]+\b[^:]*:\s*")
+
+
+def latex_caption(title: str) -> str:
+    """The title without its "Table I:" prefix (kept when nothing would be left)."""
+    return _TABLE_NUMBER.sub("", title, count=1) or title
+
+
+def latex_label(table: Table, label: str = "") -> str:
+    """`tab:<label>`, by default a slug of the caption, so every table can be referenced."""
+    if label:  # as given (a file stem), only what a label cannot hold replaced
+        return "tab:" + re.sub(r"[^\w:.-]+", "-", label)
+    slug = re.sub(r"[^a-z0-9]+", "-", latex_caption(table.title).lower()).strip("-")
+    return "tab:" + (slug or "table")
+
+
+def _latex_header(table: Table) -> list[str]:
+    r"""The header rows: with `groups`, each group's name centred over its columns (a
+    `\multicolumn` with a `\cmidrule` under it), then the short labels; else the flat header."""
+    n = len(table.header)
+    if not (table.groups and sum(span for _, span in table.groups) == n
+            and len(table.subheader) == n):
+        return [" & ".join(_latex_escape(h) for h in table.header) + r" \\"]
+    top, rules, col = [], [], 1
+    for name, span in table.groups:
+        if name:
+            top.append(rf"\multicolumn{{{span}}}{{c}}{{{_latex_escape(name)}}}")
+            rules.append(rf"\cmidrule(lr){{{col}-{col + span - 1}}}")
+        else:
+            top += [""] * span
+        col += span
+    return [" & ".join(top) + r" \\", " ".join(rules),
+            " & ".join(_latex_escape(h) for h in table.subheader) + r" \\"]
 
 
 def to_latex(table: Table, label: str = "") -> str:
-    """A booktabs table (needs `\\usepackage{booktabs,amssymb}`), intervals in small type."""
+    """A booktabs table (needs `\\usepackage{booktabs,amssymb}`), intervals in small type, with
+    a `\\label` (`latex_label`) and a caption LaTeX numbers itself."""
     def cell(r: int, c: int, v: object) -> str:
-        text = _latex_escape(_fmt(v))
-        if (r, c) in table.marked:
-            text += r"$^\dagger$"
+        text = _latex_escape(_fmt(v) + _marks(table, r, c))
         text = rf"\textbf{{{text}}}" if (r, c) in table.bold else text
         if isinstance(v, Estimate) and not math.isnan(v.value):
             if _interval_text(v):
@@ -498,14 +561,10 @@ def to_latex(table: Table, label: str = "") -> str:
         return text
 
     cols = "ll" + "r" * (len(table.header) - 2)
-    caption = table.title.split(": ", 1)[1] if table.title.startswith("Table ") and ": " in \
-        table.title else table.title
     lines = ["% needs \\usepackage{booktabs,amssymb}", r"\begin{table}[t]", r"\centering",
-             rf"\caption{{{_latex_escape(caption)}}}"]
-    if label:
-        lines.append(rf"\label{{tab:{label}}}")
-    lines += [rf"\begin{{tabular}}{{{cols}}}", r"\toprule",
-              " & ".join(_latex_escape(h) for h in table.header) + r" \\", r"\midrule"]
+             rf"\caption{{{_latex_escape(latex_caption(table.title))}}}",
+             rf"\label{{{latex_label(table, label)}}}",
+             rf"\begin{{tabular}}{{{cols}}}", r"\toprule", *_latex_header(table), r"\midrule"]
     for r, row in enumerate(table.rows):
         lines.append(" & ".join(cell(r, c, v) for c, v in enumerate(row)) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]
@@ -550,9 +609,7 @@ def to_html(table: Table) -> str:
     import html
 
     def cell(r: int, c: int, v: object) -> str:
-        text = html.escape(_fmt(v))
-        if (r, c) in table.marked:
-            text += "&dagger;"
+        text = html.escape(_fmt(v) + _marks(table, r, c))
         if (r, c) in table.bold:
             text = f"<b>{text}</b>"
         if isinstance(v, Estimate) and not math.isnan(v.value):
