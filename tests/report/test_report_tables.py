@@ -157,11 +157,18 @@ def test_cost_benefit_share_needs_a_significant_reference_gain():
     auroc, gain, share = rows["ensemble5"][:3]
     assert gain.value == pytest.approx(5.0) and gain.verdict == +1 and gain.lo > 4
     assert share.value == pytest.approx(100.0)
-    rows = with_gain(0.0)  # a reference gain that may be zero: no share
-    assert math.isnan(rows["ensemble5"][2])
-    assert "–" in to_markdown(cost_benefit_table(_replicated_cells(0.0), [
-        {"method": "standard", "name": "standard", "ms_per_query": 20.0}], "standard",
-        "ensemble"))
+    rows = with_gain(0.0)  # no reference gain at all: no share ('n/a', see below)
+    assert rows["ensemble5"][2] == "n/a"
+    # a reference gain of a point, but so noisy that it may be zero: no share either ('–')
+    cells = _replicated_cells(1.0)
+    noise = np.random.default_rng(2).normal(0, 5.0, 500)
+    cells = [CellResult(c.train_env, c.method, c.test_set, c.novel, c.metrics,
+                        {**c.replicates, "auroc": c.replicates["auroc"] + noise})
+             if c.method == "ensemble" else c for c in cells]
+    table = cost_benefit_table(cells, [{"method": "standard", "name": "standard",
+                                        "ms_per_query": 20.0}], "standard", "ensemble")
+    assert table.rows[1][3].value == pytest.approx(1.0) and math.isnan(table.rows[1][4])
+    assert "| – |" in to_markdown(table) and not table.footnotes
 
 
 def test_error_type_differences_are_not_bolded_when_nothing_improves():
@@ -287,3 +294,36 @@ def test_latex_tables_compile(tmp_path):
                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout[-3000:]
     assert (tmp_path / "doc.pdf").stat().st_size > 0
+
+
+def _gain_cells(ensemble_gain: float):
+    """Standard at a mean AuROC of 72, Ensembles `ensemble_gain` above, Distilled 1.5 above."""
+    def cell(method, ts, auroc):
+        return CellResult("a", method, ts, novel=False, metrics={"auroc": auroc})
+
+    return [cell("standard", "x", 70.0), cell("standard", "y", 74.0),
+            cell("ensemble", "x", 70.0 + ensemble_gain),
+            cell("ensemble", "y", 74.0 + ensemble_gain),
+            cell("distilled", "x", 73.0), cell("distilled", "y", 74.0)]
+
+
+RUNTIME = [{"method": "standard", "name": "standard", "ms_per_query": 20.0},
+           {"method": "ensemble5", "name": "ensemble", "ms_per_query": 70.0},
+           {"method": "distilled5", "name": "distilled", "ms_per_query": 24.0}]
+
+
+def test_cost_benefit_share_is_na_where_the_reference_gain_is_near_zero():
+    table = cost_benefit_table(_gain_cells(-0.2), RUNTIME, "standard", "ensemble")
+    # 1.5 / -0.2 would read -750%: every share of this environment is n/a, footnoted
+    assert [row[4] for row in table.rows] == ["n/a"] * 3
+    assert set(table.footnotes) == {(r, 4) for r in range(3)}
+    md = to_markdown(table)
+    assert "| n/a‡ |" in md and "%" not in md.split("\n\n")[1].split("|", 1)[1]
+    assert "n/a‡: ensemble's own gain over standard is within ±0.5 AuROC points of zero" in md
+    assert "trained on a (-0.2)" in table.note
+    assert "n/a$^\\ddagger$" in to_latex(table) and "n/a‡" in to_html(table)
+    assert to_csv(table).splitlines()[3].split(",")[4] == "n/a"
+    # past the threshold the share is a number again, and no footnote is needed
+    table = cost_benefit_table(_gain_cells(0.6), RUNTIME, "standard", "ensemble")
+    assert table.rows[2][4] == pytest.approx(250.0) and not table.footnotes
+    assert "n/a" not in table.note

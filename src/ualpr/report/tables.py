@@ -407,15 +407,16 @@ def cost_benefit_table(
     over `baseline`, that gain as a share of `reference`'s gain, and its cost per query as a
     multiple of the baseline's (the goal for a sampling-free method: >= 80% of Ensembles'
     gain at <= 1.3x Standard's cost). The first three carry paired intervals; the share is
-    left out ('–') where the reference's own gain is not significant, since a share of a gain
-    that may be zero means nothing."""
+    'n/a' (footnoted) where the reference's own gain is within `NEAR_ZERO_GAIN` points of zero
+    and left out ('–') where it is not significant, since a share of a gain that may be zero
+    means nothing."""
     ms = {r.get("name", r["method"]): float(r["ms_per_query"]) for r in runtimes}
     labels = {r.get("name", r["method"]): r["method"] for r in runtimes}
     index = CellIndex(cells)
     header = ["trained on", "method", "mean AuROC", "gain", f"share of {reference}'s gain",
               "ms/query", f"cost vs {baseline}"]
     table = Table("Uncertainty gain per cost", header, [])
-
+    near_zero: list[str] = []  # the training environments where the share is n/a
     for env in index.train_envs:
         sets = list(dict.fromkeys(c.test_set for c in cells if c.train_env == env))
         base = index.average(env, baseline, sets, "auroc")
@@ -432,7 +433,11 @@ def cost_benefit_table(
                          else _difference(gain, reps, base_reps, +1, level))
             share = math.nan
             share_cell: object = math.nan
-            if ref_gain and not math.isnan(ref_gain) and ref_separated:
+            if abs(ref_gain) < NEAR_ZERO_GAIN:  # False for NaN (no reference): '–'
+                share_cell = NOT_APPLICABLE
+                table.footnotes[(len(table.rows), 4)] = NEAR_ZERO_MARK
+                near_zero.append(f"{env} ({ref_gain:+.1f})")
+            elif not math.isnan(ref_gain) and ref_separated:
                 share = 100 * gain / ref_gain
                 share_cell = share
                 if reps is not None and ref_gain_reps is not None and method != baseline:
@@ -449,7 +454,20 @@ def cost_benefit_table(
     if _has_intervals(table):
         table.note += (" [lo, hi]: 95% paired-bootstrap intervals; ▲ / ▼: gain significantly "
                        "above / below 0.")
+    if near_zero:
+        table.note += (f" {NOT_APPLICABLE}{NEAR_ZERO_MARK}: {reference}'s own gain over "
+                       f"{baseline} is within ±{NEAR_ZERO_GAIN} AuROC points of zero (trained on "
+                       f"{', '.join(dict.fromkeys(near_zero))}), so a share of it would not be "
+                       "meaningful: dividing by so small a gain turns a fraction of a point into "
+                       "hundreds of percent, of either sign.")
     return table
+
+
+# Below this many AuROC points the reference's gain is no yardstick: a share of it explodes
+# (a gain of 0.1 makes 0.7 points read as 700%) and its sign is arbitrary.
+NEAR_ZERO_GAIN = 0.5
+NOT_APPLICABLE = "n/a"
+NEAR_ZERO_MARK = "‡"
 
 
 def _includes_zero(reps: np.ndarray, level: float) -> bool:
