@@ -327,3 +327,33 @@ def test_cost_benefit_share_is_na_where_the_reference_gain_is_near_zero():
     table = cost_benefit_table(_gain_cells(0.6), RUNTIME, "standard", "ensemble")
     assert table.rows[2][4] == pytest.approx(250.0) and not table.footnotes
     assert "n/a" not in table.note
+
+
+def _error_type_cells(differences: dict[str, float]):
+    """Standard at 50 on every error-type metric, each other method `differences[m]` better
+    (higher AuROC, lower AuER)."""
+    cells = [CellResult("a", "standard", "loop", False, dict.fromkeys(
+        ("auroc_incorrect_match", "auer_incorrect_match", "auroc_no_match", "auer_no_match"),
+        50.0))]
+    for method, d in differences.items():
+        cells.append(CellResult("a", method, "loop", False, {
+            "auroc_incorrect_match": 50.0 + d, "auer_incorrect_match": 50.0 - d,
+            "auroc_no_match": 50.0 + d, "auer_no_match": 50.0 - d}))
+    return cells
+
+
+def test_error_type_table_bolds_only_a_real_best_improvement():
+    # a difference that shows as +0.0 (float noise, or 0.04) is no best improvement
+    t = error_type_table(_error_type_cells({"ppe": 1e-12, "stun": 0.04}), ["loop"], "standard")
+    md = to_markdown(t)
+    assert "| a | Δppe | +0.0 | +0.0 | +0.0 | +0.0 |" in md and not t.bold  # no "-0.0" either
+    assert "| a | Δstun | +0.0 | +0.0 | +0.0 | +0.0 |" in md and "**" not in md.split("\n\n")[1]
+    # every method worse: nothing bold either (the least bad is no improvement)
+    t = error_type_table(_error_type_cells({"ppe": -3.0, "stun": -1.0}), ["loop"], "standard")
+    assert not t.bold
+    # a real improvement: bold on the best method only, in every column (AuER by being lower)
+    t = error_type_table(_error_type_cells({"ppe": 2.0, "stun": 0.5, "dropout": -1.0}),
+                         ["loop"], "standard")
+    assert [r[1] for r in t.rows] == ["standard", "Δppe", "Δstun", "Δdropout"]
+    assert t.bold == {(1, c) for c in range(2, 6)}
+    assert "**+2.0**" in to_markdown(t) and "\\textbf{+2.0}" in to_latex(t)

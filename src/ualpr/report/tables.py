@@ -115,7 +115,8 @@ VERDICT_NOTE = ("[lo, hi]: 95% paired-bootstrap interval over queries (cross-run
 def _fmt(value: object, digits: int = 1) -> str:
     if isinstance(value, Estimate):
         if value.signed and not math.isnan(value.value):
-            return f"{value.value:+.{digits}f}"
+            shown = f"{value.value:+.{digits}f}"
+            return "+" + shown[1:] if float(shown) == 0 else shown  # no "-0.0"
         value = value.value
     if isinstance(value, float):
         return "–" if math.isnan(value) else f"{value:.{digits}f}"
@@ -127,16 +128,21 @@ def _mean(values: Sequence[float]) -> float:
     return sum(finite) / len(finite) if finite else float("nan")
 
 
+# Half the last digit the tables show: a difference below it reads "+0.0", no improvement.
+SHOWN_ZERO = 0.05
+
+
 def _bold_best(table: Table, rows: range, col: int, direction: int,
                better_than: float | None = None) -> None:
     """Bold the best value of column `col` among `rows`; with `better_than`, only if it beats
-    that value (a difference of 0 is no best)."""
+    that value by a margin the table shows (a difference of 0.0, or a worse one, is no best:
+    bolding it would call "nothing improved" the best improvement)."""
     values = [(r, _value(table.rows[r][col])) for r in rows]
     values = [(r, v) for r, v in values if isinstance(v, float) and not math.isnan(v)]
     if not values:
         return
     best = max(v * direction for _, v in values)
-    if better_than is not None and best <= better_than * direction:
+    if better_than is not None and best - better_than * direction < SHOWN_ZERO:
         return
     for r, v in values:
         if math.isclose(v * direction, best, rel_tol=0, abs_tol=1e-9):
@@ -296,7 +302,8 @@ def error_type_table(
         for col, (_, _, direction) in enumerate(ERROR_TYPE_METRICS, start=2):
             _bold_best(table, block, col, direction, better_than=0.0)
     table.note = (f"Averaged over {', '.join(test_sets)}. Δ rows: method minus {baseline} "
-                  "(higher AuROC and lower AuER are better); bold: the best improvement.")
+                  "(higher AuROC and lower AuER are better); bold: the best improvement, where "
+                  "a method improves on the baseline at all.")
     if _has_intervals(table):
         table.note += (" [lo, hi]: 95% paired-bootstrap interval (of the difference in Δ rows);"
                        f" ▲ / ▼: significantly better / worse than {baseline}.")
