@@ -140,7 +140,7 @@ def test_intervals_and_verdicts_in_every_renderer():
     assert "Table I:" not in tex.split("caption", 1)[1].split("\n")[0]
     header = csv_text.splitlines()[0].split(",")
     assert header[2:7] == ["x R@1", "x R@1_lo", "x R@1_hi", "x R@1_diff_lo", "x R@1_diff_hi"]
-    assert "class='better'" in html and "class='scroll'" in html
+    assert "class='better'" in html and '<div class="table-scroll"' in html
     undecided = main_table(_replicated_cells(0.0), ["x", "y"], "standard")
     assert all(e.verdict == 0 for e in undecided.rows[1][2:])
 
@@ -357,3 +357,19 @@ def test_error_type_table_bolds_only_a_real_best_improvement():
     assert [r[1] for r in t.rows] == ["standard", "Δppe", "Δstun", "Δdropout"]
     assert t.bold == {(1, c) for c in range(2, 6)}
     assert "**+2.0**" in to_markdown(t) and "\\textbf{+2.0}" in to_latex(t)
+
+
+def test_html_tables_scroll_and_the_report_wraps_every_one(tmp_path):
+    cells = _cells()
+    tables = [main_table(cells, ["a", "b", "c_loop"], "standard"),
+              error_type_table(cells, ["c_loop"], "standard"),
+              cost_benefit_table(_gain_cells(4.0), RUNTIME, "standard", "ensemble")]
+    wrapper = '<div class="table-scroll" style="overflow-x:auto"><table>'
+    for table in tables:
+        html = to_html(table)
+        assert html.count(wrapper) == 1 and html.count("<table") == 1
+        assert "</table></div>" in html
+    rep = Report("t", tables=[(f"t{i}", t) for i, t in enumerate(tables)])
+    page = write_report(rep, tmp_path)["html"].read_text()
+    assert page.count("<table") == page.count(wrapper) == 3
+    assert ".table-scroll{overflow-x:auto" in page

@@ -51,7 +51,8 @@ def write_report(report: Report, out_dir: Path) -> dict[str, Path]:
         "td,th{border:1px solid #ccc;padding:2px 6px}td.num{text-align:right}"
         "th{background:#f0f0f0}.note{color:#555;font-size:0.85em}img{max-width:100%}"
         "pre{background:#f7f7f7;padding:1em;overflow:auto;font-size:0.8em}"
-        ".scroll{overflow-x:auto;max-width:100%}.ci{color:#666;font-size:0.8em;margin-left:3px}"
+        ".table-scroll{overflow-x:auto;max-width:100%}"
+        ".ci{color:#666;font-size:0.8em;margin-left:3px}"
         ".better{color:#1a7f37;margin-left:2px}.worse{color:#b42318;margin-left:2px}"
         "td{white-space:nowrap}</style></head><body>",
         f"<h1>{html.escape(report.title)}</h1>",

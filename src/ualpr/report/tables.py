@@ -631,6 +631,8 @@ def to_csv(table: Table) -> str:
 
 
 def to_html(table: Table) -> str:
+    """The table inside a horizontal scroll container (its style inline, so it holds without
+    the report's stylesheet): a wide table scrolls instead of overflowing the page."""
     import html
 
     def cell(r: int, c: int, v: object) -> str:
@@ -652,6 +654,7 @@ def to_html(table: Table) -> str:
         for r, row in enumerate(table.rows)
     )
     note = f"<p class='note'>{html.escape(table.note)}</p>" if table.note else ""
-    return (f"<h3>{html.escape(table.title)}</h3>\n<div class='scroll'><table>\n"
+    return (f"<h3>{html.escape(table.title)}</h3>\n"
+            '<div class="table-scroll" style="overflow-x:auto"><table>\n'
             f"<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n</tbody></table></div>\n"
             f"{note}\n")
