@@ -373,3 +373,28 @@ def test_html_tables_scroll_and_the_report_wraps_every_one(tmp_path):
     page = write_report(rep, tmp_path)["html"].read_text()
     assert page.count("<table") == page.count(wrapper) == 3
     assert ".table-scroll{overflow-x:auto" in page
+
+
+def test_a_native_uncertainty_equal_to_the_similarity_is_pointed_out():
+    cells = []
+    for method in ("standard", "ensemble", "mixed"):
+        for i, ts in enumerate(("x", "y")):
+            m = {"recall@1": 60.0, "auroc": 70.0 + i, "auer": 30.0 - i}
+            same = method == "standard" or (method == "mixed" and ts == "x")
+            m["auroc_similarity"] = m["auroc"] if same else m["auroc"] - 3.0
+            m["auer_similarity"] = m["auer"] if same else m["auer"] + 3.0
+            cells.append(CellResult("a", method, ts, False, m))
+    table = main_table(cells, ["x", "y"], "standard")
+    assert table.footnotes == {(0, 1): " (= similarity)"}  # not Ensembles, not equal on one set
+    md = to_markdown(table)
+    assert "| a | standard (= similarity) |" in md and "| a | ensemble |" in md
+    assert "(= similarity): the method's native AuROC and AuER equal its similarity-based" in md
+    assert "standard (= similarity)" in to_latex(table) and "standard (= similarity)" in \
+        to_html(table)
+    assert to_csv(table).splitlines()[1].startswith("a,standard,")  # the CSV keeps the name
+    # the similarity table is the similarity for every method: nothing to point out
+    assert not main_table(cells, ["x", "y"], "standard", suffix="_similarity").footnotes
+    # metrics without similarity-based values: no claim either way
+    bare = [CellResult("a", "standard", "x", False, {"recall@1": 1.0, "auroc": 2.0,
+                                                     "auer": 3.0})]
+    assert not main_table(bare, ["x"], "standard").footnotes

@@ -227,6 +227,8 @@ def main_table(
     for env in index.train_envs:
         start = len(table.rows)
         for method in index.methods:
+            if not suffix and _native_is_similarity(index, env, method, test_sets):
+                table.footnotes[(len(table.rows), 1)] = SAME_AS_SIMILARITY
             row: list[object] = [env, method]
             for ts in test_sets:
                 cell = index.get(env, method, ts)
@@ -248,12 +250,40 @@ def main_table(
                   + ("similarity-based (−cosine)." if suffix else "each method's native one.")
                   + (" " + VERDICT_NOTE.format(baseline=baseline) if _has_intervals(table)
                      else ""))
+    if table.footnotes:
+        table.note += (f" {SAME_AS_SIMILARITY.strip()}: the method's native AuROC and AuER "
+                       "equal its similarity-based ones on every test set, i.e. its native "
+                       "uncertainty ranks the queries as the similarity (−cosine) does.")
     return table
+
+
+SAME_AS_SIMILARITY = " (= similarity)"
 
 
 def _metric_groups(names: Sequence[str], per: int = len(TABLE1_METRICS)) -> list[tuple[str, int]]:
     """The two-level header of a table with two label columns, then `per` columns per name."""
     return [("", 2)] + [(name, per) for name in names]
+
+
+def _native_is_similarity(index: CellIndex, env: str, method: str,
+                          test_sets: Sequence[str]) -> bool:
+    """Whether `method`'s native AuROC and AuER equal its similarity-based ones on every set
+    where both are defined (at least one): its native uncertainty then orders the queries like
+    the similarity does, which a reader comparing Table I's rows should know."""
+    compared = 0
+    for ts in test_sets:
+        cell = index.get(env, method, ts)
+        if cell is None:
+            continue
+        for key in ("auroc", "auer"):
+            native = cell.metrics.get(key, math.nan)
+            similarity = cell.metrics.get(key + "_similarity", math.nan)
+            if math.isnan(native) or math.isnan(similarity):
+                continue
+            if not math.isclose(native, similarity, rel_tol=0, abs_tol=1e-9):
+                return False
+            compared += 1
+    return compared > 0
 
 
 def _has_intervals(table: Table) -> bool:
