@@ -158,7 +158,7 @@ def test_cost_benefit_share_needs_a_significant_reference_gain():
     assert gain.value == pytest.approx(5.0) and gain.verdict == +1 and gain.lo > 4
     assert share.value == pytest.approx(100.0)
     rows = with_gain(0.0)  # no reference gain at all: no share ('n/a', see below)
-    assert rows["ensemble5"][2] == "n/a"
+    assert math.isnan(rows["ensemble5"][2]) and str(rows["ensemble5"][2]) == "n/a"
     # a reference gain of a point, but so noisy that it may be zero: no share either ('–')
     cells = _replicated_cells(1.0)
     noise = np.random.default_rng(2).normal(0, 5.0, 500)
@@ -315,14 +315,14 @@ RUNTIME = [{"method": "standard", "name": "standard", "ms_per_query": 20.0},
 def test_cost_benefit_share_is_na_where_the_reference_gain_is_near_zero():
     table = cost_benefit_table(_gain_cells(-0.2), RUNTIME, "standard", "ensemble")
     # 1.5 / -0.2 would read -750%: every share of this environment is n/a, footnoted
-    assert [row[4] for row in table.rows] == ["n/a"] * 3
+    assert [str(row[4]) for row in table.rows] == ["n/a"] * 3
     assert set(table.footnotes) == {(r, 4) for r in range(3)}
     md = to_markdown(table)
     assert "| n/a‡ |" in md and "%" not in md.split("\n\n")[1].split("|", 1)[1]
     assert "n/a‡: ensemble's own gain over standard is within ±0.5 AuROC points of zero" in md
     assert "trained on a (-0.2)" in table.note
     assert "n/a$^\\ddagger$" in to_latex(table) and "n/a‡" in to_html(table)
-    assert to_csv(table).splitlines()[3].split(",")[4] == "n/a"
+    assert to_csv(table).splitlines()[3].split(",")[4] == "nan"  # the CSV stays numeric
     # past the threshold the share is a number again, and no footnote is needed
     table = cost_benefit_table(_gain_cells(0.6), RUNTIME, "standard", "ensemble")
     assert table.rows[2][4] == pytest.approx(250.0) and not table.footnotes

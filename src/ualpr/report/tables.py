@@ -118,6 +118,8 @@ def _fmt(value: object, digits: int = 1) -> str:
             shown = f"{value.value:+.{digits}f}"
             return "+" + shown[1:] if float(shown) == 0 else shown  # no "-0.0"
         value = value.value
+    if isinstance(value, NotApplicable):
+        return str(value)
     if isinstance(value, float):
         return "–" if math.isnan(value) else f"{value:.{digits}f}"
     return str(value)
@@ -503,7 +505,22 @@ def cost_benefit_table(
 # Below this many AuROC points the reference's gain is no yardstick: a share of it explodes
 # (a gain of 0.1 makes 0.7 points read as 700%) and its sign is arbitrary.
 NEAR_ZERO_GAIN = 0.5
-NOT_APPLICABLE = "n/a"
+
+
+class NotApplicable(float):
+    """A NaN that the renderers show as 'n/a' (a value that exists but would mislead) and the
+    CSV as nan, so its column stays numeric for `ualpr.benchmark.combine`."""
+
+    def __new__(cls) -> NotApplicable:
+        return super().__new__(cls, math.nan)
+
+    def __repr__(self) -> str:
+        return "n/a"
+
+    __str__ = __repr__
+
+
+NOT_APPLICABLE = NotApplicable()
 NEAR_ZERO_MARK = "‡"
 
 
