@@ -1,4 +1,7 @@
 import math
+import re
+import shutil
+import subprocess
 
 import numpy as np
 import pytest
@@ -7,8 +10,12 @@ from ualpr.report.document import Report, write_report
 from ualpr.report.figures import error_rejection_curves, rejection_map
 from ualpr.report.tables import (
     CellResult,
+    Table,
     cost_benefit_table,
+    degeneracy_table,
+    difference_table,
     error_type_table,
+    latex_caption,
     main_table,
     runtime_table,
     to_csv,
@@ -133,7 +140,7 @@ def test_intervals_and_verdicts_in_every_renderer():
     assert "Table I:" not in tex.split("caption", 1)[1].split("\n")[0]
     header = csv_text.splitlines()[0].split(",")
     assert header[2:7] == ["x R@1", "x R@1_lo", "x R@1_hi", "x R@1_diff_lo", "x R@1_diff_hi"]
-    assert "class='better'" in html and "class='scroll'" in html
+    assert "class='better'" in html and '<div class="table-scroll"' in html
     undecided = main_table(_replicated_cells(0.0), ["x", "y"], "standard")
     assert all(e.verdict == 0 for e in undecided.rows[1][2:])
 
@@ -150,11 +157,18 @@ def test_cost_benefit_share_needs_a_significant_reference_gain():
     auroc, gain, share = rows["ensemble5"][:3]
     assert gain.value == pytest.approx(5.0) and gain.verdict == +1 and gain.lo > 4
     assert share.value == pytest.approx(100.0)
-    rows = with_gain(0.0)  # a reference gain that may be zero: no share
-    assert math.isnan(rows["ensemble5"][2])
-    assert "–" in to_markdown(cost_benefit_table(_replicated_cells(0.0), [
-        {"method": "standard", "name": "standard", "ms_per_query": 20.0}], "standard",
-        "ensemble"))
+    rows = with_gain(0.0)  # no reference gain at all: no share ('n/a', see below)
+    assert math.isnan(rows["ensemble5"][2]) and str(rows["ensemble5"][2]) == "n/a"
+    # a reference gain of a point, but so noisy that it may be zero: no share either ('–')
+    cells = _replicated_cells(1.0)
+    noise = np.random.default_rng(2).normal(0, 5.0, 500)
+    cells = [CellResult(c.train_env, c.method, c.test_set, c.novel, c.metrics,
+                        {**c.replicates, "auroc": c.replicates["auroc"] + noise})
+             if c.method == "ensemble" else c for c in cells]
+    table = cost_benefit_table(cells, [{"method": "standard", "name": "standard",
+                                        "ms_per_query": 20.0}], "standard", "ensemble")
+    assert table.rows[1][3].value == pytest.approx(1.0) and math.isnan(table.rows[1][4])
+    assert "| – |" in to_markdown(table) and not table.footnotes
 
 
 def test_error_type_differences_are_not_bolded_when_nothing_improves():
@@ -178,3 +192,209 @@ def test_runtime_table_shows_the_interquartile_range_where_the_rows_have_it():
     assert "interquartile range" in table.note
     assert to_csv(table).splitlines()[1] == "standard,50.0000,20.0000,19.5000,21.2500"
     assert "interquartile" not in runtime_table(rows[1:], "cpu").note
+
+
+def _awkward_cells():
+    """Set and method names with LaTeX's special characters, one novel set."""
+    rng = np.random.default_rng(3)
+    cells = []
+    for method in ("standard", "ens_5 & co"):
+        for ts in ("night_50%", "loop#1"):
+            m = {k: float(rng.uniform(0, 100)) for k in (
+                "recall@1", "auroc", "auer", "auroc_similarity", "auer_similarity")}
+            cells.append(CellResult("home_env", method, ts, ts == "loop#1", m))
+    return cells
+
+
+def _columns(line: str) -> int:
+    """The columns of one LaTeX table row: unescaped `&` separators plus one."""
+    return len(re.findall(r"(?<!\\)&", line)) + 1
+
+
+def test_latex_is_booktabs_with_grouped_headers_a_label_and_escaped_names():
+    table = main_table(_awkward_cells(), ["night_50%", "loop#1"], "standard")
+    tex = to_latex(table)
+    lines = tex.splitlines()
+    assert "\\hline" not in tex
+    assert [lines.count(rule) for rule in ("\\toprule", "\\midrule", "\\bottomrule")] == [1, 1, 1]
+    # the caption is the title without "Table I:", and a label is there without being asked
+    caption = next(line for line in lines if line.startswith("\\caption{"))
+    assert caption == "\\caption{place recognition and uncertainty per test set}"
+    assert "\\label{tab:place-recognition-and-uncertainty-per-test-set}" in lines
+    assert "\\label{tab:table1_native}" in to_latex(table, label="table1_native")
+    # two header rows: each set's name over its R@1 / AuROC / AuER, with a rule under it
+    top = lines.index("\\toprule")
+    groups, rules, labels = lines[top + 1:top + 4]
+    assert groups == (" &  & \\multicolumn{3}{c}{night\\_50\\%} & \\multicolumn{3}{c}{loop\\#1} "
+                      "& \\multicolumn{3}{c}{average} \\\\")
+    assert rules == "\\cmidrule(lr){3-5} \\cmidrule(lr){6-8} \\cmidrule(lr){9-11}"
+    assert labels == "trained on & method" + " & R@1 & AuROC & AuER" * 3 + " \\\\"
+    assert lines[top + 4] == "\\midrule"
+    # every body row has as many columns as the header: `&` in a name is escaped
+    body = lines[top + 5:lines.index("\\bottomrule")]
+    assert len(body) == 2 and all(_columns(row) == 11 for row in body)
+    assert body[1].startswith("home\\_env & ens\\_5 \\& co & ")
+    assert "night_50" not in tex.replace("night\\_50", "")  # no bare underscore left
+
+
+def test_every_grouped_table_spans_its_columns():
+    cells = _cells()
+    for table in (main_table(cells, ["a", "b", "c_loop"], "standard"),
+                  error_type_table(cells, ["c_loop"], "standard"),
+                  difference_table(cells, ["a", "b", "c_loop"], "standard")):
+        assert sum(span for _, span in table.groups) == len(table.header)
+        assert len(table.subheader) == len(table.header)
+        header = to_latex(table).split("\\toprule\n", 1)[1].split("\n\\midrule", 1)[0]
+        assert "\\cmidrule(lr){3-" in header and _columns(header.splitlines()[-1]) == len(
+            table.header)
+    tex = to_latex(error_type_table(cells, ["c_loop"], "standard"))
+    assert "\\multicolumn{2}{c}{incorrect match} & \\multicolumn{2}{c}{no match}" in tex
+    # a table without groups keeps its one flat header row
+    flat = to_latex(Table("Ensemble size ablation", ["members", "R@1"], [["M=2", 50.0]]))
+    assert "\\multicolumn" not in flat and "members & R@1 \\\\" in flat
+    assert "\\label{tab:ensemble-size-ablation}" in flat
+
+
+def test_latex_captions_drop_only_the_table_number():
+    assert latex_caption("Table I bis: similarity-based uncertainty") == \
+        "similarity-based uncertainty"
+    assert latex_caption("Table III: run time per query at batch 1 on cpu") == \
+        "run time per query at batch 1 on cpu"
+    assert latex_caption("Table of contents: not a number") == "Table of contents: not a number"
+    assert latex_caption("Uncertainty gain per cost") == "Uncertainty gain per cost"
+
+
+LATEX_ENGINE = shutil.which("pdflatex") or shutil.which("lualatex")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(LATEX_ENGINE is None,
+                    reason="no LaTeX engine (pdflatex or lualatex) on PATH to compile the tables")
+def test_latex_tables_compile(tmp_path):
+    cells = _replicated_cells(5.0)
+    runtime = [{"method": "standard", "name": "standard", "queries_per_s": 50.0,
+                "ms_per_query": 20.0},
+               {"method": "ensemble5", "name": "ensemble", "queries_per_s": 14.0,
+                "ms_per_query": 70.0}]
+    tables = [main_table(cells, ["x", "y"], "standard"),
+              main_table(_awkward_cells(), ["night_50%", "loop#1"], "standard"),
+              error_type_table(_cells(), ["c_loop"], "standard"),
+              difference_table(cells, ["x", "y"], "standard"),
+              runtime_table(runtime, "cpu"),
+              cost_benefit_table(cells, runtime, "standard", "ensemble"),
+              cost_benefit_table(_replicated_cells(0.0), runtime, "standard", "ensemble"),
+              degeneracy_table({("a", "stun", "x"): {"checked": True, "spearman_l1": 0.95,
+                                                     "degenerate": True}}, ["x", "y"])]
+    body = "\n".join(to_latex(t, label=f"t{i}") for i, t in enumerate(tables))
+    (tmp_path / "doc.tex").write_text(
+        "\\documentclass{article}\n\\usepackage[margin=1cm,landscape]{geometry}\n"
+        "\\usepackage{booktabs,amssymb}\n\\begin{document}\n" + body + "\n\\end{document}\n",
+        encoding="utf-8")
+    done = subprocess.run([LATEX_ENGINE, "-interaction=nonstopmode", "-halt-on-error", "doc.tex"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout[-3000:]
+    assert (tmp_path / "doc.pdf").stat().st_size > 0
+
+
+def _gain_cells(ensemble_gain: float):
+    """Standard at a mean AuROC of 72, Ensembles `ensemble_gain` above, Distilled 1.5 above."""
+    def cell(method, ts, auroc):
+        return CellResult("a", method, ts, novel=False, metrics={"auroc": auroc})
+
+    return [cell("standard", "x", 70.0), cell("standard", "y", 74.0),
+            cell("ensemble", "x", 70.0 + ensemble_gain),
+            cell("ensemble", "y", 74.0 + ensemble_gain),
+            cell("distilled", "x", 73.0), cell("distilled", "y", 74.0)]
+
+
+RUNTIME = [{"method": "standard", "name": "standard", "ms_per_query": 20.0},
+           {"method": "ensemble5", "name": "ensemble", "ms_per_query": 70.0},
+           {"method": "distilled5", "name": "distilled", "ms_per_query": 24.0}]
+
+
+def test_cost_benefit_share_is_na_where_the_reference_gain_is_near_zero():
+    table = cost_benefit_table(_gain_cells(-0.2), RUNTIME, "standard", "ensemble")
+    # 1.5 / -0.2 would read -750%: every share of this environment is n/a, footnoted
+    assert [str(row[4]) for row in table.rows] == ["n/a"] * 3
+    assert set(table.footnotes) == {(r, 4) for r in range(3)}
+    md = to_markdown(table)
+    assert "| n/a‡ |" in md and "%" not in md.split("\n\n")[1].split("|", 1)[1]
+    assert "n/a‡: ensemble's own gain over standard is within ±0.5 AuROC points of zero" in md
+    assert "trained on a (-0.2)" in table.note
+    assert "n/a$^\\ddagger$" in to_latex(table) and "n/a‡" in to_html(table)
+    assert to_csv(table).splitlines()[3].split(",")[4] == "nan"  # the CSV stays numeric
+    # past the threshold the share is a number again, and no footnote is needed
+    table = cost_benefit_table(_gain_cells(0.6), RUNTIME, "standard", "ensemble")
+    assert table.rows[2][4] == pytest.approx(250.0) and not table.footnotes
+    assert "n/a" not in table.note
+
+
+def _error_type_cells(differences: dict[str, float]):
+    """Standard at 50 on every error-type metric, each other method `differences[m]` better
+    (higher AuROC, lower AuER)."""
+    cells = [CellResult("a", "standard", "loop", False, dict.fromkeys(
+        ("auroc_incorrect_match", "auer_incorrect_match", "auroc_no_match", "auer_no_match"),
+        50.0))]
+    for method, d in differences.items():
+        cells.append(CellResult("a", method, "loop", False, {
+            "auroc_incorrect_match": 50.0 + d, "auer_incorrect_match": 50.0 - d,
+            "auroc_no_match": 50.0 + d, "auer_no_match": 50.0 - d}))
+    return cells
+
+
+def test_error_type_table_bolds_only_a_real_best_improvement():
+    # a difference that shows as +0.0 (float noise, or 0.04) is no best improvement
+    t = error_type_table(_error_type_cells({"ppe": 1e-12, "stun": 0.04}), ["loop"], "standard")
+    md = to_markdown(t)
+    assert "| a | Δppe | +0.0 | +0.0 | +0.0 | +0.0 |" in md and not t.bold  # no "-0.0" either
+    assert "| a | Δstun | +0.0 | +0.0 | +0.0 | +0.0 |" in md and "**" not in md.split("\n\n")[1]
+    # every method worse: nothing bold either (the least bad is no improvement)
+    t = error_type_table(_error_type_cells({"ppe": -3.0, "stun": -1.0}), ["loop"], "standard")
+    assert not t.bold
+    # a real improvement: bold on the best method only, in every column (AuER by being lower)
+    t = error_type_table(_error_type_cells({"ppe": 2.0, "stun": 0.5, "dropout": -1.0}),
+                         ["loop"], "standard")
+    assert [r[1] for r in t.rows] == ["standard", "Δppe", "Δstun", "Δdropout"]
+    assert t.bold == {(1, c) for c in range(2, 6)}
+    assert "**+2.0**" in to_markdown(t) and "\\textbf{+2.0}" in to_latex(t)
+
+
+def test_html_tables_scroll_and_the_report_wraps_every_one(tmp_path):
+    cells = _cells()
+    tables = [main_table(cells, ["a", "b", "c_loop"], "standard"),
+              error_type_table(cells, ["c_loop"], "standard"),
+              cost_benefit_table(_gain_cells(4.0), RUNTIME, "standard", "ensemble")]
+    wrapper = '<div class="table-scroll" style="overflow-x:auto"><table>'
+    for table in tables:
+        html = to_html(table)
+        assert html.count(wrapper) == 1 and html.count("<table") == 1
+        assert "</table></div>" in html
+    rep = Report("t", tables=[(f"t{i}", t) for i, t in enumerate(tables)])
+    page = write_report(rep, tmp_path)["html"].read_text()
+    assert page.count("<table") == page.count(wrapper) == 3
+    assert ".table-scroll{overflow-x:auto" in page
+
+
+def test_a_native_uncertainty_equal_to_the_similarity_is_pointed_out():
+    cells = []
+    for method in ("standard", "ensemble", "mixed"):
+        for i, ts in enumerate(("x", "y")):
+            m = {"recall@1": 60.0, "auroc": 70.0 + i, "auer": 30.0 - i}
+            same = method == "standard" or (method == "mixed" and ts == "x")
+            m["auroc_similarity"] = m["auroc"] if same else m["auroc"] - 3.0
+            m["auer_similarity"] = m["auer"] if same else m["auer"] + 3.0
+            cells.append(CellResult("a", method, ts, False, m))
+    table = main_table(cells, ["x", "y"], "standard")
+    assert table.footnotes == {(0, 1): " (= similarity)"}  # not Ensembles, not equal on one set
+    md = to_markdown(table)
+    assert "| a | standard (= similarity) |" in md and "| a | ensemble |" in md
+    assert "(= similarity): the method's native AuROC and AuER equal its similarity-based" in md
+    assert "standard (= similarity)" in to_latex(table) and "standard (= similarity)" in \
+        to_html(table)
+    assert to_csv(table).splitlines()[1].startswith("a,standard,")  # the CSV keeps the name
+    # the similarity table is the similarity for every method: nothing to point out
+    assert not main_table(cells, ["x", "y"], "standard", suffix="_similarity").footnotes
+    # metrics without similarity-based values: no claim either way
+    bare = [CellResult("a", "standard", "x", False, {"recall@1": 1.0, "auroc": 2.0,
+                                                     "auer": 3.0})]
+    assert not main_table(bare, ["x"], "standard").footnotes

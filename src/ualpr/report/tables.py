@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -88,12 +89,20 @@ def _value(cell: object) -> object:
 
 @dataclass
 class Table:
+    """`groups` / `subheader`, where set, are a two-level header for LaTeX: (label, span) pairs
+    over the columns ('' for an ungrouped run) and the short label of every column under them
+    (Markdown, CSV and HTML keep the flat `header`). `footnotes` maps a cell to the marker
+    shown after its value (the note says what it means)."""
+
     title: str
     header: list[str]
     rows: list[list[object]]
     bold: set[tuple[int, int]] = field(default_factory=set)
     marked: set[tuple[int, int]] = field(default_factory=set)  # novel-environment cells
     note: str = ""
+    groups: list[tuple[str, int]] = field(default_factory=list)
+    subheader: list[str] = field(default_factory=list)
+    footnotes: dict[tuple[int, int], str] = field(default_factory=dict)
 
 
 # Direction of each metric: +1 higher is better, -1 lower is better.
@@ -106,8 +115,11 @@ VERDICT_NOTE = ("[lo, hi]: 95% paired-bootstrap interval over queries (cross-run
 def _fmt(value: object, digits: int = 1) -> str:
     if isinstance(value, Estimate):
         if value.signed and not math.isnan(value.value):
-            return f"{value.value:+.{digits}f}"
+            shown = f"{value.value:+.{digits}f}"
+            return "+" + shown[1:] if float(shown) == 0 else shown  # no "-0.0"
         value = value.value
+    if isinstance(value, NotApplicable):
+        return str(value)
     if isinstance(value, float):
         return "–" if math.isnan(value) else f"{value:.{digits}f}"
     return str(value)
@@ -118,16 +130,21 @@ def _mean(values: Sequence[float]) -> float:
     return sum(finite) / len(finite) if finite else float("nan")
 
 
+# Half the last digit the tables show: a difference below it reads "+0.0", no improvement.
+SHOWN_ZERO = 0.05
+
+
 def _bold_best(table: Table, rows: range, col: int, direction: int,
                better_than: float | None = None) -> None:
     """Bold the best value of column `col` among `rows`; with `better_than`, only if it beats
-    that value (a difference of 0 is no best)."""
+    that value by a margin the table shows (a difference of 0.0, or a worse one, is no best:
+    bolding it would call "nothing improved" the best improvement)."""
     values = [(r, _value(table.rows[r][col])) for r in rows]
     values = [(r, v) for r, v in values if isinstance(v, float) and not math.isnan(v)]
     if not values:
         return
     best = max(v * direction for _, v in values)
-    if better_than is not None and best <= better_than * direction:
+    if better_than is not None and best - better_than * direction < SHOWN_ZERO:
         return
     for r, v in values:
         if math.isclose(v * direction, best, rel_tol=0, abs_tol=1e-9):
@@ -205,11 +222,15 @@ def main_table(
     header = ["trained on", "method"]
     for name in [*test_sets, "average"]:
         header += [f"{name} {label}" for _, label, _ in TABLE1_METRICS]
-    table = Table(title, header, [])
+    table = Table(title, header, [], groups=_metric_groups([*test_sets, "average"]),
+                  subheader=["trained on", "method"]
+                  + [label for _ in [*test_sets, "average"] for _, label, _ in TABLE1_METRICS])
     compare = baseline if baseline in index.methods else None
     for env in index.train_envs:
         start = len(table.rows)
         for method in index.methods:
+            if not suffix and _native_is_similarity(index, env, method, test_sets):
+                table.footnotes[(len(table.rows), 1)] = SAME_AS_SIMILARITY
             row: list[object] = [env, method]
             for ts in test_sets:
                 cell = index.get(env, method, ts)
@@ -231,7 +252,40 @@ def main_table(
                   + ("similarity-based (−cosine)." if suffix else "each method's native one.")
                   + (" " + VERDICT_NOTE.format(baseline=baseline) if _has_intervals(table)
                      else ""))
+    if table.footnotes:
+        table.note += (f" {SAME_AS_SIMILARITY.strip()}: the method's native AuROC and AuER "
+                       "equal its similarity-based ones on every test set, i.e. its native "
+                       "uncertainty ranks the queries as the similarity (−cosine) does.")
     return table
+
+
+SAME_AS_SIMILARITY = " (= similarity)"
+
+
+def _metric_groups(names: Sequence[str], per: int = len(TABLE1_METRICS)) -> list[tuple[str, int]]:
+    """The two-level header of a table with two label columns, then `per` columns per name."""
+    return [("", 2)] + [(name, per) for name in names]
+
+
+def _native_is_similarity(index: CellIndex, env: str, method: str,
+                          test_sets: Sequence[str]) -> bool:
+    """Whether `method`'s native AuROC and AuER equal its similarity-based ones on every set
+    where both are defined (at least one): its native uncertainty then orders the queries like
+    the similarity does, which a reader comparing Table I's rows should know."""
+    compared = 0
+    for ts in test_sets:
+        cell = index.get(env, method, ts)
+        if cell is None:
+            continue
+        for key in ("auroc", "auer"):
+            native = cell.metrics.get(key, math.nan)
+            similarity = cell.metrics.get(key + "_similarity", math.nan)
+            if math.isnan(native) or math.isnan(similarity):
+                continue
+            if not math.isclose(native, similarity, rel_tol=0, abs_tol=1e-9):
+                return False
+            compared += 1
+    return compared > 0
 
 
 def _has_intervals(table: Table) -> bool:
@@ -255,7 +309,9 @@ def error_type_table(
     the paired interval of that difference and its verdict."""
     index = CellIndex(cells)
     header = ["trained on", "method"] + [label for _, label, _ in ERROR_TYPE_METRICS]
-    table = Table("Table II: uncertainty by error type, relative to " + baseline, header, [])
+    table = Table("Table II: uncertainty by error type, relative to " + baseline, header, [],
+                  groups=_metric_groups(["incorrect match", "no match"], per=2),
+                  subheader=["trained on", "method", "AuROC", "AuER", "AuROC", "AuER"])
     for env in index.train_envs:
         if baseline not in index.methods:
             continue
@@ -278,7 +334,8 @@ def error_type_table(
         for col, (_, _, direction) in enumerate(ERROR_TYPE_METRICS, start=2):
             _bold_best(table, block, col, direction, better_than=0.0)
     table.note = (f"Averaged over {', '.join(test_sets)}. Δ rows: method minus {baseline} "
-                  "(higher AuROC and lower AuER are better); bold: the best improvement.")
+                  "(higher AuROC and lower AuER are better); bold: the best improvement, where "
+                  "a method improves on the baseline at all.")
     if _has_intervals(table):
         table.note += (" [lo, hi]: 95% paired-bootstrap interval (of the difference in Δ rows);"
                        f" ▲ / ▼: significantly better / worse than {baseline}.")
@@ -307,7 +364,9 @@ def difference_table(
     for _, group in groups:
         header += [f"Δ{label} ({group})" for _, label, _ in TABLE1_METRICS]
     table = Table(f"Differences to {baseline} (mean over test sets, native uncertainty)",
-                  header, [])
+                  header, [], groups=_metric_groups([group for _, group in groups]),
+                  subheader=["trained on", "method"]
+                  + [f"Δ{label}" for _ in groups for _, label, _ in TABLE1_METRICS])
     for env in index.train_envs:
         if baseline not in index.methods:
             continue
@@ -387,15 +446,16 @@ def cost_benefit_table(
     over `baseline`, that gain as a share of `reference`'s gain, and its cost per query as a
     multiple of the baseline's (the goal for a sampling-free method: >= 80% of Ensembles'
     gain at <= 1.3x Standard's cost). The first three carry paired intervals; the share is
-    left out ('–') where the reference's own gain is not significant, since a share of a gain
-    that may be zero means nothing."""
+    'n/a' (footnoted) where the reference's own gain is within `NEAR_ZERO_GAIN` points of zero
+    and left out ('–') where it is not significant, since a share of a gain that may be zero
+    means nothing."""
     ms = {r.get("name", r["method"]): float(r["ms_per_query"]) for r in runtimes}
     labels = {r.get("name", r["method"]): r["method"] for r in runtimes}
     index = CellIndex(cells)
     header = ["trained on", "method", "mean AuROC", "gain", f"share of {reference}'s gain",
               "ms/query", f"cost vs {baseline}"]
     table = Table("Uncertainty gain per cost", header, [])
-
+    near_zero: list[str] = []  # the training environments where the share is n/a
     for env in index.train_envs:
         sets = list(dict.fromkeys(c.test_set for c in cells if c.train_env == env))
         base = index.average(env, baseline, sets, "auroc")
@@ -412,7 +472,11 @@ def cost_benefit_table(
                          else _difference(gain, reps, base_reps, +1, level))
             share = math.nan
             share_cell: object = math.nan
-            if ref_gain and not math.isnan(ref_gain) and ref_separated:
+            if abs(ref_gain) < NEAR_ZERO_GAIN:  # False for NaN (no reference): '–'
+                share_cell = NOT_APPLICABLE
+                table.footnotes[(len(table.rows), 4)] = NEAR_ZERO_MARK
+                near_zero.append(f"{env} ({ref_gain:+.1f})")
+            elif not math.isnan(ref_gain) and ref_separated:
                 share = 100 * gain / ref_gain
                 share_cell = share
                 if reps is not None and ref_gain_reps is not None and method != baseline:
@@ -429,7 +493,35 @@ def cost_benefit_table(
     if _has_intervals(table):
         table.note += (" [lo, hi]: 95% paired-bootstrap intervals; ▲ / ▼: gain significantly "
                        "above / below 0.")
+    if near_zero:
+        table.note += (f" {NOT_APPLICABLE}{NEAR_ZERO_MARK}: {reference}'s own gain over "
+                       f"{baseline} is within ±{NEAR_ZERO_GAIN} AuROC points of zero (trained on "
+                       f"{', '.join(dict.fromkeys(near_zero))}), so a share of it would not be "
+                       "meaningful: dividing by so small a gain turns a fraction of a point into "
+                       "hundreds of percent, of either sign.")
     return table
+
+
+# Below this many AuROC points the reference's gain is no yardstick: a share of it explodes
+# (a gain of 0.1 makes 0.7 points read as 700%) and its sign is arbitrary.
+NEAR_ZERO_GAIN = 0.5
+
+
+class NotApplicable(float):
+    """A NaN that the renderers show as 'n/a' (a value that exists but would mislead) and the
+    CSV as nan, so its column stays numeric for `ualpr.benchmark.combine`."""
+
+    def __new__(cls) -> NotApplicable:
+        return super().__new__(cls, math.nan)
+
+    def __repr__(self) -> str:
+        return "n/a"
+
+    __str__ = __repr__
+
+
+NOT_APPLICABLE = NotApplicable()
+NEAR_ZERO_MARK = "‡"
 
 
 def _includes_zero(reps: np.ndarray, level: float) -> bool:
@@ -456,11 +548,14 @@ def _cell_text(value: object) -> str:
     return text
 
 
+def _marks(table: Table, r: int, c: int) -> str:
+    """The novel-environment dagger and the footnote marker of a cell, as plain text."""
+    return ("†" if (r, c) in table.marked else "") + table.footnotes.get((r, c), "")
+
+
 def to_markdown(table: Table) -> str:
     def cell(r: int, c: int, v: object) -> str:
-        text = _fmt(v)
-        if (r, c) in table.marked:
-            text += "†"
+        text = _fmt(v) + _marks(table, r, c)
         text = f"**{text}**" if (r, c) in table.bold else text
         if isinstance(v, Estimate) and not math.isnan(v.value):
             text += _interval_text(v) + MARKS[v.verdict]
@@ -475,21 +570,61 @@ def to_markdown(table: Table) -> str:
     return "\n".join(lines) + "\n"
 
 
+# One pass over the characters, so an escape's own braces and backslashes are never re-escaped.
+_LATEX = {
+    "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "_": r"\_", "#": r"\#", "$": r"\$",
+    "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",
+    "Δ": r"$\Delta$", "ρ": r"$\rho$", "†": r"$^\dagger$", "‡": r"$^\ddagger$",
+    "▲": r"$^{\blacktriangle}$", "▼": r"$^{\blacktriangledown}$", "±": r"$\pm$", "–": "--",
+    "−": "$-$", "×": r"$\times$", "✗": r"$\times$", "≤": r"$\leq$", "≥": r"$\geq$",
+}
+
+
 def _latex_escape(text: str) -> str:
-    for a, b in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("_", r"\_"),
-                 ("#", r"\#"), ("Δ", r"$\Delta$"), ("†", r"$^\dagger$"), ("@", "@"),
-                 ("▲", r"$^{\blacktriangle}$"), ("▼", r"$^{\blacktriangledown}$"),
-                 ("±", r"$\pm$"), ("–", "--"), ("−", "$-$")):
-        text = text.replace(a, b)
-    return text
+    return "".join(_LATEX.get(ch, ch) for ch in text)
+
+
+# "Table I: ", "Table I bis: ", "Table III: ": LaTeX numbers its tables itself.
+_TABLE_NUMBER = re.compile(r"^Table\s+[IVXLCDM]+\b[^:]*:\s*")
+
+
+def latex_caption(title: str) -> str:
+    """The title without its "Table I:" prefix (kept when nothing would be left)."""
+    return _TABLE_NUMBER.sub("", title, count=1) or title
+
+
+def latex_label(table: Table, label: str = "") -> str:
+    """`tab:<label>`, by default a slug of the caption, so every table can be referenced."""
+    if label:  # as given (a file stem), only what a label cannot hold replaced
+        return "tab:" + re.sub(r"[^\w:.-]+", "-", label)
+    slug = re.sub(r"[^a-z0-9]+", "-", latex_caption(table.title).lower()).strip("-")
+    return "tab:" + (slug or "table")
+
+
+def _latex_header(table: Table) -> list[str]:
+    r"""The header rows: with `groups`, each group's name centred over its columns (a
+    `\multicolumn` with a `\cmidrule` under it), then the short labels; else the flat header."""
+    n = len(table.header)
+    if not (table.groups and sum(span for _, span in table.groups) == n
+            and len(table.subheader) == n):
+        return [" & ".join(_latex_escape(h) for h in table.header) + r" \\"]
+    top, rules, col = [], [], 1
+    for name, span in table.groups:
+        if name:
+            top.append(rf"\multicolumn{{{span}}}{{c}}{{{_latex_escape(name)}}}")
+            rules.append(rf"\cmidrule(lr){{{col}-{col + span - 1}}}")
+        else:
+            top += [""] * span
+        col += span
+    return [" & ".join(top) + r" \\", " ".join(rules),
+            " & ".join(_latex_escape(h) for h in table.subheader) + r" \\"]
 
 
 def to_latex(table: Table, label: str = "") -> str:
-    """A booktabs table (needs `\\usepackage{booktabs,amssymb}`), intervals in small type."""
+    """A booktabs table (needs `\\usepackage{booktabs,amssymb}`), intervals in small type, with
+    a `\\label` (`latex_label`) and a caption LaTeX numbers itself."""
     def cell(r: int, c: int, v: object) -> str:
-        text = _latex_escape(_fmt(v))
-        if (r, c) in table.marked:
-            text += r"$^\dagger$"
+        text = _latex_escape(_fmt(v) + _marks(table, r, c))
         text = rf"\textbf{{{text}}}" if (r, c) in table.bold else text
         if isinstance(v, Estimate) and not math.isnan(v.value):
             if _interval_text(v):
@@ -498,14 +633,10 @@ def to_latex(table: Table, label: str = "") -> str:
         return text
 
     cols = "ll" + "r" * (len(table.header) - 2)
-    caption = table.title.split(": ", 1)[1] if table.title.startswith("Table ") and ": " in \
-        table.title else table.title
     lines = ["% needs \\usepackage{booktabs,amssymb}", r"\begin{table}[t]", r"\centering",
-             rf"\caption{{{_latex_escape(caption)}}}"]
-    if label:
-        lines.append(rf"\label{{tab:{label}}}")
-    lines += [rf"\begin{{tabular}}{{{cols}}}", r"\toprule",
-              " & ".join(_latex_escape(h) for h in table.header) + r" \\", r"\midrule"]
+             rf"\caption{{{_latex_escape(latex_caption(table.title))}}}",
+             rf"\label{{{latex_label(table, label)}}}",
+             rf"\begin{{tabular}}{{{cols}}}", r"\toprule", *_latex_header(table), r"\midrule"]
     for r, row in enumerate(table.rows):
         lines.append(" & ".join(cell(r, c, v) for c, v in enumerate(row)) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]
@@ -547,12 +678,12 @@ def to_csv(table: Table) -> str:
 
 
 def to_html(table: Table) -> str:
+    """The table inside a horizontal scroll container (its style inline, so it holds without
+    the report's stylesheet): a wide table scrolls instead of overflowing the page."""
     import html
 
     def cell(r: int, c: int, v: object) -> str:
-        text = html.escape(_fmt(v))
-        if (r, c) in table.marked:
-            text += "&dagger;"
+        text = html.escape(_fmt(v) + _marks(table, r, c))
         if (r, c) in table.bold:
             text = f"<b>{text}</b>"
         if isinstance(v, Estimate) and not math.isnan(v.value):
@@ -570,6 +701,7 @@ def to_html(table: Table) -> str:
         for r, row in enumerate(table.rows)
     )
     note = f"<p class='note'>{html.escape(table.note)}</p>" if table.note else ""
-    return (f"<h3>{html.escape(table.title)}</h3>\n<div class='scroll'><table>\n"
+    return (f"<h3>{html.escape(table.title)}</h3>\n"
+            '<div class="table-scroll" style="overflow-x:auto"><table>\n'
             f"<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n</tbody></table></div>\n"
             f"{note}\n")
