@@ -32,8 +32,10 @@ DISPLAY = {
     "ensemble": "Ensemble ×5", "distilled": "Distilled (5 heads)",
     "packed": "Packed ×4 (1.5× wide)", "standard+spread": "Standard + spread",
     "standard+margin": "Standard + margin", "standard+ratio": "Standard + ratio",
-    "standard+zscore": "Standard + z-score",
+    "standard+zscore": "Standard + z-score", "standard+learned": "Standard + learned",
+    "ensemble+learned": "Ensemble ×5 + learned",
 }
+ABLATION = REPO / "docs" / "results" / "learned_ablation.json"
 PAPER = ("standard", "ppe", "stun", "dropout", "ensemble")
 METRICS = (("recall@1", "R@1", +1), ("auroc", "AuROC", +1), ("auer", "AuER", -1))
 MARK = {1: "▲", -1: "▼", 0: ""}
@@ -209,7 +211,60 @@ def demo_loops(doc: dict) -> str:
     return "; ".join(loops) + "."
 
 
+def demo_learned(doc: dict) -> str:
+    """standard+learned against Standard and Ensembles on the novel sets: AuROC, AuER, cost,
+    the goal's verdict, and the calibration error per test set."""
+    train = _train(doc)
+    averages, cells, ms = doc["averages"][train], doc["cells"][train], doc.get("runtime_ms", {})
+    if "standard+learned" not in averages:
+        return "The committed demo results have no `standard+learned` row."
+    lines = ["| method (novel sets) | R@1 | AuROC | AuER | time per query |",
+             "|---|---:|---:|---:|---:|"]
+    for m in ("standard", "standard+margin", "ensemble", "standard+learned"):
+        if m not in averages:
+            continue
+        e = averages[m]["novel"]
+        row = [_num(e.get("recall@1"))]
+        for key in ("auroc", "auer"):
+            text = _num(e.get(key))
+            if m != doc["baseline"]:
+                text += f" ({_verdict_phrase(doc, m, key, 'novel')})"
+            row.append(text)
+        ratio = ms[m] / ms["standard"] if m in ms and "standard" in ms else None
+        row.append("–" if ratio is None else f"{ratio:.2f}× Standard's")
+        lines.append(f"| {_name(m)} | " + " | ".join(row) + " |")
+    learned, ens = averages["standard+learned"]["novel"], averages["ensemble"]["novel"]
+    ratio = (ms["standard+learned"] / ms["standard"]
+             if "standard+learned" in ms and "standard" in ms else math.nan)
+    parts = []
+    for label, margin in (("AuROC >= Ensemble's", learned["auroc"] - ens["auroc"]),
+                          ("AuER <= Ensemble's", ens["auer"] - learned["auer"])):
+        parts.append(f"{label}: " + ("met" if margin >= 0 else f"missed by {-margin:.1f} points"))
+    parts.append(f"cost <= 1.1× Standard's: {'met' if ratio <= 1.1 else 'missed'} "
+                 f"({ratio:.2f}×)")
+    by_set = cells["standard+learned"]
+    ece = ", ".join(f"{name}{'†' if v['novel'] else ''} {_num(v.get('ece'))}"
+                    for name, v in by_set.items())
+    return ("\n".join(lines) + "\n\nThe issue's goal on these averages: " + "; ".join(parts)
+            + f". Expected calibration error of P(correct) = 1 - U (%, 15 equal-mass bins; "
+            f"† novel): {ece}.")
+
+
+def learned_ablation(doc: dict) -> str:
+    """The feature-group ablation of `benchmarks/ablate_learned.py`, from its JSON file."""
+    if not ABLATION.is_file():
+        return "No ablation results committed (docs/results/learned_ablation.json)."
+    ab = json.loads(ABLATION.read_text(encoding="utf-8"))
+    lines = ["| variant | AuROC | AuER | ECE |", "|---|---:|---:|---:|"]
+    for row in ab["variants"]:
+        n = row["novel"]
+        lines.append(f"| {row['variant']} | {_num(n['auroc'])} | {_num(n['auer'])} | "
+                     f"{_num(n['ece'])} |")
+    return "\n".join(lines) + f"\n\nNovel sets: {', '.join(ab['novel_sets'])}."
+
+
 BLOCKS: dict[str, Callable[[dict], str]] = {
+    "demo-learned": demo_learned, "learned-ablation": learned_ablation,
     "demo-loops": demo_loops, "demo-one-pass": demo_one_pass,
     "demo-table": demo_table, "demo-differences": demo_differences,
     "demo-verdict": demo_verdict, "demo-runtime": demo_runtime, "demo-time": demo_time,

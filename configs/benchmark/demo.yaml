@@ -25,6 +25,7 @@ methods:
   standard+margin: {}
   standard+ratio: {}
   standard+zscore: {}
+  standard+learned: {}   # P(top-1 wrong) from retrieval evidence; trained on folds of the old town
 ablation:
   ensemble_sizes: [1, 2, 3, 4, 5]
 runtime: {database: 1000, queries: 10, rounds: 3}

@@ -19,6 +19,7 @@ methods:
   standard+margin: {}
   standard+ratio: {}
   standard+zscore: {}
+  standard+learned: {}                         # beyond the paper: a learned error model
 ablation:
   ensemble_sizes: [1, 2, 3]
 runtime: {database: 200, queries: 3, rounds: 1}

@@ -9,4 +9,5 @@ train:
   folds: 2        # spatial folds; each retrains the base network once (0: none)
   buffer_m: 25.0  # training submaps this close to a held-out strip are left out of its fold
   insession: true # also the training world's in-session drives, where the data have them
-  c: 1.0          # inverse L2 strength of the logistic regression
+  c: 0.01         # inverse L2 strength of the logistic regression
+  features: [s1, top1_density, s1_over_density, s1_over_nearest, reciprocal_rank, native]

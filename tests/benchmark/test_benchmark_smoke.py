@@ -14,7 +14,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 CONFIG = REPO / "configs" / "benchmark" / "smoke.yaml"
 METHODS = ("standard", "ppe", "stun", "dropout", "ensemble", "distilled", "standard+spread",
-           "standard+margin", "standard+ratio", "standard+zscore")
+           "standard+margin", "standard+ratio", "standard+zscore", "standard+learned")
 TEST_SETS = ("smoke_town", "smoke_river", "smoke_town_01")
 # Everything but the run-time table, whose figures are measurements.
 DETERMINISTIC_TABLES = ("table1_native.csv", "table1_similarity.csv", "table2_error_types.csv",

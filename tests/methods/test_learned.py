@@ -48,6 +48,10 @@ def _brute_force(q: np.ndarray, d: np.ndarray, pos: np.ndarray, radius: float, t
     own = sorted((sum(float(unit(d[m, t1]) @ unit(d[m, j])) for m in range(members)) / members
                   for j in others), reverse=True)[:density_k]
     density = float(np.mean(own)) if own else -1.0
+    own_all = [sum(float(unit(d[m, t1]) @ unit(d[m, j])) for m in range(members)) / members
+               for j in others]
+    nearest = max(own_all, default=-1.0)
+    above = sum(v > sim[t1] for v in own_all)
     rest = s[1:]
     std = float(np.std(rest)) if rest else 0.0
     w = [max(v, 0.0) for v in s]
@@ -65,6 +69,7 @@ def _brute_force(q: np.ndarray, d: np.ndarray, pos: np.ndarray, radius: float, t
         "spread": spread / radius,
         "agreement": sum(math.dist(pos[j], pos[t1]) <= radius for j in top) / len(top),
         "top1_density": density, "s1_over_density": s[0] - density,
+        "s1_over_nearest": s[0] - nearest, "reciprocal_rank": math.log1p(above),
         "log_norm": log_norm - float(np.median(norms_db)), "native": native,
     }
 
@@ -286,3 +291,22 @@ def test_a_localizer_reads_p_correct_off_the_error_model() -> None:
     assert hit.uncertainty == pytest.approx(float(want.uncertainty[0]), rel=1e-6)
     assert hit.p_correct == pytest.approx(1.0 - hit.uncertainty)
     assert 0.0 < hit.uncertainty < 1.0
+
+
+def test_ensemble_learned_reads_the_member_variance_as_its_native_feature() -> None:
+    from ualpr.evaluation.retrieval import member_similarities
+    from ualpr.methods import method_class
+
+    method = method_class("ensemble+learned").untrained(
+        lambda seed, **_: TinyNet(dim=8, seed=seed), 3)
+    assert len(method.members) == 3 and method.uncertainty_is_error_probability
+    g = torch.Generator().manual_seed(2)
+    emb = method.embed(torch.rand(9, 64, 3, generator=g) * 2 - 1)
+    db = emb.select(list(range(6))).with_positions(np.arange(12.0).reshape(6, 2) * 30, 25.0)
+    found, rows = method.evidence(emb.select([6, 7, 8]), db, 2)
+    variance = member_similarities(emb.select([6, 7, 8]).mean, db.mean,
+                                   found.indices[:, 0]).var(dim=0, correction=0)
+    np.testing.assert_allclose(rows[:, FEATURES.index("native")].numpy(), variance.numpy(),
+                               rtol=1e-6, atol=1e-9)
+    u = method.match(emb.select([6, 7, 8]), db, 2).uncertainty
+    assert ((u > 0) & (u < 1)).all()

@@ -16,8 +16,10 @@ an entry farther than the place radius r from the top-1 (exact, over the whole d
 * distribution: s1 - mean(s_2..K), std(s_2..K), the z-score of s1 in the top-K;
 * spatial: the similarity-weighted RMS spread of the top-K positions in units of r, and the
   share of the top-K within r of the top-1;
-* density: the mean similarity of the top-1's own descriptor to its `density_k` most similar
-  database entries outside its place, and s1 minus that;
+* density (reciprocity): how generic the top-1 is. Its own descriptor's mean similarity to its
+  `density_k` most similar database entries outside its place, s1 minus that, s1 minus the
+  single most similar one, and log(1 + the number of entries of other places the top-1 resembles
+  more than it resembles the query) (0 when the query is the top-1's nearest: a reciprocal match);
 * norm: log of the query's raw descriptor norm minus the median log norm of the database;
 * native: the base method's own uncertainty (-s1 for Standard, member variance, ...).
 """
@@ -33,18 +35,22 @@ from ualpr.embeddings import Embeddings
 from ualpr.errors import UalprError
 from ualpr.methods.scores import NO_OTHER_PLACE, spread_uncertainty, zscore_uncertainty
 
-__all__ = ["FEATURES", "FEATURE_GROUPS", "retrieval_evidence"]
+__all__ = ["DEFAULT_FEATURES", "FEATURES", "FEATURE_GROUPS", "retrieval_evidence"]
 
 FEATURE_GROUPS: dict[str, tuple[str, ...]] = {
     "similarity": ("s1",),
     "margin": ("margin", "ratio"),
     "distribution": ("gap_to_mean", "topk_std", "zscore"),
     "spatial": ("spread", "agreement"),
-    "density": ("top1_density", "s1_over_density"),
+    "density": ("top1_density", "s1_over_density", "s1_over_nearest", "reciprocal_rank"),
     "norm": ("log_norm",),
     "native": ("native",),
 }
 FEATURES: tuple[str, ...] = tuple(f for group in FEATURE_GROUPS.values() for f in group)
+# What `standard+learned` reads by default: chosen on the training world alone, by leave-one-
+# source-out over its evidence (docs/methods.md); the other features stay in the evidence rows
+# for the ablation and for configs that ask for them.
+DEFAULT_FEATURES: tuple[str, ...] = ("s1", *FEATURE_GROUPS["density"], "native")
 
 
 def retrieval_evidence(
@@ -72,8 +78,8 @@ def retrieval_evidence(
     pos = database.positions.double().cpu()
     top_pos = pos[idx[:, :k]]  # (Nq, k, 2)
     near_top1 = (top_pos - top_pos[:, :1]).norm(dim=-1) <= radius
-    second, density = _second_place_and_density(query, database, idx[:, 0], pos, radius,
-                                                density_k, chunk_size)
+    second, density, nearest, above = _second_place_and_density(
+        query, database, idx[:, 0], pos, radius, density_k, chunk_size, s1)
     rest = s[:, 1:k]
     if rest.shape[1]:
         gap = s1 - rest.mean(dim=1)
@@ -93,6 +99,8 @@ def retrieval_evidence(
         "agreement": near_top1.double().mean(dim=1),
         "top1_density": density,
         "s1_over_density": s1 - density,
+        "s1_over_nearest": s1 - nearest,
+        "reciprocal_rank": torch.log1p(above),
         "log_norm": _log_norm(query) - torch.quantile(_log_norm(database), 0.5),
         "native": native.double().cpu().reshape(nq),
     }
@@ -107,12 +115,13 @@ def _log_norm(e: Embeddings) -> torch.Tensor:
 
 def _second_place_and_density(
     query: Embeddings, database: Embeddings, top1: torch.Tensor, pos: torch.Tensor,
-    radius: float, density_k: int, chunk_size: int,
-) -> tuple[torch.Tensor, torch.Tensor]:
+    radius: float, density_k: int, chunk_size: int, s1: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per query, s2' (the best similarity outside the top-1's place, `NO_OTHER_PLACE` where
-    the database has no other place) and the top-1's density (the mean similarity of the top-1's
-    descriptor to its `density_k` nearest entries outside its place; the same floor where there
-    are none), in one pass over the database per chunk of queries."""
+    the database has no other place), the top-1's density (the mean similarity of the top-1's
+    descriptor to its `density_k` nearest entries outside its place), its nearest such entry's
+    similarity (both `NO_OTHER_PLACE` where there are none), and how many such entries are more
+    similar to the top-1 than `s1`, in one pass over the database per chunk of queries."""
     q = F.normalize(query.mean.double(), dim=-1)  # (M, Nq, L)
     d = F.normalize(database.mean.double(), dim=-1)  # (M, N, L)
     members, n = d.shape[0], d.shape[1]
@@ -120,6 +129,8 @@ def _second_place_and_density(
     pos = pos.to(device)
     out_second = torch.empty(q.shape[1], dtype=torch.float64)
     out_density = torch.empty(q.shape[1], dtype=torch.float64)
+    out_nearest = torch.empty(q.shape[1], dtype=torch.float64)
+    out_above = torch.empty(q.shape[1], dtype=torch.float64)
     take = min(density_k, n)
     for begin in range(0, q.shape[1], chunk_size):
         end = min(begin + chunk_size, q.shape[1])
@@ -137,4 +148,6 @@ def _second_place_and_density(
         total = torch.where(valid, nearest, 0.0).sum(dim=1)
         mean = torch.where(count > 0, total / count.clamp(min=1), NO_OTHER_PLACE)
         out_density[begin:end] = mean.cpu()
-    return out_second, out_density
+        out_nearest[begin:end] = torch.where(count > 0, nearest[:, 0], NO_OTHER_PLACE).cpu()
+        out_above[begin:end] = (own > s1[begin:end, None].to(device)).sum(dim=1).double().cpu()
+    return out_second, out_density, out_nearest, out_above

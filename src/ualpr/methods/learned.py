@@ -41,7 +41,7 @@ from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import ConfigError, UalprError
 from ualpr.methods.base import Method, NetworkFactory, TrainRequest, method_class, parse_options
 from ualpr.methods.error_model import ERROR_MODEL_JSON, ErrorModel, fit_error_model
-from ualpr.methods.evidence import FEATURES, retrieval_evidence
+from ualpr.methods.evidence import DEFAULT_FEATURES, FEATURES, retrieval_evidence
 from ualpr.methods.runs import (
     find_training_set,
     linked_run,
@@ -68,8 +68,8 @@ class LearnedTrainOptions:
     exclude_seconds: float = 90.0  # its in-session protocol (the paper's)
     revisit_m: float = 10.0
     clock_hz: float = 1e9  # its timestamps' clock (MulRan layout: nanoseconds)
-    c: float = 1.0  # inverse L2 strength of the logistic regression
-    features: list[str] = field(default_factory=lambda: list(FEATURES))
+    c: float = 0.01  # inverse L2 strength of the logistic regression
+    features: list[str] = field(default_factory=lambda: list(DEFAULT_FEATURES))
     top_k: int = 10
     density_k: int = 5
     seed: int = 0  # which other run each simulated no-match query is matched against
@@ -95,6 +95,7 @@ class LearnedError(Method):
     TrainOptions = LearnedTrainOptions
     needs_exact_database = True  # the evidence reads the second place and the top-K
     uncertainty_is_error_probability = True
+    base_options: ClassVar[dict[str, Any]] = {}  # the base's options (its native U: a feature)
 
     def __init__(self, base: Method, model: ErrorModel | None, *, top_k: int = 10,
                  density_k: int = 5) -> None:
@@ -147,7 +148,8 @@ class LearnedError(Method):
         run = Path(runs[0])
         record = read_method_json(run, cls.name, {"teacher": str})
         base = method_class(cls.base_method).from_runs(
-            [linked_run(run, record["teacher"])], {"batch_size": opts.batch_size}, device=device)
+            [linked_run(run, record["teacher"])],
+            {**cls.base_options, "batch_size": opts.batch_size}, device=device)
         return cls(base, ErrorModel.load(run / ERROR_MODEL_JSON), top_k=opts.top_k,
                    density_k=opts.density_k)
 
@@ -156,7 +158,10 @@ class LearnedError(Method):
         """Around an untrained base, with a model that weighs every feature alike (run time)."""
         n = len(FEATURES)
         model = ErrorModel(FEATURES, (0.0,) * n, (1.0,) * n, (1.0 / n,) * n, 0.0)
-        return cls(method_class(cls.base_method).untrained(make_network, size), model)
+        base = method_class(cls.base_method).untrained(make_network, size)
+        for name, value in cls.base_options.items():
+            setattr(base, name, value)
+        return cls(base, model)
 
     @classmethod
     def size(cls, options: Mapping[str, Any] | None, train: Mapping[str, Any] | None) -> int:
@@ -180,13 +185,14 @@ class LearnedError(Method):
             fold_out = out / "folds" / f"fold_{f}"
             runs = _train_fold(base_cls, request, training, kept, fold_out)
             fold_runs.extend(str(r) for r in runs)
-            fold = cls(base_cls.from_runs(runs, device=_device(request)), None,
+            fold = cls(base_cls.from_runs(runs, cls.base_options, device=_device(request)), None,
                        top_k=opts.top_k, density_k=opts.density_k)
             parts += fold_evidence(fold, training, held, opts.seed + f, name=f"fold_{f}")
         if opts.insession:
             session = _insession_set(request.data, training.name, opts.clock_hz)
             if session is not None:
-                base = cls(base_cls.from_runs([teacher], device=_device(request)), None,
+                base = cls(base_cls.from_runs([teacher], cls.base_options,
+                                              device=_device(request)), None,
                            top_k=opts.top_k, density_k=opts.density_k)
                 parts.append(insession_evidence(base, session, opts.exclude_seconds,
                                                 opts.revisit_m))
@@ -216,6 +222,7 @@ class EnsembleLearned(LearnedError):
     name = "ensemble+learned"
     base_method = "ensemble"
     teacher_method = "ensemble"
+    base_options: ClassVar[dict[str, Any]] = {"uncertainty": "variance"}
 
 
 # --------------------------------------------------------------------------- evidence sets
