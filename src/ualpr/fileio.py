@@ -1,7 +1,9 @@
 """Crash-safe writes and checked reads: the file system as untrusted input.
 
 Writes: a file appears under its final name only once it is complete (`atomic_path`), and the
-`.tmp-<pid>-*` leftovers of a killed run are removed by the next one (`remove_stale_temps`).
+`.tmp-<pid>-*` leftovers of a killed run are removed by the next one (`remove_stale_temps`). Its
+mode follows the umask (0644 under umask 022), whatever the writer created it with (safetensors
+creates 0600), so results can be shared as any other file.
 Reads: a file is refused before it is read unless it is a regular file of a sensible size
 (a FIFO or `/dev/zero` would never end, an 8 GiB "submap" would be read whole), and text must be
 UTF-8. Output locations are checked before any work (`check_output_dir`, `check_output_file`), so
@@ -24,6 +26,33 @@ MAX_CONFIG_BYTES = 16 << 20
 _TMP = re.compile(r"^\.tmp-(\d+)-")
 
 
+def _umask_from_proc() -> int | None:
+    """The process's umask from /proc (Linux), read without changing it: `os.umask` can only be
+    read by setting it, which lets another thread create a file under the wrong mask meanwhile."""
+    try:
+        with open("/proc/self/status", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+# Without /proc (macOS): the umask read the racy way, once, while ualpr is imported (before a
+# program starts the threads that write files).
+_UMASK_AT_IMPORT = _umask_from_proc()
+if _UMASK_AT_IMPORT is None:
+    _UMASK_AT_IMPORT = os.umask(0o022)
+    os.umask(_UMASK_AT_IMPORT)
+
+
+def file_mode() -> int:
+    """The mode `open` gives a new file: 0o666 less the umask (now, where /proc tells it)."""
+    umask = _umask_from_proc()
+    return 0o666 & ~(_UMASK_AT_IMPORT if umask is None else umask)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary sibling of `path`; rename it onto `path` only if the block succeeds.
@@ -35,6 +64,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     tmp = final.with_name(f".tmp-{os.getpid()}-{final.name}")
     try:
         yield tmp
+        if tmp.is_file():  # a writer may create it 0600 (safetensors); the final file is not
+            os.chmod(tmp, file_mode())
         os.replace(tmp, final)
     finally:
         with contextlib.suppress(FileNotFoundError):
