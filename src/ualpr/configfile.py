@@ -1,11 +1,14 @@
 """Reading YAML configs into pydantic models, with every problem on one line naming the key.
 
 Shared by the worlds, training and benchmark configs so they fail the same way: unknown keys are
-refused (a typo never silently falls back to a default), and the message names the file.
+refused (a typo never silently falls back to a default), and the message names the file. The
+shipped configs live in the package (`ualpr/configs/<kind>/<name>.yaml`), so a command finds
+`--config demo` from any folder and in a non-editable install (`shipped_config`).
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -16,8 +19,29 @@ from ualpr.errors import ConfigError, DataFormatError
 from ualpr.fileio import MAX_CONFIG_BYTES, read_text_checked
 
 Model = TypeVar("Model", bound=BaseModel)
+SHIPPED_CONFIGS = Path(__file__).resolve().parent / "configs"  # the repository's configs/ -> here
 MAX_DEPTH = 32  # mappings and lists within each other; real configs nest 4 deep
 MAX_NODES = 1_000_000  # values, counting every use of a YAML alias (a "billion laughs" file)
+
+
+def shipped_names(kind: str) -> list[str]:
+    """The names of the shipped configs of `kind` (benchmark, train, worlds, methods)."""
+    return sorted(p.stem for p in (SHIPPED_CONFIGS / kind).glob("*.yaml"))
+
+
+def shipped_config(value: str | Path, kind: str) -> Path:
+    """`value` as a path, unless it is a bare name (no path separator, no .yaml / .yml): then the
+    shipped config `ualpr/configs/<kind>/<value>.yaml`, whatever the working folder. An unknown
+    name is one ConfigError listing the names there are."""
+    text = str(value)
+    seps = {"/", os.sep, os.altsep} - {None}
+    if any(s in text for s in seps) or text.lower().endswith((".yaml", ".yml")):
+        return Path(value)
+    names = shipped_names(kind)
+    if text not in names:
+        raise ConfigError(f"no shipped {kind} config named {text!r} (shipped: "
+                          f"{', '.join(names) or 'none'}; or give the path of a YAML file)")
+    return SHIPPED_CONFIGS / kind / f"{text}.yaml"
 
 
 def read_yaml(path: str | Path, what: str = "config file") -> Any:
@@ -84,3 +108,4 @@ def validate(model: type[Model], data: Any, source: str, **extra: Any) -> Model:
     except ValidationError as exc:
         more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
         raise ConfigError(f"{source}: {first_error(exc)}{more}") from None
+

@@ -37,9 +37,14 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ualpr.cli.options import HelpFormatter, examples
+
     parser = _Parser(
         prog="ualpr",
         description="Uncertainty-aware lidar place recognition: toolkit and benchmark.",
+        formatter_class=HelpFormatter,
+        epilog=examples("ualpr benchmark --config demo --out runs/demo",
+                        "ualpr COMMAND --help    (each command's options, defaults, examples)"),
     )
     parser.add_argument("--version", action="version", version=f"ualpr {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -1,25 +1,38 @@
-"""`ualpr benchmark --config FILE --out DIR`: the whole benchmark, resumable."""
+"""`ualpr benchmark --config NAME|FILE --out DIR`: the whole benchmark, resumable."""
 
 from __future__ import annotations
 
 import argparse
 
-from ualpr.cli.options import add_device_option, seed
+from ualpr.cli.options import (
+    HelpFormatter,
+    add_device_option,
+    add_quiet_option,
+    config_file,
+    examples,
+    seed,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "benchmark", help="generate worlds, train, evaluate every method, write the report",
         description="Run the benchmark end to end. Re-running skips finished steps; a killed "
-                    "run resumes where it stopped.")
-    p.add_argument("--config", default="configs/benchmark/demo.yaml",
-                   help="benchmark config (default: %(default)s)")
+                    "run resumes where it stopped.",
+        formatter_class=HelpFormatter,
+        epilog=examples(
+            "ualpr benchmark --config demo --out runs/demo",
+            "ualpr benchmark --config smoke --out runs/smoke -q",
+            "ualpr benchmark --config my_benchmark.yaml --seed 1 --device cuda --out runs/s1"))
+    p.add_argument("--config", type=config_file("benchmark"), default="demo", metavar="NAME|FILE",
+                   help="a shipped benchmark config by name (demo, smoke, paper; found from any "
+                        "folder) or the path of a YAML file")
     p.add_argument("--out", required=True, help="output folder (data, runs, results, report)")
     p.add_argument("--seed", type=seed, default=None,
                    help="train with this seed instead of the config's (one --out per seed; "
                         "`ualpr combine` averages them)")
     add_device_option(p, default=None, what="training, evaluation and the run-time table")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    add_quiet_option(p)
     p.set_defaults(func=_run)
 
 

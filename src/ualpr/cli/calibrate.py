@@ -29,7 +29,7 @@ from ualpr.calibration import (
     fit_correctness,
     min_accepted,
 )
-from ualpr.cli.options import non_negative, probability, seed
+from ualpr.cli.options import HelpFormatter, examples, non_negative, probability, seed
 from ualpr.errors import DataFormatError, UalprError
 from ualpr.evaluation.table import QueryTable
 from ualpr.fileio import check_output_dir, read_json, remove_stale_temps, write_text_atomic
@@ -42,14 +42,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "calibrate", help="calibrate a rejection threshold for a target precision",
         description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=HelpFormatter,
+        epilog=examples(
+            "ualpr calibrate runs/demo/results/oldtown/ensemble/oldtown/queries.csv \\\n"
+            "      --target 0.99 --delta 0.1 --out cal/",
+            "ualpr calibrate eval/a eval/b --score similarity --holdout 0.3 --seed 1"),
     )
     p.add_argument("tables", nargs="+", type=Path, metavar="QUERIES",
                    help="queries.csv files written by `ualpr evaluate`, or folders holding one")
     p.add_argument("--target", type=probability, default=0.99,
-                   help="precision to guarantee among accepted matches (default 0.99)")
+                   help="precision to guarantee among accepted matches")
     p.add_argument("--delta", type=probability, default=0.1,
-                   help="the guarantee fails with probability at most delta (default 0.1)")
+                   help="the guarantee fails with probability at most delta")
     p.add_argument("--score", choices=tuple(COLUMNS), default="native",
                    help="native: the method's own uncertainty (column `uncertainty`); "
                         "similarity: -cosine of the top-1 (`uncertainty_similarity`)")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from ualpr.cli.options import HelpFormatter, examples
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -11,9 +13,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Pool the tables of benchmark output folders that differ only in their "
                     "seed (`ualpr benchmark --seed S --out OUT_S`): every cell becomes the "
                     "mean and the sample standard deviation over the runs; Tables I, I bis, "
-                    "II, the differences and the cost-benefit table also get a 95%% interval "
+                    "II, the differences and the cost-benefit table also get a 95% interval "
                     "that resamples seeds, then queries (so it includes the variation between "
-                    "seeds), and ▲ / ▼ against Standard.")
+                    "seeds), and ▲ / ▼ against Standard.",
+        formatter_class=HelpFormatter,
+        epilog=examples(
+            "for s in 0 1 2; do ualpr benchmark --config demo --seed $s --out runs/demo_s$s; done",
+            "ualpr combine runs/demo_s0 runs/demo_s1 runs/demo_s2 --out runs/demo_seeds"))
     p.add_argument("runs", nargs="+", metavar="OUT", help="benchmark output folders")
     p.add_argument("--out", required=True, help="folder for the combined tables")
     p.set_defaults(func=_run)

@@ -16,10 +16,20 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ualpr.cli.options import add_device_option, count, non_negative, positive, seed
+from ualpr.cli.options import (
+    HelpFormatter,
+    add_device_option,
+    add_quiet_option,
+    count,
+    examples,
+    non_negative,
+    positive,
+    seed,
+)
 from ualpr.data.raw import FORMATS
 
 K_DEFAULT = 5
+_BUILD = "--method standard --runs runs/std --input raw/seq00 --format kitti --out maps/town"
 
 
 def _recording_args(p: argparse.ArgumentParser) -> None:
@@ -42,15 +52,15 @@ def _method_args(p: argparse.ArgumentParser) -> None:
 
 def _common(p: argparse.ArgumentParser) -> None:
     add_device_option(p)
-    p.add_argument("--seed", type=seed, default=0, help="seed of the preprocessing (default 0)")
-    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the preprocessing")
+    add_quiet_option(p, "progress bar")
 
 
 def _session_args(p: argparse.ArgumentParser, radius: str, default_m: float) -> None:
     p.add_argument("--out", "-o", required=True, type=Path, metavar="DIR",
                    help="where closures.csv, route.png, summary.json and evaluation/ go")
     p.add_argument("--k", type=count, default=K_DEFAULT,
-                   help=f"candidates per scan in closures.csv (default {K_DEFAULT})")
+                   help="candidates per scan in closures.csv")
     p.add_argument(f"--{radius}", type=positive, default=default_m, dest="radius_m",
                    help=f"a closure is right within this distance of the poses (default "
                         f"{default_m:g} m, as `ualpr evaluate`)")
@@ -58,13 +68,21 @@ def _session_args(p: argparse.ArgumentParser, radius: str, default_m: float) -> 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     m = subparsers.add_parser("map", help="build a portable map bundle from a raw recording",
-                              description="Map bundles for `ualpr localize` and `ualpr.Localizer`.")
+                              description="Map bundles for `ualpr localize` and `ualpr.Localizer`.",
+                              formatter_class=HelpFormatter,
+                              epilog=examples(f"ualpr map build {_BUILD}",
+                                              "ualpr map build --help"))
     msub = m.add_subparsers(dest="map_command", metavar="ACTION")
     b = msub.add_parser(
         "build", help="embed every scan of a recording into a map bundle",
         description="Embed every scan of a raw recording with a trained method (its input "
                     "recipe applied) into a portable map bundle: weights, descriptors, poses, "
-                    "recipe and threshold in one folder with no absolute paths.")
+                    "recipe and threshold in one folder with no absolute paths.",
+        formatter_class=HelpFormatter,
+        epilog=examples(f"ualpr map build {_BUILD}",
+                        "ualpr map build --method ensemble --runs runs/ens --input raw/dcc "
+                        "--format mulran \\\n"
+                        "      --threshold cal/threshold.json --device cpu --out maps/dcc"))
     _method_args(b)
     _recording_args(b)
     b.add_argument("--out", "-o", required=True, type=Path, metavar="MAP",
@@ -81,7 +99,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "scan older than --exclude-seconds (default 30 s, a robot's window; "
                     "`ualpr evaluate` defaults to the paper's 90 s), then joins the map. Writes "
                     "closures.csv, route.png, summary.json and, from the poses, the benchmark's "
-                    "metrics in evaluation/.")
+                    "metrics in evaluation/.",
+        formatter_class=HelpFormatter,
+        epilog=examples(
+            "ualpr loop-closure --method ensemble --runs runs/ens --input raw/seq00 --format kitti "
+            "--out lc/",
+            "ualpr loop-closure --method standard --runs runs/std --input raw/dcc --format mulran "
+            "\\\n      --threshold cal/threshold.json --exclude-seconds 60 --out lc/"))
     _method_args(lc)
     _recording_args(lc)
     _session_args(lc, "revisit-m", 10.0)
@@ -96,7 +120,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "localize", help="localise a raw recording against a map bundle",
         description="Every scan of a raw recording against a map bundle of `ualpr map build`. "
                     "Writes closures.csv, route.png, summary.json and, from the poses, the "
-                    "cross-run metrics in evaluation/.")
+                    "cross-run metrics in evaluation/.",
+        formatter_class=HelpFormatter,
+        epilog=examples(
+            "ualpr localize --map maps/town --input raw/kitti_day2 --format kitti --out loc/",
+            "ualpr localize --map maps/town --input raw/day2 --format generic --transform icp.txt "
+            "\\\n      --threshold cal/threshold.json --out loc/"))
     lo.add_argument("--map", required=True, type=Path, metavar="MAP", help="a map bundle")
     _recording_args(lo)
     _session_args(lo, "positive-m", 25.0)

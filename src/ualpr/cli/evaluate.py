@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ualpr.cli.options import add_device_option, positive, seed
+from ualpr.cli.options import HelpFormatter, add_device_option, examples, positive, seed
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -22,8 +22,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "evaluate",
         help="evaluate descriptors or a trained method on benchmark sets",
         description=__doc__.split("\n\n")[0],
-        epilog=__doc__.split("\n\n")[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=examples(*(line.strip() for line in __doc__.split("\n\n")[1].splitlines())),
+        formatter_class=HelpFormatter,
     )
     sets = p.add_argument_group("benchmark set (cross-run: both pickles; in-session: one)")
     sets.add_argument("--database-pickle", type=Path, metavar="DB",

@@ -9,7 +9,15 @@ import sys
 import time
 from pathlib import Path
 
-from ualpr.cli.options import count, positive, seed
+from ualpr.cli.options import (
+    HelpFormatter,
+    add_quiet_option,
+    config_file,
+    count,
+    examples,
+    positive,
+    seed,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -18,18 +26,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Generate procedural lidar worlds (configs/worlds/*.yaml) into DIR. "
                     "Re-running resumes: complete submaps are kept; CSVs, pickles and "
                     "benchmark.json are written last.",
+        formatter_class=HelpFormatter,
+        epilog=examples(
+            "ualpr generate --config demo --out data/demo --preview",
+            "ualpr generate --config my_worlds.yaml --out data/mine --workers 4",
+            "ualpr generate --recording kitti --laps 3 --out raw/kitti_sim"),
     )
-    p.add_argument("--config", type=Path, help="worlds config (YAML)")
+    p.add_argument("--config", type=config_file("worlds"), metavar="NAME|FILE",
+                   help="worlds config: a shipped one by name (demo, smoke; found from any "
+                        "folder) or the path of a YAML file")
     p.add_argument("--recording", choices=("kitti", "mulran", "generic"), default=None,
                    help="instead of worlds: one simulated raw recording in this layout")
     p.add_argument("--laps", type=positive, default=2.0,
-                   help="with --recording: laps of the loop road (default 2)")
-    p.add_argument("--seed", type=seed, default=0, help="with --recording: its seed (default 0)")
+                   help="with --recording: laps of the loop road")
+    p.add_argument("--seed", type=seed, default=0, help="with --recording: its seed")
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.add_argument("--preview", action="store_true",
                    help="also write PNG maps and submap views to DIR/preview/")
-    p.add_argument("--workers", type=count, default=2, help="processes (default 2)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--workers", type=count, default=2, help="processes")
+    add_quiet_option(p, "progress bar")
     p.set_defaults(func=run)
 
 
@@ -50,11 +65,11 @@ def run(args: argparse.Namespace) -> int:
     if args.config is None:
         from ualpr.errors import UalprError
 
-        raise UalprError("give --config WORLDS.yaml (or --recording FORMAT)")
+        raise UalprError("give --config NAME|WORLDS.yaml (or --recording FORMAT)")
     config = load_config(args.config)
     start = time.perf_counter()
     summary = generate(config, args.out, workers=args.workers,
-                       progress=not args.no_progress and sys.stderr.isatty(),
+                       progress=not args.quiet and sys.stderr.isatty(),
                        preview=args.preview)
     n = sum(e["count"] for env in summary["environments"] for e in env["runs"])
     print(f"{args.out}: {len(summary['environments'])} environments, {n} submaps, "

@@ -1,10 +1,63 @@
-"""Checked option types shared by the sub-commands: a bad value is refused by argparse, on one
-line naming the option, before any work (`nan`, `inf`, negative sizes and seeds never get in)."""
+"""What the sub-commands share: checked option types, so a bad value is refused by argparse on
+one line naming the option before any work (`nan`, `inf`, negative sizes and seeds never get in);
+the one spelling of the common options (`--quiet`, `--device`, `--config NAME|FILE`); and the
+help layout (every default shown, examples at the end)."""
 
 from __future__ import annotations
 
 import argparse
 import math
+from collections.abc import Callable
+from pathlib import Path
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Every option's default at the end of its help, and the examples kept as written.
+
+    The default is added unless the help already states one, the option is a flag or has no
+    default (None: "the config's", said in the help); a description or epilog with line breaks
+    (the examples, usage forms) is printed as laid out, a one-line one is wrapped."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if ("default" in text or not action.option_strings or action.default is None
+                or action.default is argparse.SUPPRESS or action.nargs == 0):
+            return action.help
+        return f"{text} (default: %(default)s)"
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        if "\n" in text:
+            return "".join(indent + line for line in text.splitlines(keepends=True))
+        return super()._fill_text(text, width, indent)
+
+
+def examples(*lines: str) -> str:
+    """An epilog of example command lines, each shown as written."""
+    return "examples:\n" + "\n".join(f"  {line}" for line in lines)
+
+
+def add_quiet_option(parser: argparse.ArgumentParser, what: str = "progress bars") -> None:
+    """The one `-q/--quiet` of every command with a progress bar; `--no-progress`, the old
+    spelling of `generate` and `train`, stays as a hidden alias so existing scripts keep working."""
+    parser.add_argument("-q", "--quiet", action="store_true", help=f"no {what}")
+    parser.add_argument("--no-progress", dest="quiet", action="store_true",
+                        help=argparse.SUPPRESS)
+
+
+def config_file(kind: str) -> Callable[[str], Path]:
+    """An option type for `--config`: a YAML path, or the bare name of a shipped config of
+    `kind` (`demo` for `ualpr/configs/benchmark/demo.yaml`), found from any folder."""
+
+    def convert(text: str) -> Path:
+        from ualpr.configfile import shipped_config
+        from ualpr.errors import ConfigError
+
+        try:
+            return shipped_config(text, kind)
+        except ConfigError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    return convert
 
 
 def _number(text: str, kind: type) -> float:

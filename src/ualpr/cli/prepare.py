@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from ualpr.cli.options import count, seed
+from ualpr.cli.options import HelpFormatter, add_quiet_option, count, examples, seed
 from ualpr.data.raw import FORMATS
 
 
@@ -18,25 +18,34 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Turn raw scans + poses into submaps, evaluation pickles and training tuples "
         "in the standard layouts. in-session: one recording (MulRan style); cross-run: several "
         "recordings of one area (PointNetVLAD style). Re-running resumes.",
+        formatter_class=HelpFormatter,
+        epilog=examples(
+            "ualpr prepare kitti --input /data/kitti/sequences/00 --out bench/kitti00",
+            "ualpr prepare mulran --input /data/mulran/DCC --out bench/dcc --workers 4",
+            "ualpr prepare generic --input rec/a rec/b --protocol cross-run --name campus "
+            "--out bench/x"),
     )
     p.add_argument("format", choices=FORMATS, help="layout of the raw recordings")
     p.add_argument("--input", "-i", dest="inputs", action="extend", nargs="+", required=True,
                    metavar="PATH", help="a recording, or a folder of recordings (repeatable)")
     p.add_argument("--out", "-o", required=True, type=Path, help="output benchmark folder")
-    p.add_argument("--protocol", choices=("in-session", "cross-run"), default="in-session")
+    p.add_argument("--protocol", choices=("in-session", "cross-run"), default="in-session",
+                   help="in-session: one recording revisits itself; cross-run: several "
+                        "recordings of one area")
     p.add_argument("--name", help="set name (default: the first input's folder name)")
     p.add_argument("--poses", type=Path, help="pose file (KITTI poses.txt or generic CSV) when "
                    "not in its default place; one recording only")
-    p.add_argument("--workers", type=count, default=2, help="processes (output does not depend "
-                   "on it; default 2)")
+    p.add_argument("--workers", type=count, default=2,
+                   help="processes (output does not depend on it)")
     g = p.add_argument_group("protocol thresholds")
     g.add_argument("--exclude-seconds", type=float, default=90.0,
-                   help="in-session: scans this recent are not a query's database (90)")
+                   help="in-session: scans this recent are not a query's database")
     g.add_argument("--revisit-m", type=float, default=10.0,
-                   help="in-session: revisit / correct-match distance (10)")
+                   help="in-session: revisit / correct-match distance")
     g.add_argument("--positive-m", type=float, default=25.0,
-                   help="cross-run: positive distance (25)")
-    g.add_argument("--train-positive-m", type=float, default=10.0)
+                   help="cross-run: positive distance")
+    g.add_argument("--train-positive-m", type=float, default=10.0,
+                   help="training tuples: a submap this close is a positive")
     g.add_argument("--train-negative-m", type=float,
                    help="beyond this a submap is a negative (in-session 20, cross-run 50)")
     s = p.add_argument_group("submaps")
@@ -44,23 +53,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="a submap every this many metres (in-session 0 = every scan, cross-run 10)")
     s.add_argument("--accumulate-m", type=float, default=0.0,
                    help="merge the scans within this travelled distance window (0 = single scans)")
-    s.add_argument("--min-range-m", type=float, default=0.1)
-    s.add_argument("--max-range-m", type=float, default=80.0)
-    s.add_argument("--crop-m", type=float, default=25.0, help="keep points this close (25)")
-    s.add_argument("--ground", choices=("ransac", "height", "none"), default="ransac")
-    s.add_argument("--ground-threshold-m", type=float, default=0.2)
+    s.add_argument("--min-range-m", type=float, default=0.1,
+                   help="drop points closer to the sensor than this")
+    s.add_argument("--max-range-m", type=float, default=80.0,
+                   help="drop points farther from the sensor than this")
+    s.add_argument("--crop-m", type=float, default=25.0, help="keep points this close")
+    s.add_argument("--ground", choices=("ransac", "height", "none"), default="ransac",
+                   help="how ground points are removed")
+    s.add_argument("--ground-threshold-m", type=float, default=0.2,
+                   help="a point this close to the ground plane is ground")
     s.add_argument("--sensor-height-m", type=float,
                    help="propose ground planes only from points below half this height")
     s.add_argument("--min-points", type=count, default=1024,
-                   help="skip a submap with fewer points after ground removal and crop (1024)")
+                   help="skip a submap with fewer points after ground removal and crop")
     s.add_argument("--scale", choices=("pointnetvlad", "mulran"),
                    help="in-session .npy scale (default mulran); cross-run is always pointnetvlad")
     s.add_argument("--pose-tolerance-s", type=float, default=0.05,
-                   help="MulRan: the largest scan-to-pose time gap matched (0.05 s)")
+                   help="MulRan: the largest scan-to-pose time gap matched, in seconds")
     s.add_argument("--on-bad-scan", choices=("error", "skip"), default="error",
                    help="an unreadable scan file stops the run (error) or is skipped and counted")
-    s.add_argument("--seed", type=seed, default=0)
-    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    s.add_argument("--seed", type=seed, default=0, help="seed of the ground fit and sampling")
+    add_quiet_option(p, "progress bar")
     p.set_defaults(func=run)
 
 

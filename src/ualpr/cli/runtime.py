@@ -13,7 +13,7 @@ import argparse
 import json
 from typing import TYPE_CHECKING
 
-from ualpr.cli.options import add_device_option, count
+from ualpr.cli.options import HelpFormatter, add_device_option, count, examples
 
 if TYPE_CHECKING:
     import torch
@@ -49,16 +49,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "runtime", help="time every uncertainty method per query",
         description="Queries per second and ms per query at batch 1 (embedding + retrieval) for "
                     "each method, on this machine, in one run.",
+        formatter_class=HelpFormatter,
+        epilog=examples(
+            "ualpr runtime",
+            "ualpr runtime --device cuda --methods standard ensemble:10 dropout:5 --json t.json",
+            "ualpr runtime --device cpu --threads 2 --queries 20 --rounds 3"),
     )
     p.add_argument("--methods", nargs="+", type=_row, metavar="NAME[:SIZE]",
                    help="rows to time (default: standard ppe stun dropout:5 ensemble:5)")
     p.add_argument("--model", type=_model, default="minkloc3d",
-                   help="base network (default: minkloc3d)")
-    p.add_argument("--database-size", type=count, default=1000)
+                   help="base network")
+    p.add_argument("--database-size", type=count, default=1000,
+                   help="entries of the synthetic database each query is matched against")
     p.add_argument("--queries", type=count, default=50,
-                   help="queries per round and method (default: 50)")
+                   help="queries per round and method")
     p.add_argument("--rounds", type=count, default=5,
-                   help="interleaved rounds over the methods (default: 5)")
+                   help="interleaved rounds over the methods")
     p.add_argument("--points", type=count, default=4096, help="points per synthetic cloud")
     p.add_argument("--threads", type=count, default=None, help="torch intra-op threads")
     add_device_option(p, what="the networks, the database and the matching")

@@ -1,14 +1,23 @@
 """`ualpr train`: train a network on a benchmark folder's training tuples.
 
-Single process: `ualpr train --config configs/train/minkloc3d_smoke.yaml --data DIR --out RUN`.
-Several processes (DDP): `torchrun --nproc-per-node 2 -m ualpr train ...` (same arguments).
+Single process: `ualpr train --config minkloc3d_smoke --data DIR --out RUN` (a shipped config
+by name, or a YAML path). Several processes (DDP): `torchrun --nproc-per-node 2 -m ualpr train
+...` (same arguments).
 """
 
 from __future__ import annotations
 
 import argparse
 
-from ualpr.cli.options import add_device_option, index, seed
+from ualpr.cli.options import (
+    HelpFormatter,
+    add_device_option,
+    add_quiet_option,
+    config_file,
+    examples,
+    index,
+    seed,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -16,9 +25,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "train", help="train a place-recognition network",
         description="Train a network (config: configs/train/*.yaml) on DIR's training tuples. "
                     "Writes RUN_DIR/config.yaml, checkpoints/epoch_NNN.pt, metrics.csv, model.pt.",
+        formatter_class=HelpFormatter,
+        epilog=examples(
+            "ualpr train --config minkloc3d_smoke --data data/smoke --out runs/standard",
+            "ualpr train --method ensemble --config minkloc3d --data DIR --out runs/ensemble "
+            "--seed 1",
+            "ualpr train --method ppe --teacher runs/standard --data DIR --out runs/ppe",
+            "torchrun --nproc-per-node 2 -m ualpr train --config minkloc3d --data DIR --out RUN"),
     )
-    p.add_argument("--config", default=None,
-                   help="training config (YAML); required unless --method needs none (ppe, stun)")
+    p.add_argument("--config", type=config_file("train"), default=None, metavar="NAME|FILE",
+                   help="training config: a shipped one by name (e.g. minkloc3d, "
+                        "minkloc3d_smoke; found from any folder) or the path of a YAML file; "
+                        "required unless --method needs none (ppe, stun)")
     p.add_argument("--data", required=True, metavar="DIR",
                    help="benchmark folder holding training_queries_<name>.pickle")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder to write")
@@ -26,7 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_device_option(p, default=None, what="training and its networks")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in RUN_DIR from its last checkpoint")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_quiet_option(p, "progress bar")
     p.add_argument("--method", default=None, metavar="NAME|YAML",
                    help="train for an uncertainty method: a name (standard, ppe, stun, "
                         "dropout, ensemble, ...) or a configs/methods/*.yaml file")
@@ -58,14 +76,15 @@ def _run(args: argparse.Namespace) -> int:
             config=Path(args.config) if args.config else None,
             teacher=Path(args.teacher) if args.teacher else None, member=args.member,
             seed=args.seed, resume=args.resume, device=args.device,
-            progress=not args.no_progress)
+            progress=not args.quiet)
         for run in train_method(args.method, request):
             print(f"trained run: {run}")
         return 0
     if args.config is None:
-        raise ConfigError("--config is required (a training config, configs/train/*.yaml)")
+        raise ConfigError("--config is required (a training config: a shipped name or a YAML "
+                          "file, configs/train/*.yaml)")
     final = train_from_files(args.config, args.data, args.out, seed=args.seed,
                              device=args.device, resume=args.resume,
-                             progress=not args.no_progress)
+                             progress=not args.quiet)
     print(f"trained weights: {final}")
     return 0
