@@ -8,7 +8,9 @@ shipped configs live in the package (`ualpr/configs/<kind>/<name>.yaml`), so a c
 
 from __future__ import annotations
 
+import copy
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -109,3 +111,27 @@ def validate(model: type[Model], data: Any, source: str, **extra: Any) -> Model:
         more = f" (and {exc.error_count() - 1} more)" if exc.error_count() > 1 else ""
         raise ConfigError(f"{source}: {first_error(exc)}{more}") from None
 
+
+def apply_overrides(data: Any, overrides: Sequence[tuple[str, Any]], source: str) -> Any:
+    """A copy of a loaded YAML mapping with each `(dotted.key, value)` set (`--set`), so a run can
+    change a config without editing it. Missing mappings on the way are created: whether a key
+    exists is for the config's own validation to say, which names an unknown one."""
+    if not overrides:
+        return data
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping at the top level")
+    data = copy.deepcopy(data)
+    for key, value in overrides:
+        node = data
+        parts = key.split(".")
+        for i, part in enumerate(parts[:-1]):
+            child = node.setdefault(part, {})
+            if child is None:
+                child = node[part] = {}
+            if not isinstance(child, dict):
+                where = ".".join(parts[: i + 1])
+                raise ConfigError(f"{source}: --set {key}: {where!r} is not a mapping")
+            node = child
+        node[parts[-1]] = value
+    check_structure(data, source)
+    return data

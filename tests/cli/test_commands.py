@@ -1,6 +1,6 @@
 """One vocabulary across the sub-commands (issue 19): every `--help` shows the defaults and ends
 with examples, `-q/--quiet` wherever there is a progress bar (`--no-progress` kept as a hidden
-alias) and shipped configs by name from any folder.
+alias), shipped configs by name from any folder, and `ualpr benchmark --set / --data-root`.
 Nothing here trains or generates: configs are parsed and loaded only."""
 
 from __future__ import annotations
@@ -10,9 +10,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import yaml
 
 from ualpr.benchmark.config import load_benchmark_config
 from ualpr.cli import build_parser, main
+from ualpr.cli.benchmark import overrides_of
 from ualpr.configfile import SHIPPED_CONFIGS, shipped_config, shipped_names
 
 REPO = Path(__file__).resolve().parents[2]
@@ -120,7 +122,7 @@ def test_benchmark_config_by_name_from_another_folder(name: str, tmp_path: Path,
                                                       monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(tmp_path)
     args = build_parser().parse_args(["benchmark", "--config", name, "--out", "o"])
-    cfg = load_benchmark_config(args.config)
+    cfg = load_benchmark_config(args.config, overrides_of(args))
     assert cfg.name == name
     assert cfg.path(cfg.network).is_file() and cfg.path(cfg.data.worlds).is_file()
 
@@ -154,3 +156,65 @@ def test_an_unknown_config_name_lists_the_shipped_ones(tmp_path: Path,
                                    "--out", str(tmp_path / "r")])
     assert "minkloc3d_smoke" in err
 
+
+def test_paper_with_data_root_loads_without_editing_a_file(tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch
+                                                           ) -> None:
+    (tmp_path / "lpr").mkdir()
+    monkeypatch.chdir(tmp_path)
+    args = build_parser().parse_args(["benchmark", "--config", "paper", "--data-root", "lpr",
+                                      "--out", "o"])
+    cfg = load_benchmark_config(args.config, overrides_of(args))
+    assert cfg.name == "paper" and cfg.data.worlds is None
+    assert cfg.data.root == str(tmp_path / "lpr")  # relative to where the command runs
+
+
+class _Stop(Exception):
+    """Stops a benchmark right after it saved its config, before any work."""
+
+
+def test_set_changes_the_saved_config(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from ualpr.benchmark.runner import BenchmarkRunner
+
+    def stop(self: BenchmarkRunner) -> None:
+        raise _Stop
+
+    monkeypatch.setattr(BenchmarkRunner, "check_sets", stop)
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "out"
+    with pytest.raises(_Stop):
+        main(["benchmark", "--config", "smoke", "--out", str(out), "-q", "--device", "cpu",
+              "--set", "runtime.queries=7", "--set", "seed=3",
+              "--set", "methods.ppe.train.epochs=1", "--set", "intervals.level=0.9",
+              "--set", "description=edited"])
+    saved = yaml.safe_load((out / "benchmark_config.yaml").read_text())
+    assert saved["runtime"] == {"enabled": True, "database": 200, "queries": 7, "rounds": 1}
+    assert saved["seed"] == 3 and saved["methods"]["ppe"]["train"] == {"epochs": 1}
+    assert saved["intervals"]["level"] == 0.9 and saved["description"] == "edited"
+    assert saved["network"] == "../train/minkloc3d_smoke.yaml"  # the rest as in the file
+
+
+@pytest.mark.parametrize("setting, culprit", [
+    ("runtime.querys=5", "'runtime.querys'"),        # a typo in a nested key
+    ("bogus=1", "'bogus'"),                          # a top-level key the config lacks
+    ("runtime.queries=many", "runtime.queries"),     # a value of the wrong type
+    ("seed.x=1", "'seed' is not a mapping"),
+    ("base_dir=/x", "base_dir"),
+    ("runtime.queries", "KEY=VALUE"),                # no '='
+    ("=3", "KEY=VALUE"),
+    ("a..b=1", "KEY=VALUE"),
+    ("seed=[1", "not YAML"),
+])
+def test_a_bad_set_is_one_line_naming_it(setting: str, culprit: str, tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    err = _one_line_error(capsys, ["benchmark", "--config", "smoke", "--set", setting,
+                                   "--out", str(tmp_path / "out")])
+    assert culprit in err, err
+    assert not (tmp_path / "out").exists()  # refused before any work
+
+
+def test_a_missing_data_root_is_one_line(tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    err = _one_line_error(capsys, ["benchmark", "--config", "paper", "--data-root",
+                                   str(tmp_path / "none"), "--out", str(tmp_path / "out")])
+    assert "data.root" in err and str(tmp_path / "none") in err

@@ -7,12 +7,13 @@ errors naming the key or the file.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ualpr.configfile import read_yaml, validate
+from ualpr.configfile import apply_overrides, read_yaml, validate
 from ualpr.devices import DeviceSpec
 from ualpr.errors import ConfigError
 from ualpr.evaluation.bootstrap import BootstrapOptions
@@ -103,15 +104,23 @@ class BenchmarkConfig(_Strict):
         return p if p.is_absolute() else (self.base_dir / p).resolve()
 
 
-def load_benchmark_config(path: str | Path) -> BenchmarkConfig:
-    """Read and validate; check that every file it names exists and every method is known."""
+def load_benchmark_config(path: str | Path,
+                          overrides: Sequence[tuple[str, Any]] = ()) -> BenchmarkConfig:
+    """Read and validate; check that every file it names exists and every method is known.
+
+    `overrides` are `(dotted.key, value)` pairs set into the file's mapping before validation
+    (`ualpr benchmark --set`), so an unknown key is refused as one in the file would be; a
+    relative path they give is, like the file's, relative to the file."""
     from ualpr.methods import load_method_config, method_class, method_with_role
 
     path = Path(path)
-    raw = read_yaml(path, "benchmark config")
+    source = str(path)
+    if overrides:
+        source = f"{path} with --set {', '.join(key for key, _ in overrides)}"
+    raw = apply_overrides(read_yaml(path, "benchmark config"), overrides, source)
     if isinstance(raw, dict) and "base_dir" in raw:
-        raise ConfigError(f"{path}: unknown key 'base_dir'")
-    cfg = validate(BenchmarkConfig, raw, str(path), base_dir=path.resolve().parent)
+        raise ConfigError(f"{source}: unknown key 'base_dir'")
+    cfg = validate(BenchmarkConfig, raw, source, base_dir=path.resolve().parent)
 
     def must_exist(value: str, key: str) -> None:
         if not cfg.path(value).exists():

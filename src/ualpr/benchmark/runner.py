@@ -14,9 +14,10 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import yaml
 
@@ -379,13 +380,15 @@ def _share_run(link: Path, standard_run: Path) -> None:
 
 def run_benchmark(config_path: str | Path, out: str | Path, progress: bool = True,
                   log: Callable[[str], None] = print, seed: int | None = None,
-                  device: str | None = None) -> Path:
-    """Run the benchmark of `config_path` into `out`; `seed` and `device` (auto, cpu, cuda or
-    cuda:N) replace the config's."""
+                  device: str | None = None,
+                  overrides: Sequence[tuple[str, Any]] = ()) -> Path:
+    """Run the benchmark of `config_path` into `out`; `overrides` (`(dotted.key, value)`, as
+    `--set`) change the file's values before validation, then `seed` and `device` (auto, cpu,
+    cuda or cuda:N) replace the config's. OUT/benchmark_config.yaml holds the result."""
     from ualpr.benchmark.config import load_benchmark_config
     from ualpr.devices import check_device
 
-    cfg = load_benchmark_config(config_path)
+    cfg = load_benchmark_config(config_path, overrides)
     if seed is not None:
         cfg = cfg.model_copy(update={"seed": seed})
     if device is not None:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import os
+from typing import Any
 
 from ualpr.cli.options import (
     HelpFormatter,
@@ -10,6 +12,7 @@ from ualpr.cli.options import (
     add_quiet_option,
     config_file,
     examples,
+    key_value,
     seed,
 )
 
@@ -22,18 +25,37 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=HelpFormatter,
         epilog=examples(
             "ualpr benchmark --config demo --out runs/demo",
-            "ualpr benchmark --config smoke --out runs/smoke -q",
+            "ualpr benchmark --config smoke --set runtime.queries=5 --set seed=3 --out runs/s3",
+            "ualpr benchmark --config paper --data-root /data/lpr --out runs/paper",
             "ualpr benchmark --config my_benchmark.yaml --seed 1 --device cuda --out runs/s1"))
     p.add_argument("--config", type=config_file("benchmark"), default="demo", metavar="NAME|FILE",
                    help="a shipped benchmark config by name (demo, smoke, paper; found from any "
                         "folder) or the path of a YAML file")
     p.add_argument("--out", required=True, help="output folder (data, runs, results, report)")
+    p.add_argument("--set", dest="overrides", type=key_value, action="append", default=None,
+                   metavar="KEY=VALUE",
+                   help="change one value of the config without editing it: a dotted key and a "
+                        "YAML value, e.g. runtime.queries=50 (repeatable; saved in "
+                        "OUT/benchmark_config.yaml; relative paths are relative to the config "
+                        "file)")
+    p.add_argument("--data-root", metavar="DIR",
+                   help="an existing benchmark folder to use instead of the config's data "
+                        "(sets data.root, drops data.worlds)")
     p.add_argument("--seed", type=seed, default=None,
                    help="train with this seed instead of the config's (one --out per seed; "
                         "`ualpr combine` averages them)")
     add_device_option(p, default=None, what="training, evaluation and the run-time table")
     add_quiet_option(p)
     p.set_defaults(func=_run)
+
+
+def overrides_of(args: argparse.Namespace) -> list[tuple[str, Any]]:
+    """The config changes the command line asks for: `--data-root` (made absolute, since it is
+    typed relative to the working folder, not to the config file), then every `--set`."""
+    changes: list[tuple[str, Any]] = []
+    if args.data_root is not None:
+        changes += [("data.root", os.path.abspath(args.data_root)), ("data.worlds", None)]
+    return changes + list(args.overrides or [])
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -45,6 +67,6 @@ def _run(args: argparse.Namespace) -> int:
         resolve_device(args.device)  # device is, once the config is read)
     check_output_dir(args.out)
     report = run_benchmark(args.config, args.out, progress=not args.quiet, seed=args.seed,
-                           device=args.device)
+                           device=args.device, overrides=overrides_of(args))
     print(f"report: {report} (and {report.with_suffix('.html')})")
     return 0

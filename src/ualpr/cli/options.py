@@ -9,6 +9,7 @@ import argparse
 import math
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 
 class HelpFormatter(argparse.HelpFormatter):
@@ -58,6 +59,24 @@ def config_file(kind: str) -> Callable[[str], Path]:
             raise argparse.ArgumentTypeError(str(exc)) from None
 
     return convert
+
+
+def key_value(text: str) -> tuple[str, Any]:
+    """`KEY=VALUE` of `--set`: a dotted key into a config's mapping and a YAML value (`50`,
+    `cpu`, `1.0e-3`, `[a, b]`, `null`)."""
+    import yaml
+
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE with a dotted KEY, "
+                                         "e.g. runtime.queries=50")
+    try:
+        parsed = yaml.safe_load(value) if value.strip() else None
+    except (yaml.YAMLError, ValueError, TypeError, OverflowError, RecursionError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
+        raise argparse.ArgumentTypeError(f"{text!r}: the value is not YAML ({first})") from None
+    return key, parsed
 
 
 def _number(text: str, kind: type) -> float:
