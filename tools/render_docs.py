@@ -245,7 +245,8 @@ def demo_learned(doc: dict) -> str:
     by_set = cells["standard+learned"]
     ece = ", ".join(f"{name}{'†' if v['novel'] else ''} {_num(v.get('ece'))}"
                     for name, v in by_set.items())
-    return ("\n".join(lines) + "\n\nThe issue's goal on these averages: " + "; ".join(parts)
+    return ("\n".join(lines) + "\n\nThe goal (an ensemble's uncertainty at one network's "
+            "cost), on these averages: " + "; ".join(parts)
             + f". Expected calibration error of P(correct) = 1 - U (%, 15 equal-mass bins; "
             f"† novel): {ece}.")
 

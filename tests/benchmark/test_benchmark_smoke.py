@@ -3,6 +3,7 @@
 import csv
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -85,6 +86,16 @@ def test_killed_run_resumes_to_the_same_tables(finished, tmp_path):
                              timeout=1800, check=True)
     assert "[skip] train/smoke_town/standard" in resumed.stdout
     assert "[skip] generate" in resumed.stdout
+    # every step says which of how many it is, and the plan counted them all
+    positions = [tuple(map(int, m)) for m in re.findall(r"\(step (\d+) of (\d+),",
+                                                        resumed.stdout)]
+    total = positions[0][1]
+    assert [k for k, _ in positions] == list(range(1, total + 1))
+    assert {n for _, n in positions} == {total}
+    assert "about" in resumed.stdout  # an estimate of the time left once a step has run
+    log = (out / "benchmark.log").read_text()
+    assert "[run]  train/smoke_town/stun" in log and "report:" in log
+    assert "standard+learned" in resumed.stdout.split("trained on smoke_town")[-1]
     for name in DETERMINISTIC_TABLES:
         assert (out / "tables" / name).read_text() == (finished / "tables" / name).read_text()
 

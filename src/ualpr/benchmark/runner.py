@@ -64,8 +64,27 @@ class BenchmarkRunner:
         self.out = Path(out)
         self.log = log
         self.progress = progress
-        self.steps = StepStore(self.out)
+        self.steps = StepStore(self.out, total=self.planned_step_count())
         self.started = time.time()
+
+    def planned_step_count(self) -> int:
+        """How many steps `run` passes through (done or not), for "step k of N"."""
+        cfg = self.cfg
+        methods = len(cfg.methods)
+        ablation = 0
+        if self.reference is not None and cfg.ablation.ensemble_sizes:
+            from ualpr.methods import method_class
+
+            size = method_class(self.reference).size(*_method_config(cfg, self.reference))
+            ablation = sum(1 for m in cfg.ablation.ensemble_sizes if m <= size)
+        per_train = 2 * methods + ablation
+        arch = 0
+        if cfg.architectures is not None:
+            nets = len(cfg.architectures.networks)
+            trained = 1 + (self.reference is not None)
+            arch = len(cfg.architectures.train_on or cfg.train_on) * nets * 2 * trained
+        return ((cfg.data.worlds is not None) + len(cfg.train_on) * per_train + arch
+                + int(cfg.runtime.enabled))
 
     # ------------------------------------------------------------------ data
     @property
@@ -232,7 +251,8 @@ class BenchmarkRunner:
         def run() -> dict:
             m = method_class(method).from_runs(runs, options, device=self.device)
             evaluate_method_on_sets(m, sets, out, cache_dir=self.out / "cache",
-                                    bootstrap=self.cfg.intervals.options())
+                                    bootstrap=self.cfg.intervals.options(),
+                                    progress=self.progress)
             return {}
 
         self.steps.run(f"eval/{train_set}/{label}", inputs, run, self.log)
@@ -263,7 +283,8 @@ class BenchmarkRunner:
             measured = measure_runtime(rows, model=net.name, model_kwargs=net.kwargs,
                                        database_size=self.cfg.runtime.database,
                                        queries=self.cfg.runtime.queries,
-                                       rounds=self.cfg.runtime.rounds, device=self.device)
+                                       rounds=self.cfg.runtime.rounds, device=self.device,
+                                       progress=self.progress)
             table = [{"method": r.label, "name": r.method, "queries_per_s": r.queries_per_second,
                       "ms_per_query": r.ms_per_query, "ms_per_query_p25": r.ms_per_query_p25,
                       "ms_per_query_p75": r.ms_per_query_p75, "ms_embed": r.ms_embed,

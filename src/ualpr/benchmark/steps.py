@@ -44,11 +44,35 @@ class StepRecord:
     info: dict
 
 
-class StepStore:
-    """Markers of finished steps under `root/steps/`, one JSON file per step."""
+def _minutes(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.1f} min"
 
-    def __init__(self, root: Path) -> None:
+
+class StepStore:
+    """Markers of finished steps under `root/steps/`, one JSON file per step.
+
+    With `total` (the number of steps the run will pass through), every step's line says which
+    step of how many it is, the time since the run began and, once a step has run, an estimate
+    of the time left: the mean time of the steps run so far, times the steps to go (rough, and
+    said so: training steps take longer than evaluation steps).
+    """
+
+    def __init__(self, root: Path, total: int | None = None) -> None:
         self.root = Path(root) / "steps"
+        self.total = total
+        self.count = 0
+        self.started = time.perf_counter()
+        self.ran_seconds = 0.0
+        self.ran = 0
+
+    def _position(self) -> str:
+        elapsed = time.perf_counter() - self.started
+        text = f"step {self.count}" + (f" of {self.total}" if self.total else "")
+        text += f", {_minutes(elapsed)} elapsed"
+        if self.total and self.ran:
+            left = self.ran_seconds / self.ran * max(self.total - self.count + 1, 0)
+            text += f", about {_minutes(left)} left"
+        return f"({text})"
 
     def _marker(self, name: str) -> Path:
         return self.root / (name.replace("/", "__") + ".json")
@@ -72,13 +96,16 @@ class StepStore:
         """Run `fn` unless step `name` already finished with the same inputs."""
         key = self.key(inputs)
         rec = self.record(name)
+        self.count += 1
         if rec is not None and rec.key == key:
-            log(f"[skip] {name} (done, {rec.seconds:.1f} s)")
+            log(f"[skip] {name} (done, {rec.seconds:.1f} s) {self._position()}")
             return rec
-        log(f"[run]  {name}")
+        log(f"[run]  {name} {self._position()}")
         start = time.perf_counter()
         info = fn() or {}
         seconds = time.perf_counter() - start
+        self.ran_seconds += seconds
+        self.ran += 1
         write_text_atomic(self._marker(name), json.dumps(
             {"key": key, "code": code_hash(), "seconds": seconds, "inputs": inputs, "info": info},
             indent=2, default=str))

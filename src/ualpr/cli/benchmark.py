@@ -59,6 +59,10 @@ def overrides_of(args: argparse.Namespace) -> list[tuple[str, Any]]:
 
 
 def _run(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from ualpr.benchmark.console import headline, logged_console
     from ualpr.benchmark.runner import run_benchmark
     from ualpr.devices import resolve_device
     from ualpr.fileio import check_output_dir
@@ -66,7 +70,12 @@ def _run(args: argparse.Namespace) -> int:
     if args.device is not None:  # a missing GPU is refused before any work (the config's
         resolve_device(args.device)  # device is, once the config is read)
     check_output_dir(args.out)
-    report = run_benchmark(args.config, args.out, progress=not args.quiet, seed=args.seed,
-                           device=args.device, overrides=overrides_of(args))
-    print(f"report: {report} (and {report.with_suffix('.html')})")
+    with logged_console(Path(args.out) / "benchmark.log"):
+        report = run_benchmark(args.config, args.out, progress=not args.quiet, seed=args.seed,
+                               device=args.device, overrides=overrides_of(args))
+        results = Path(args.out) / "results.json"
+        if results.is_file():
+            print(headline(json.loads(results.read_text(encoding="utf-8"))))
+        print(f"report: {report} (and {report.with_suffix('.html')}); this console's log: "
+              f"{Path(args.out) / 'benchmark.log'}")
     return 0

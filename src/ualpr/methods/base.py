@@ -212,14 +212,17 @@ class Method(ABC):
 
     def embed_paths(
         self, root: str | Path, paths: Sequence[str], cache_dir: str | Path | None = None,
+        desc: str | None = None,
     ) -> Embeddings:
-        """Descriptors of the submaps `paths` under `root`, cached per member under `cache_dir`."""
+        """Descriptors of the submaps `paths` under `root`, cached per member under `cache_dir`
+        (`desc`: the name of a progress bar over the batches; None: no bar)."""
         from ualpr.methods.embedding import embed_paths
 
         self._networks()
         return embed_paths(
             self.members, root, paths, passes=self.passes, stochastic=self.stochastic,
             seed=self.seed, batch_size=self.batch_size, device=self.device, cache_dir=cache_dir,
+            desc=desc,
         )
 
     def _networks(self) -> None:

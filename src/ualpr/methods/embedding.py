@@ -349,8 +349,10 @@ def embed_paths(
     batch_size: int = 16,
     device: str | torch.device = "cpu",
     cache_dir: str | Path | None = None,
+    desc: str | None = None,
 ) -> Embeddings:
-    """Embeddings of the submaps `paths` under `root`; members found in the cache are not run."""
+    """Embeddings of the submaps `paths` under `root`; members found in the cache are not run.
+    With `desc`, a progress bar of that name counts the batches."""
     from ualpr.data.clouds import load_cloud
 
     fps = [module_fingerprint(m) for m in members]
@@ -370,7 +372,13 @@ def embed_paths(
                 yield torch.from_numpy(np.stack(chunk))
 
         keys = [int(fps[i][:12], 16) for i in todo]
-        fresh = _run_batches([members[i] for i in todo], batches(), passes, stochastic, seed,
+        stream: Any = batches()
+        if desc is not None:
+            from tqdm import tqdm
+
+            stream = tqdm(stream, total=-(-len(paths) // batch_size), leave=False,
+                          desc=f"{desc} ({len(todo)} network{'s' * (len(todo) > 1)})")
+        fresh = _run_batches([members[i] for i in todo], stream, passes, stochastic, seed,
                              torch.device(device), keys)
         for i, result in zip(todo, fresh):
             cached[i] = result

@@ -45,10 +45,13 @@ def load_method(spec: str | Path, runs: Sequence[str | Path], device: str = "cpu
 
 def evaluate_method(method: Method, s: EvaluationSet, *, cache_dir: str | Path | None = None,
                     protocol: ProtocolOptions = ProtocolOptions(),
-                    bootstrap: BootstrapOptions = BootstrapOptions()) -> Evaluation:
-    """Embed the set's submaps with the method and run the set's protocol with its matcher."""
+                    bootstrap: BootstrapOptions = BootstrapOptions(),
+                    progress: bool = False) -> Evaluation:
+    """Embed the set's submaps with the method and run the set's protocol with its matcher
+    (`progress`: a bar over the embedding, named by the method and the set)."""
     paths = s.paths()
-    embeddings = method.embed_paths(s.root, paths, cache_dir=cache_dir)
+    embeddings = method.embed_paths(s.root, paths, cache_dir=cache_dir,
+                                    desc=f"{method.name} embeds {s.name}" if progress else None)
     return evaluate(s, embeddings, paths, method.match, protocol, bootstrap,
                     exact_database=method.needs_exact_database,
                     error_probability=method.uncertainty_is_error_probability)
@@ -67,7 +70,8 @@ def _record(protocol: ProtocolOptions, bootstrap: BootstrapOptions,
 def evaluate_method_on_sets(
     method: Method, sets: Sequence[EvaluationSet], out: str | Path, *,
     cache_dir: str | Path | None = None, bootstrap: BootstrapOptions = BootstrapOptions(),
-    arguments: Mapping[str, Any] | None = None, show: Show | None = None, **protocol: Any,
+    arguments: Mapping[str, Any] | None = None, show: Show | None = None,
+    progress: bool = False, **protocol: Any,
 ) -> dict[str, dict[str, Any]]:
     """Evaluate a built method on each set; writes `out/<set>/{metrics.json, queries.csv,
     config.json}` and returns {set name: metrics}. `protocol`: the `ProtocolOptions` fields
@@ -80,7 +84,7 @@ def evaluate_method_on_sets(
     results = {}
     for s in sets:
         evaluation = evaluate_method(method, s, cache_dir=cache, protocol=options,
-                                     bootstrap=bootstrap)
+                                     bootstrap=bootstrap, progress=progress)
         results[s.name] = write_evaluation(out / s.name, evaluation, record)
         if show is not None:
             show(evaluation)

@@ -114,8 +114,8 @@ class LearnedError(Method):
         return self.base.embed(clouds)
 
     def embed_paths(self, root: str | Path, paths: Sequence[str],
-                    cache_dir: str | Path | None = None) -> Embeddings:
-        return self.base.embed_paths(root, paths, cache_dir=cache_dir)
+                    cache_dir: str | Path | None = None, desc: str | None = None) -> Embeddings:
+        return self.base.embed_paths(root, paths, cache_dir=cache_dir, desc=desc)
 
     def evidence(self, query: Embeddings, database: Embeddings,
                  k: int) -> tuple[Matches, torch.Tensor]:
@@ -187,7 +187,8 @@ class LearnedError(Method):
             fold_runs.extend(str(r) for r in runs)
             fold = cls(base_cls.from_runs(runs, cls.base_options, device=_device(request)), None,
                        top_k=opts.top_k, density_k=opts.density_k)
-            parts += fold_evidence(fold, training, held, opts.seed + f, name=f"fold_{f}")
+            parts += fold_evidence(fold, training, held, opts.seed + f, name=f"fold_{f}",
+                                   progress=request.progress)
         if opts.insession:
             session = _insession_set(request.data, training.name, opts.clock_hz)
             if session is not None:
@@ -195,7 +196,7 @@ class LearnedError(Method):
                                               device=_device(request)), None,
                            top_k=opts.top_k, density_k=opts.density_k)
                 parts.append(insession_evidence(base, session, opts.exclude_seconds,
-                                                opts.revisit_m))
+                                                opts.revisit_m, progress=request.progress))
         if not parts:
             raise UalprError(f"{cls.name}: no evidence to learn from (folds: 0 and no "
                              f"in-session sequence of {training.name!r} in {request.data})")
@@ -362,7 +363,8 @@ def held_out_set(training: TrainingSet, held: np.ndarray, name: str) -> CrossRun
 
 
 def fold_evidence(method: LearnedError, training: TrainingSet, held: np.ndarray, seed: int,
-                  name: str) -> list[tuple[str, np.ndarray, np.ndarray]]:
+                  name: str, progress: bool = False,
+                  ) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """Evidence of a fold's held-out strip: the cross-run protocol among its runs, and each
     query once against another run without the query's true places (always wrong)."""
     from ualpr.evaluation.protocols import evaluate_cross_run
@@ -371,7 +373,9 @@ def fold_evidence(method: LearnedError, training: TrainingSet, held: np.ndarray,
     if s.num_runs < 2:
         return []
     paths = s.paths()
-    emb = method.embed_paths(s.root, paths)
+    emb = method.embed_paths(s.root, paths,
+                             desc=f"{method.name} {name} embeds its held-out strip"
+                             if progress else None)
     recorder = EvidenceRecorder(method)
     table = evaluate_cross_run(s, emb, paths, matcher=recorder)
     out = [(f"{name}/cross_run", recorder.table_rows(table.uncertainty), ~table.correct)]
@@ -410,12 +414,14 @@ def _insession_set(data: str | Path, training_set: str, clock_hz: float) -> InSe
 
 
 def insession_evidence(method: LearnedError, s: InSessionSet, exclude_s: float,
-                       revisit_m: float) -> tuple[str, np.ndarray, np.ndarray]:
+                       revisit_m: float, progress: bool = False,
+                       ) -> tuple[str, np.ndarray, np.ndarray]:
     """Evidence of the in-session protocol on one sequence (no-match queries included)."""
     from ualpr.evaluation.protocols import evaluate_insession
 
     paths = s.paths()
-    emb = method.embed_paths(s.root, paths)
+    emb = method.embed_paths(s.root, paths,
+                             desc=f"{method.name} embeds {s.name}" if progress else None)
     recorder = EvidenceRecorder(method)
     table = evaluate_insession(s, emb, paths, matcher=recorder, exclude_s=exclude_s,
                                revisit_m=revisit_m, exact_database=True)

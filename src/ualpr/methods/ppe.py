@@ -340,7 +340,7 @@ def train_ppe(request: TrainRequest, opts: PPETrainOptions) -> None:
     seed = request.seed or 0
     torch.manual_seed(seed)
     descriptors = _frozen_descriptors(backbone, training.root, paths, out / "descriptor_cache",
-                                      ctx.device).to(ctx.device)
+                                      ctx.device, request.progress).to(ctx.device)
     dim = descriptors.shape[1]
     net = PPENetwork(backbone, PPEHead(dim, opts.hidden), opts.normalize).to(ctx.device)
     objective = PPEObjective(net, descriptors, positives, opts.batch_pairs, seed, ctx)
@@ -354,8 +354,10 @@ def train_ppe(request: TrainRequest, opts: PPETrainOptions) -> None:
 
 
 def _frozen_descriptors(backbone: nn.Module, root: Path, paths: Sequence[str], cache: Path,
-                   device: torch.device) -> torch.Tensor:
+                   device: torch.device, progress: bool = False) -> torch.Tensor:
     """Descriptors (N, L) of the training clouds from the frozen network, via the cache."""
     from ualpr.methods.embedding import embed_paths
 
-    return embed_paths([backbone], root, paths, device=device, cache_dir=cache).mean[0]
+    return embed_paths([backbone], root, paths, device=device, cache_dir=cache,
+                       desc="ppe: the teacher embeds the training clouds" if progress else None,
+                       ).mean[0]

@@ -81,7 +81,9 @@ def train_network(
     cfg = cfg.model_copy(update=update)
     out = Path(out)
     resume = bool(request.resume) and (out / CONFIG_NAME).is_file()
-    train(cfg, request.data, out, resume=resume, progress=request.progress)
+    # the progress bar names the run ("ensemble/member_2", "folds/fold_0"), not only the epoch
+    label = "/".join(out.resolve().parts[-2:])
+    train(cfg, request.data, out, resume=resume, progress=request.progress, label=label)
     return out
 
 

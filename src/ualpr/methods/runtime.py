@@ -134,10 +134,11 @@ def measure_runtime(
     warmup: int = 2,
     k: int = 25,
     device: str | torch.device = "cpu",
+    progress: bool = False,
 ) -> list[RuntimeRow]:
     """Median and interquartile range of the ms per query (embed + match, batch 1) for every
     row on `device` (a `ualpr.devices` spelling or a torch device), timed in interleaved
-    rounds."""
+    rounds (`progress`: a bar over the queries, outside the timed calls)."""
     from ualpr.devices import resolve_device
 
     dev = resolve_device(device)
@@ -174,11 +175,21 @@ def measure_runtime(
             for i in range(warmup):
                 one(label, clouds[i % len(clouds)])
         labels = list(methods)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=rounds * queries, leave=False,
+                       desc=f"run time of {len(labels)} methods on {dev}")
         for r in range(rounds):
             for i in range(queries):  # every method on the same query, in a rotating order
                 turn = (r * queries + i) % len(labels)
                 for label in labels[turn:] + labels[:turn]:
                     samples[label].append(one(label, clouds[i % len(clouds)]))
+                if bar is not None:
+                    bar.update()
+        if bar is not None:
+            bar.close()
     result = []
     for label, name, size, *_ in rows:
         s = samples[label]

@@ -88,7 +88,8 @@ class TrainConfig(_Strict):
     keep_checkpoints: int | None = Field(
         3, ge=1, description="keep the last N epoch checkpoints; None keeps all"
     )
-    tensorboard: bool = Field(True, description="also log to TensorBoard if it is installed")
+    tensorboard: bool = Field(False, description="also log to TensorBoard (needs the "
+                                                 "`tensorboard` package; refused without it)")
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)

@@ -147,8 +147,14 @@ class TripletObjective(Objective):
 
 
 def _tensorboard(run_dir: Path, enabled: bool) -> Any:
-    if not enabled or importlib.util.find_spec("tensorboard") is None:
+    """A TensorBoard writer when asked for; asked for without TensorBoard installed is an error,
+    not a log that silently never appears."""
+    if not enabled:
         return None
+    if importlib.util.find_spec("tensorboard") is None:
+        raise ConfigError(f"{run_dir}: the training config asks for `tensorboard: true`, but "
+                          "TensorBoard is not installed (pip install tensorboard), or set "
+                          "`tensorboard: false`")
     from torch.utils.tensorboard import SummaryWriter
 
     return SummaryWriter(str(run_dir / "tensorboard"))
@@ -215,12 +221,14 @@ def train(
     progress: bool = True,
     on_epoch_end: EpochCallback | None = None,
     model_factory: Callable[[], nn.Module] | None = None,
+    label: str = "",
 ) -> Path:
     """Train per `cfg` on the benchmark folder `data_dir`; returns the path of the final
     weights (`model.safetensors`).
 
     `on_epoch_end(epoch, stats)` runs after each epoch's checkpoint is written (an exception
     there stops training like a kill would). `model_factory` replaces `build_model` (tests).
+    `label` names the run in the progress bar (which ensemble member, which fold).
     """
     run_dir = Path(run_dir)
     prepare_cpu_math()
@@ -249,7 +257,8 @@ def train(
     writer = _tensorboard(run_dir, cfg.tensorboard) if ctx.is_main else None
     try:
         fit(objective, run_dir, schedule, seed=cfg.seed, resume=resuming, progress=progress,
-            keep_checkpoints=cfg.keep_checkpoints, on_epoch_end=on_epoch_end, writer=writer)
+            keep_checkpoints=cfg.keep_checkpoints, on_epoch_end=on_epoch_end, writer=writer,
+            desc=f"{label} epoch" if label else "epoch")
     finally:
         if writer is not None:
             writer.close()
