@@ -85,3 +85,25 @@ def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Co
         f"fuzz: {total} generated cases" + (f" (at least {minimum} required{short})"
                                             if minimum else "")
         + ": " + ", ".join(f"{k} {v}" for k, v in sorted(cases.items())))
+
+
+@pytest.fixture
+def kept_figures(monkeypatch):
+    """The matplotlib figures the code under test closes, kept open (and drawn) so a test can
+    look at their artists; closed for real afterwards."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    kept: list = []
+    close = plt.close
+
+    def keep(fig=None) -> None:
+        fig.canvas.draw()
+        kept.append(fig)
+
+    monkeypatch.setattr(plt, "close", keep)
+    yield kept
+    for fig in kept:
+        close(fig)

@@ -169,7 +169,8 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict)
 
 
 def _pareto(runner: BenchmarkRunner, cells: list[CellResult], runtime: list[dict]) -> list:
-    """AuROC and AuER (averaged over the test sets) against ms per query, per method."""
+    """AuROC and AuER (averaged over the test sets) against ms per query, per method, with the
+    Pareto front (higher AuROC, lower AuER)."""
     ms = {row.get("name", row["method"]): float(row["ms_per_query"]) for row in runtime}
     out = []
     for train_set in dict.fromkeys(c.train_env for c in cells):
@@ -184,7 +185,8 @@ def _pareto(runner: BenchmarkRunner, cells: list[CellResult], runtime: list[dict
             path = runner.out / "figures" / f"pareto_{key}_{train_set}.png"
             out.append((f"{label} (mean over test sets) vs cost per query, trained on {train_set}",
                         figures.pareto(points, path, metric=f"mean {label} (%)",
-                                       title=f"{label} vs cost (trained on {train_set})")))
+                                       title=f"{label} vs cost (trained on {train_set})",
+                                       higher_is_better=key == "auroc")))
     return out
 
 

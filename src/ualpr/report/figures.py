@@ -1,6 +1,8 @@
 """The report's figures (PNG). Each function takes plain arrays and writes one file.
 
-matplotlib runs on the Agg backend so figures render on machines without a screen.
+matplotlib runs on the Agg backend so figures render on machines without a screen. The look
+(Okabe-Ito colours, one style per method in every figure, legends outside the axes) comes from
+`ualpr.plotstyle`, shared with the route figure and the world previews.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ualpr import plotstyle  # noqa: E402
 from ualpr.fileio import atomic_path  # noqa: E402
 
 
@@ -25,26 +28,38 @@ def _save(fig: plt.Figure, path: Path) -> Path:
     return path
 
 
-def _grid(n: int, width: float = 4.0, height: float = 3.2) -> tuple[plt.Figure, np.ndarray]:
+def _grid(n: int, width: float = 4.0, height: float = 3.2) -> tuple[plt.Figure, list[plt.Axes]]:
     cols = min(n, 3)
     rows = (n + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(width * cols, height * rows), squeeze=False)
     for ax in axes.flat[n:]:
         ax.set_visible(False)
-    return fig, axes.flat
+    return fig, list(axes.flat)  # a list: the legend walks the panels again after drawing
+
+
+def _finish_grid(fig: plt.Figure, axes: Sequence[plt.Axes], title: str) -> None:
+    """The suptitle and one legend for every panel, to the right of the figure."""
+    fig.suptitle(title)
+    plotstyle.figure_legend(fig, axes)
 
 
 def recall_curves(curves: Mapping[str, Mapping[str, Sequence[float]]], path: Path,
                   title: str = "Recall@K") -> Path:
-    """`curves[test_set][method]` = Recall@1..K in percent."""
+    """`curves[test_set][method]` = Recall@1..K in percent.
+
+    Methods often tie (the training-free scores share Standard's network, so their Recall@K is
+    Standard's): each later curve is thinner and dashed, with hollow markers at other K, so a
+    tie shows as one line with several styles on it rather than the last method alone."""
     fig, axes = _grid(len(curves))
     for ax, (test_set, by_method) in zip(axes, curves.items()):
-        for method, values in by_method.items():
-            ax.plot(np.arange(1, len(values) + 1), values, marker=".", label=method)
-        ax.set(title=test_set, xlabel="K", ylabel="Recall@K (%)", ylim=(0, 100.5))
+        for rank, (method, values) in enumerate(by_method.items()):
+            k = np.arange(1, len(values) + 1)
+            every = (rank % 4, 4) if len(values) > 12 else None
+            ax.plot(k, values, label=method, markevery=every,
+                    **plotstyle.method_style(method).line(rank))
+        ax.set(title=test_set, xlabel="K (candidates)", ylabel="Recall@K (%)", ylim=(0, 100.5))
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize="small")
-    fig.suptitle(title)
+    _finish_grid(fig, axes, title)
     return _save(fig, path)
 
 
@@ -53,36 +68,72 @@ def precision_recall_curves(
     title: str = "Precision-recall of accepted predictions",
 ) -> Path:
     """`data[test_set][method]` = (correct, uncertainty). Accepting the least uncertain first:
-    recall = accepted correct / all correct, precision = correct among accepted."""
+    recall = accepted correct / all correct, precision = correct among accepted; both in %."""
     fig, axes = _grid(len(data))
     for ax, (test_set, by_method) in zip(axes, data.items()):
-        for method, (correct, uncertainty) in by_method.items():
+        for rank, (method, (correct, uncertainty)) in enumerate(by_method.items()):
             order = np.argsort(uncertainty, kind="stable")
             hits = np.cumsum(np.asarray(correct, bool)[order])
             total = max(int(hits[-1]) if len(hits) else 0, 1)
             precision = hits / np.arange(1, len(hits) + 1)
-            ax.plot(hits / total, 100 * precision, label=method)
-        ax.set(title=test_set, xlabel="recall of correct predictions", ylabel="precision (%)",
-               ylim=(0, 100.5))
+            style = plotstyle.method_style(method).line(rank)
+            ax.plot(100 * hits / total, 100 * precision, label=method,
+                    markevery=[min(len(hits) // 2 + rank * len(hits) // 50, len(hits) - 1)]
+                    if len(hits) else None,
+                    **style)
+        ax.set(title=test_set, xlabel="recall of correct predictions (%)",
+               ylabel="precision (%)", xlim=(0, 100.5), ylim=(0, 100.5))
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize="small")
-    fig.suptitle(title)
+    _finish_grid(fig, axes, title)
     return _save(fig, path)
+
+
+def oracle_error(error_rate: float, rejection: np.ndarray) -> np.ndarray:
+    """Error among kept when the errors are rejected first, the best any uncertainty can do;
+    both fractions of 1. Rejecting r keeps (e - r) errors among (1 - r) until r = e, then none."""
+    r = np.asarray(rejection, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(r < error_rate, (error_rate - r) / (1 - r), 0.0)
 
 
 def error_rejection_curves(
     data: Mapping[str, Mapping[str, tuple[np.ndarray, np.ndarray]]], path: Path,
     title: str = "Error vs rejection",
 ) -> Path:
-    """`data[test_set][method]` = (rejection fractions, error rates in percent)."""
+    """`data[test_set][method]` = (rejection fractions, error rates in percent).
+
+    Each panel has two references in thin grey: the oracle (the errors rejected first, zero
+    error once the rejected share reaches the error rate) and random rejection (the error rate,
+    flat). They come from the first method's error at no rejection; when the methods' error
+    rates differ (different networks) the labels say whose."""
     fig, axes = _grid(len(data))
+    grid = np.linspace(0, 1, 201)
     for ax, (test_set, by_method) in zip(axes, data.items()):
-        for method, (rejection, error) in by_method.items():
-            ax.plot(100 * np.asarray(rejection), error, label=method)
-        ax.set(title=test_set, xlabel="rejected (%)", ylabel="error among kept (%)")
+        first: tuple[str, float] | None = None
+        rates = []
+        for rank, (method, (rejection, error)) in enumerate(by_method.items()):
+            rejection, error = np.asarray(rejection, float), np.asarray(error, float)
+            ax.plot(100 * rejection, error, label=method,
+                    markevery=[(len(error) * (rank + 1)) // (len(by_method) + 1)]
+                    if len(error) else None,
+                    **plotstyle.method_style(method).line(rank))
+            if len(error) and np.isfinite(error[0]):
+                rates.append(float(error[0]))
+                first = first or (method, float(error[0]))
+        if first is not None:
+            method, rate = first
+            whose = "" if np.allclose(rates, rate) else f" ({method})"
+            r = np.union1d(grid, [rate / 100])
+            ref = {"color": plotstyle.REFERENCE, "linewidth": 0.8, "zorder": 1}
+            ax.plot(100 * r, 100 * oracle_error(rate / 100, r), linestyle=":",
+                    label=f"oracle: errors rejected first{whose}", **ref)
+            ax.plot([0, 100], [rate, rate], linestyle="--",
+                    label=f"random rejection{whose}", **ref)
+        ax.set(title=test_set, xlabel="rejected (%)", ylabel="error among kept (%)",
+               xlim=(0, 100))
+        ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize="small")
-    fig.suptitle(title)
+    _finish_grid(fig, axes, title)
     return _save(fig, path)
 
 
@@ -92,15 +143,15 @@ def ensemble_size_ablation(
 ) -> Path:
     """`gains[metric][test_set]` = gain over Standard for each ensemble size in `sizes`."""
     fig, axes = _grid(len(gains), width=5.0)
+    styles = plotstyle.category_styles(ts for by_set in gains.values() for ts in by_set)
     for ax, (metric, by_set) in zip(axes, gains.items()):
-        for test_set, values in by_set.items():
-            ax.plot(sizes, values, marker="o", label=test_set)
-        ax.axhline(0, color="k", lw=0.8)
+        for rank, (test_set, values) in enumerate(by_set.items()):
+            ax.plot(sizes, values, label=test_set, **styles[test_set].line(rank))
+        ax.axhline(0, color=plotstyle.REFERENCE, lw=0.8)
         ax.set(title=metric, xlabel="ensemble members M", ylabel=f"Δ {metric} (points)")
         ax.set_xticks(list(sizes))
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize="small")
-    fig.suptitle(title)
+    _finish_grid(fig, axes, title)
     return _save(fig, path)
 
 
@@ -112,7 +163,8 @@ def rejection_map(
     """The route coloured by outcome when the most uncertain `reject_fraction` is rejected.
 
     positions (N, 2) northing/easting of every scan; the other arrays cover the queries only,
-    in the order of `np.flatnonzero(is_query)`.
+    in the order of `np.flatnonzero(is_query)`. Plotted in metres from the first scan, as the
+    deployment's route figure is: UTM northings (5.7e6 m) would need a '+5.735e6' axis offset.
     """
     q = np.flatnonzero(is_query)
     n_reject = int(round(reject_fraction * len(q)))
@@ -120,20 +172,24 @@ def rejection_map(
     rejected = np.zeros(len(q), bool)
     rejected[order[:n_reject]] = True
     correct = np.asarray(correct, bool)
+    positions = np.asarray(positions, float)
+    rel = positions - (positions[0] if len(positions) else 0.0)
     fig, ax = plt.subplots(figsize=(6, 6))
-    ax.plot(positions[:, 1], positions[:, 0], color="0.8", lw=1, zorder=1, label="route")
+    ax.plot(rel[:, 1], rel[:, 0], color=plotstyle.REFERENCE, lw=1, zorder=1, label="route")
     groups = (
-        ("correct", ~rejected & correct, "tab:green"),
-        ("incorrect (accepted)", ~rejected & ~correct, "tab:red"),
-        ("rejected", rejected, "tab:gray"),
+        ("correct", ~rejected & correct, plotstyle.OUTCOME["right"], "o", 10),
+        ("incorrect (accepted)", ~rejected & ~correct, plotstyle.OUTCOME["wrong"], "X", 30),
+        ("rejected", rejected, plotstyle.OUTCOME["rejected"], ".", 8),
     )
-    for label, mask, color in groups:
-        pts = positions[q[mask]]
-        ax.scatter(pts[:, 1], pts[:, 0], s=8, color=color, label=f"{label} ({mask.sum()})",
-                   zorder=2)
+    for label, mask, color, marker, size in groups:
+        pts = rel[q[mask]]
+        ax.scatter(pts[:, 1], pts[:, 0], s=size, color=color, marker=marker,
+                   label=f"{label} ({mask.sum()})", zorder=2)
     ax.set(title=f"{title}: {int(100 * reject_fraction)}% most uncertain rejected",
-           xlabel="easting (m)", ylabel="northing (m)", aspect="equal")
-    ax.legend(fontsize="small", loc="best")
+           xlabel="east of the first scan (m)", ylabel="north of the first scan (m)",
+           aspect="equal")
+    plotstyle.plain_axes(ax)
+    plotstyle.legend_right(ax)
     return _save(fig, path)
 
 
@@ -143,6 +199,8 @@ def architecture_ablation(
 ) -> Path:
     """The paper's Figure 4. `gains[metric][network][test_set]` = Ensembles minus Standard."""
     fig, axes = _grid(len(gains), width=6.0)
+    styles = plotstyle.category_styles(n for by_network in gains.values() for n in by_network)
+    hatches = ("", "//", "..", "xx", "\\\\", "oo", "--")
     for ax, (metric, by_network) in zip(axes, gains.items()):
         networks = list(by_network)
         test_sets = list(dict.fromkeys(ts for v in by_network.values() for ts in v))
@@ -150,23 +208,93 @@ def architecture_ablation(
         x = np.arange(len(test_sets))
         for i, network in enumerate(networks):
             values = [by_network[network].get(ts, np.nan) for ts in test_sets]
-            ax.bar(x + (i - (len(networks) - 1) / 2) * width, values, width, label=network)
+            ax.bar(x + (i - (len(networks) - 1) / 2) * width, values, width, label=network,
+                   color=styles[network].color, hatch=hatches[i % len(hatches)],
+                   edgecolor="white", linewidth=0.5)
         ax.axhline(0, color="k", lw=0.8)
         ax.set_xticks(x, test_sets, rotation=30, ha="right")
         ax.set(title=metric, ylabel=f"Δ {metric} (points)")
         ax.grid(alpha=0.3, axis="y")
-    axes[0].legend(fontsize="small")
-    fig.suptitle(title)
+    _finish_grid(fig, axes, title)
     return _save(fig, path)
+
+
+def pareto_front(points: Mapping[str, tuple[float, float]],
+                 higher_is_better: bool = True) -> list[str]:
+    """The non-dominated methods, cheapest first: no other method is at most as costly and at
+    least as good with one of the two strictly. Non-finite points are left out."""
+    sign = 1.0 if higher_is_better else -1.0
+    pts = {m: (float(c), sign * float(v)) for m, (c, v) in points.items()
+           if np.isfinite(c) and np.isfinite(v)}
+    front = [m for m, (c, v) in pts.items()
+             if not any(c2 <= c and v2 >= v and (c2 < c or v2 > v) for c2, v2 in pts.values())]
+    return sorted(front, key=lambda m: (pts[m][0], -pts[m][1]))
+
+
+def spread_labels(y: Sequence[float], gap: float, low: float = 0.0,
+                  high: float = 1.0) -> np.ndarray:
+    """Label heights near `y` at least `gap` apart and within [low, high] (where they fit):
+    sorted by y, each pushed up past the one below, then the stack pushed down from the top."""
+    y = np.asarray(y, float)
+    order = np.argsort(y, kind="stable")
+    out = np.empty_like(y)
+    prev = -np.inf
+    for i in order:
+        out[i] = max(y[i], prev + gap, low)
+        prev = out[i]
+    ceiling = high
+    for i in order[::-1]:
+        out[i] = min(out[i], ceiling)
+        ceiling = out[i] - gap
+    return out
 
 
 def pareto(points: Mapping[str, tuple[float, float]], path: Path, metric: str = "AuROC",
-           title: str = "Uncertainty quality vs cost") -> Path:
-    """`points[method]` = (ms per query, metric)."""
-    fig, ax = plt.subplots(figsize=(5, 4))
-    for method, (ms, value) in points.items():
-        ax.scatter([ms], [value])
-        ax.annotate(method, (ms, value), textcoords="offset points", xytext=(4, 4))
+           title: str = "Uncertainty quality vs cost", higher_is_better: bool = True) -> Path:
+    """`points[method]` = (ms per query, metric). The Pareto front (the methods no other beats
+    at no more cost) is a step line; labels are stacked so they never overlap, each joined to
+    its point by a thin leader line."""
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    shown = {m: (float(c), float(v)) for m, (c, v) in points.items()
+             if np.isfinite(c) and np.isfinite(v)}
+    for method, (ms, value) in shown.items():
+        style = plotstyle.method_style(method)
+        ax.scatter([ms], [value], color=style.color, marker=style.marker, s=40, zorder=3)
+    front = pareto_front(shown, higher_is_better)
+    if front:
+        ax.plot([shown[m][0] for m in front], [shown[m][1] for m in front],
+                drawstyle="steps-post", color=plotstyle.REFERENCE, lw=1.2, zorder=2,
+                label=f"Pareto front ({'higher' if higher_is_better else 'lower'} is better, "
+                      "at no more cost)")
     ax.set(title=title, xlabel="ms per query (batch 1)", ylabel=metric)
     ax.grid(alpha=0.3)
+    if shown:
+        xs = np.array([c for c, _ in shown.values()])
+        ys = np.array([v for _, v in shown.values()])
+        xspan = max(np.ptp(xs), 1e-9 + abs(xs.max()) * 0.1)
+        yspan = max(np.ptp(ys), 1e-9 + abs(ys.max()) * 0.1)
+        # room on the right for the labels, and above / below for the stack
+        ax.set_xlim(xs.min() - 0.05 * xspan, xs.max() + 0.45 * xspan)
+        ax.set_ylim(ys.min() - 0.1 * yspan, ys.max() + 0.1 * yspan)
+    if front:
+        plotstyle.legend_right(ax, loc="upper center", bbox_to_anchor=(0.5, -0.15))
+    if shown:
+        fig.tight_layout()  # the final size of the axes, which the label spacing depends on
+        _place_labels(fig, ax, shown)
     return _save(fig, path)
+
+
+def _place_labels(fig: plt.Figure, ax: plt.Axes,
+                  shown: Mapping[str, tuple[float, float]]) -> None:
+    """Each method's name right of its point, at heights `spread_labels` keeps one line apart."""
+    to_axes = ax.transData + ax.transAxes.inverted()
+    pos = to_axes.transform(np.array(list(shown.values())))
+    height_pt = ax.get_window_extent().height * 72 / fig.dpi
+    gap = 1.5 * 8 / max(height_pt, 1.0)  # one 8-point line and a little air
+    y = spread_labels(pos[:, 1], gap, low=gap / 2, high=1 - gap / 2)
+    for (method, (ms, value)), (x, _), yl in zip(shown.items(), pos, y):
+        moved = abs(yl - to_axes.transform([(ms, value)])[0, 1]) > gap / 4
+        ax.annotate(method, (ms, value), xytext=(x + 0.025, yl), textcoords="axes fraction",
+                    fontsize=8, va="center", ha="left", annotation_clip=False,
+                    arrowprops={"arrowstyle": "-", "color": "0.5", "lw": 0.5,
+                                "shrinkA": 0, "shrinkB": 3} if moved else None)
