@@ -67,6 +67,15 @@ def test_report_tables_and_figures_hold_finite_numbers(finished):
     assert html.count("data:image/png;base64,") >= 6
 
 
+def test_the_html_report_renders_in_a_real_browser(finished, tmp_path):
+    """Every figure decodes and no table is wider than the page without its scroll wrapper."""
+    from browser_probe import probe
+
+    seen = probe(finished / "report.html", tmp_path)
+    assert seen["images"] >= 6 and seen["broken"] == []
+    assert seen["tables"] >= 5 and seen["overflowing"] == []
+
+
 def test_killed_run_resumes_to_the_same_tables(finished, tmp_path):
     out = tmp_path / "killed"
     proc = subprocess.Popen(_command(out), env=_env(), stdout=subprocess.PIPE, text=True,
