@@ -20,8 +20,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         epilog=examples(
             "for s in 0 1 2; do ualpr benchmark --config demo --seed $s --out runs/demo_s$s; done",
             "ualpr combine runs/demo_s0 runs/demo_s1 runs/demo_s2 --out runs/demo_seeds"))
-    p.add_argument("runs", nargs="+", metavar="OUT", help="benchmark output folders")
-    p.add_argument("--out", required=True, help="folder for the combined tables")
+    p.add_argument("runs", nargs="+", metavar="RUN_OUT",
+                   help="benchmark output folders (one per seed)")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the combined tables")
     p.set_defaults(func=_run)
 
 

@@ -151,6 +151,9 @@ class Method(ABC):
     # The uncertainty reads more than the top-1 (the top-K, the second place): the in-session
     # protocol must match each query against exactly its own database.
     needs_exact_database: ClassVar[bool] = False
+    # Whether `from_runs` needs trained run folders (a handcrafted descriptor needs none, so
+    # `ualpr evaluate --method NAME` works without `--runs`).
+    needs_runs: ClassVar[bool] = True
     # The uncertainty is P(top-1 wrong) (a learned error model): its calibration is reported
     # (`ece` in metrics.json) and a localizer reads P(correct) = 1 - U off it.
     uncertainty_is_error_probability: ClassVar[bool] = False

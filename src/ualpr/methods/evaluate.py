@@ -36,9 +36,9 @@ def load_method(spec: str | Path, runs: Sequence[str | Path], device: str = "cpu
                 options: Mapping[str, Any] | None = None) -> Method:
     """Method `spec` (a name or a method YAML, whose `options:` `options` override) built from
     its run folders."""
-    if not runs:
-        raise UalprError("--method needs --runs RUN_DIR... (what `ualpr train --method` wrote)")
     config = load_method_config(spec)
+    if not runs and config.cls.needs_runs:
+        raise UalprError("--method needs --runs RUN_DIR... (what `ualpr train --method` wrote)")
     return config.cls.from_runs([Path(r) for r in runs], {**config.options, **(options or {})},
                                 device=device)
 
