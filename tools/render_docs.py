@@ -33,7 +33,7 @@ DISPLAY = {
     "packed": "Packed ×4 (1.5× wide)", "standard+spread": "Standard + spread",
     "standard+margin": "Standard + margin", "standard+ratio": "Standard + ratio",
     "standard+zscore": "Standard + z-score", "standard+learned": "Standard + learned",
-    "ensemble+learned": "Ensemble ×5 + learned",
+    "ensemble+learned": "Ensemble ×5 + learned", "scancontext": "Scan Context",
 }
 ABLATION = REPO / "docs" / "results" / "learned_ablation.json"
 PAPER = ("standard", "ppe", "stun", "dropout", "ensemble")
@@ -211,6 +211,27 @@ def demo_loops(doc: dict) -> str:
     return "; ".join(loops) + "."
 
 
+def demo_directions(doc: dict) -> str:
+    """The in-session revisits split by direction: R@1 and native AuROC of those driven the
+    same way and of those driven in reverse, per loop and method."""
+    train = _train(doc)
+    cells = doc["cells"][train]
+    loops = [s for s, v in doc["sets"].items() if v.get("protocol") == "in-session"
+             and any("num_reverse" in cells[m].get(s, {}) for m in cells)]
+    if not loops:
+        return "(no in-session set carries headings)"
+    first = next(m for m in cells if "num_reverse" in cells[m].get(loops[0], {}))
+    head = [f"{s} ({cells[first][s]['num_same_direction']} same / "
+            f"{cells[first][s]['num_reverse']} reverse)" for s in loops]
+    lines = ["| method | " + " | ".join(head) + " |", "|---|" + "---:|" * len(loops)]
+    for m, by_set in cells.items():
+        parts = [" / ".join(_num(by_set.get(s, {}).get(k)) for k in (
+            "recall@1_same_direction", "recall@1_reverse", "auroc_same_direction",
+            "auroc_reverse")) for s in loops]
+        lines.append(f"| {_name(m)} | " + " | ".join(parts) + " |")
+    return "\n".join(lines)
+
+
 def demo_learned(doc: dict) -> str:
     """standard+learned against Standard and Ensembles on the novel sets: AuROC, AuER, cost,
     the goal's verdict, and the calibration error per test set."""
@@ -266,7 +287,7 @@ def learned_ablation(doc: dict) -> str:
 
 BLOCKS: dict[str, Callable[[dict], str]] = {
     "demo-learned": demo_learned, "learned-ablation": learned_ablation,
-    "demo-loops": demo_loops, "demo-one-pass": demo_one_pass,
+    "demo-loops": demo_loops, "demo-one-pass": demo_one_pass, "demo-directions": demo_directions,
     "demo-table": demo_table, "demo-differences": demo_differences,
     "demo-verdict": demo_verdict, "demo-runtime": demo_runtime, "demo-time": demo_time,
 }

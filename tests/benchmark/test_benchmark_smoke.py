@@ -1,6 +1,7 @@
 """The smoke benchmark end to end, and a run killed part-way that resumes to the same tables."""
 
 import csv
+import json
 import math
 import os
 import re
@@ -15,7 +16,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 CONFIG = REPO / "configs" / "benchmark" / "smoke.yaml"
 METHODS = ("standard", "ppe", "stun", "dropout", "ensemble", "distilled", "standard+spread",
-           "standard+margin", "standard+ratio", "standard+zscore", "standard+learned")
+           "standard+margin", "standard+ratio", "standard+zscore", "standard+learned",
+           "scancontext")
 TEST_SETS = ("smoke_town", "smoke_river", "smoke_town_01")
 # Everything but the run-time table, whose figures are measurements.
 DETERMINISTIC_TABLES = ("table1_native.csv", "table1_similarity.csv", "table2_error_types.csv",
@@ -127,3 +129,46 @@ def test_a_second_seed_combines_with_the_first(finished, tmp_path):
         assert float(r["smoke_river AuROC_std"]) == pytest.approx(abs(a - b) / math.sqrt(2),
                                                                   abs=1e-3)
     assert "± " in (combined / "summary.md").read_text()
+
+
+REAL = REPO.parent / "shared" / "real" / "hku_pair"
+
+
+@pytest.mark.skipif(not REAL.is_dir(), reason=f"the real development recordings are not at {REAL}")
+def test_real_recordings_as_test_sets_beside_generated_ones(finished, tmp_path):
+    """Real lidar recordings (`ualpr prepare kitti`, in-session with their own 30 s window)
+    join the smoke benchmark's test sets in one report; the trained networks are reused.
+    Runs last in this module: it adds sets to the shared run."""
+    real = tmp_path / "real"
+    prepare = [sys.executable, "-m", "ualpr", "prepare", "kitti", "--out", str(real),
+               "--spacing-m", "0", "-q"]
+    for name in ("HKU_1", "HKU_2"):
+        subprocess.run(prepare + ["--input", str(REAL / name), "--name", name,
+                                  "--exclude-seconds", "30"], check=True, env=_env(), timeout=600)
+    subprocess.run(prepare + ["--input", str(REAL / "HKU_1"), str(REAL / "HKU_2"), "--transform",
+                              "-", str(REAL / "T_HKU1world_from_HKU2world.txt"), "--protocol",
+                              "cross-run", "--positive-m", "5", "--name", "HKU_cross"],
+                   check=True, env=_env(), timeout=600)
+    sets = "[" + ", ".join(TEST_SETS) + ", HKU_1, HKU_2, HKU_cross]"
+    protocols = "{HKU_1: {exclude_seconds: 30}, HKU_2: {exclude_seconds: 30}}"
+    done = subprocess.run(_command(finished) + [
+        "--extra-data", str(real), "--set", f"test_on={sets}",
+        "--set", f"protocols={protocols}"], env=_env(), timeout=1800,
+        capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "train/" not in " ".join(re.findall(r"\[run\]\s+(\S+)", done.stdout))  # reused
+    rows = _rows(finished / "tables" / "table1_native.csv")
+    assert [r["method"] for r in rows] == list(METHODS)
+    for row in rows:
+        for name in ("HKU_1", "HKU_2", "HKU_cross"):
+            assert math.isfinite(float(row[f"{name} R@1"])), (row["method"], name)
+    config = json.loads((finished / "results" / "smoke_town" / "standard" / "HKU_1"
+                         / "config.json").read_text())
+    assert config["exclude_seconds"] == 30.0
+    results = json.loads((finished / "results.json").read_text())
+    cell = results["cells"]["smoke_town"]["scancontext"]["HKU_1"]
+    assert cell["novel"] and cell["num_queries"] > 150
+    assert cell["num_same_direction"] + cell["num_reverse"] > 150  # revisits with headings
+    directions = _rows(finished / "tables" / "directions.csv")
+    assert [r["method"] for r in directions] == list(METHODS)
+    assert math.isfinite(float(directions[0]["HKU_1 same R@1"]))

@@ -25,7 +25,7 @@ from ualpr.data.formats import (
     write_locations_csv,
     write_training_pickle,
 )
-from ualpr.data.safe_pickle import safe_load
+from ualpr.data.safe_pickle import safe_dump, safe_load
 from ualpr.data.sets import Submap, load_cross_run_set, load_insession_set
 from ualpr.errors import DataFormatError
 
@@ -215,3 +215,18 @@ def test_fixture_insession_tt_and_revisit_reproduced(fixtures_dir, tmp_path):
     twin = write_insession_set(build_insession_set("DCC_03", tiny, dcc_like_scans()),
                                tmp_path / "twin")
     assert twin.read_bytes() == fixture.read_bytes()
+
+
+def test_insession_pickle_carries_headings_as_an_extra_key(tmp_path):
+    """Headings travel as `yaw`, a key the released code never reads; scans without one are
+    written exactly as before (the fixture test above), and a bad one is refused by name."""
+    scans = [Submap(f"S/{i}.npy", float(i), 0.0, float(10 * i), 0.1 * i - 1) for i in range(12)]
+    path = write_insession_set(build_insession_set("S", tmp_path, scans), tmp_path)
+    raw = safe_load(path)
+    assert set(raw[3]) == {"query", "northing", "easting", "timestamp", "tt", "revisit", "yaw"}
+    back = load_insession_set(path, require_files=False)
+    assert [e.yaw for e in back.scans] == pytest.approx([e.yaw for e in scans])
+    raw[3]["yaw"] = float("nan")
+    safe_dump(raw, path)
+    with pytest.raises(DataFormatError, match=r"scan 3: 'yaw' must be a finite heading"):
+        load_insession_set(path, require_files=False)

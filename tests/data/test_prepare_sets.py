@@ -223,3 +223,35 @@ def test_in_session_needs_one_recording_and_cross_run_two(small_generic, tmp_pat
     with pytest.raises(UalprError, match="cross-run needs two or more"):
         prepare("generic", [folder], tmp_path / "o",
                 PrepareOptions(protocol="cross-run"), progress=False)
+
+
+def test_cross_run_recordings_in_separate_frames_meet_through_a_transform(tmp_path):
+    """Two drives of one loop whose poses come from separate SLAM runs (the second's world is
+    the first's moved by 500 m and turned 90 degrees): with `transforms` mapping the second
+    into the first's frame the set has the positives of one frame; without, none."""
+    turn = np.array([[0.0, -1.0, 0.0, 500.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0],
+                     [0.0, 0.0, 0.0, 1.0]])
+    common = DriveConfig(radius_m=25.0, laps=1.0, step_m=4.0)
+    for r, cfg in enumerate((common, DriveConfig(radius_m=25.0, laps=1.0, step_m=4.0,
+                                                 start_angle=1.0, start_time_s=100.0))):
+        drive = simulate_drive(cfg, LIDAR, seed=r)
+        if r == 1:  # its poses in a world frame of its own: turn^-1 of the common one
+            drive = ((t, np.linalg.inv(turn) @ pose, pts) for t, pose, pts in drive)
+        write_generic(tmp_path / "raw", f"run{r}", drive)
+    (tmp_path / "T.txt").write_text("# run1's world -> run0's\n"
+                                    + "\n".join(" ".join(map(str, row)) for row in turn))
+    opts = PrepareOptions(protocol="cross-run", name="area", min_points=200, positive_m=5.0)
+    inputs = [tmp_path / "raw" / "run0", tmp_path / "raw" / "run1"]
+    apart = prepare("generic", inputs, tmp_path / "apart", opts, workers=1, progress=False)
+    assert apart.revisits == 0 and "no query has a submap" in apart.warnings[0]
+    joined = prepare("generic", inputs, tmp_path / "joined", opts, workers=1, progress=False,
+                     transforms=[None, tmp_path / "T.txt"])
+    assert joined.revisits == joined.queries > 0
+    s = load_cross_run_set(tmp_path / "joined" / "area_evaluation_database.pickle",
+                           tmp_path / "joined" / "area_evaluation_query.pickle")
+    a = np.array([[e.northing, e.easting] for e in s.database[0]])
+    b = np.array([[e.northing, e.easting] for e in s.database[1]])
+    assert cdist(b, a).min(axis=1).max() < 5.0  # the same loop, in one frame
+    with pytest.raises(UalprError, match="one file \\(or '-'\\) per --input recording"):
+        prepare("generic", inputs, tmp_path / "bad", opts, workers=1, progress=False,
+                transforms=[None])

@@ -112,6 +112,25 @@ def test_insession_has_revisits_and_no_match_queries(small: Path) -> None:
     assert all(tup.rel_scan_filepath.startswith("t_oldtown_01/") for tup in t.tuples.values())
 
 
+def test_insession_scans_carry_their_headings(small: Path) -> None:
+    """Each scan's `yaw` is the heading of the pose it was rendered from, and the summary's
+    reverse count is the revisits whose nearest earlier scan heads more than 90 degrees away."""
+    from ualpr.data.sets import heading_changes, insession_database_sizes
+    from ualpr.data.synthetic.plan import plan_environment
+
+    cfg = parse_config(tiny_config())
+    plan = plan_environment(cfg, cfg.environments[0])
+    run = plan.test_sequences[0]
+    s = load_insession_set(small / "t_oldtown_02_evaluation_database.pickle")
+    np.testing.assert_allclose(s.yaws, [p.yaw for p in run.poses], atol=1e-12)
+    summary = json.loads((small / "benchmark.json").read_text())
+    entry = next(e for e in summary["sets"] if e["name"] == "t_oldtown_02")
+    sizes = insession_database_sizes(s.timestamps, entry["exclude_s"], "released")
+    h = heading_changes(s.positions, s.yaws, sizes, entry["revisit_m"])
+    assert entry["reverse_revisits"] == int((h > 90).sum())
+    assert np.isfinite(h).sum() == entry["revisits"]
+
+
 def test_deterministic_across_runs_and_worker_counts(tmp_path: Path) -> None:
     cfg = parse_config(tiny_config(insession=False, route=300.0, spacing=30.0))
     generate(cfg, tmp_path / "a", workers=1, progress=False)
@@ -290,3 +309,43 @@ def test_a_preview_killed_mid_save_leaves_no_png(tmp_path: Path, monkeypatch) ->
     with pytest.raises(KeyboardInterrupt):
         write_previews(plans, tmp_path)
     assert not [p.name for p in (tmp_path / "preview").iterdir()]
+
+
+def test_a_training_mix_pools_environments_without_crossing_them(tmp_path: Path) -> None:
+    """`training_mixes` writes one training set of several: every tuple of a part, renumbered,
+    its positives and non-negatives within its own part only; the recipe says what it mixes."""
+    from ualpr.data.recipe import recipe_of_training_data
+
+    raw = tiny_config()
+    raw["environments"][1]["sensor"] = "vlp16"
+    raw["training_mixes"] = {"mixed": ["t_oldtown", "t_riverside", "t_oldtown_insession"]}
+    out = tmp_path / "w"
+    generate(parse_config(raw), out, workers=1, progress=False)
+    parts = [load_training_set(out / f"training_queries_{p}.pickle").tuples
+             for p in raw["training_mixes"]["mixed"]]
+    mixed = load_training_set(out / "training_queries_mixed.pickle").tuples
+    assert len(mixed) == sum(map(len, parts))
+    offset = 0
+    for part in parts:
+        for i, t in part.items():
+            m = mixed[offset + i]
+            assert m.rel_scan_filepath == t.rel_scan_filepath
+            assert m.positives.tolist() == (t.positives + offset).tolist()
+            assert m.non_negatives.tolist() == (t.non_negatives + offset).tolist()
+            assert offset <= m.non_negatives.min() <= m.non_negatives.max() < offset + len(part)
+        offset += len(part)
+    recipe = recipe_of_training_data(out / "training_queries_mixed.pickle")
+    assert recipe.frame == "sensor" and "sensor-frame and map-aligned" in recipe.notes[0]
+    summary = json.loads((out / "benchmark.json").read_text())
+    sensors = {e["name"]: e["sensor"]["beams"] for e in summary["environments"]}
+    assert sensors == {"t_oldtown": 32, "t_riverside": 16}
+
+
+@pytest.mark.parametrize("mixes, message", [
+    ({"t_oldtown": ["t_riverside"]}, "'t_oldtown' must be a new name"),
+    ({"mix": ["t_riverside_insession"]}, r"unknown training set\(s\) 't_riverside_insession'"),
+    ({"mix": []}, r"training_mixes.mix: unknown training set\(s\) \(none given\)"),
+])
+def test_a_bad_training_mix_is_a_one_line_error(mixes, message) -> None:
+    with pytest.raises(ConfigError, match=message):
+        parse_config({**tiny_config(), "training_mixes": mixes})

@@ -312,3 +312,45 @@ def test_fast_path_chunking_is_invisible():
     tiny = _AllRunsCosine(emb, db_rows, 25, max_block=1).topk(q_rows)
     np.testing.assert_array_equal(whole[0], tiny[0])
     np.testing.assert_allclose(whole[1], tiny[1], atol=1e-6)
+
+
+def test_insession_heading_changes_and_direction_split_match_brute_force():
+    """Each revisit's heading change is to its nearest database scan within the radius, and the
+    summary's same-direction / reverse R@1 and AuROC are those of the revisits in each group."""
+    s, paths, emb = make_insession()
+    rng = np.random.default_rng(5)
+    s = InSessionSet(s.name, s.root, [Submap(e.path, e.northing, e.easting, e.timestamp,
+                                             float(rng.uniform(-np.pi, np.pi))) for e in s.scans])
+    table = evaluate_insession(s, emb, paths, numpy_matcher)
+    by_path = {e.path: e for e in s.scans}
+    want = []
+    for path, revisit in zip(table.query_path, table.has_true_match, strict=True):
+        q = by_path[path]
+        db = [e for e in s.scans if q.timestamp - e.timestamp > 90.0]
+        near = [(np.hypot(q.northing - e.northing, q.easting - e.easting), e) for e in db]
+        near = [(d, e) for d, e in near if d <= 10.0]
+        if not revisit:
+            assert not near
+            want.append(np.nan)
+            continue
+        e = min(near, key=lambda de: de[0])[1]
+        diff = abs((q.yaw - e.yaw + np.pi) % (2 * np.pi) - np.pi)
+        want.append(np.degrees(diff))
+    np.testing.assert_allclose(table.heading_change_deg, want, atol=1e-9)
+    summary = summarize(table)
+    h = table.heading_change_deg
+    for name, rows in (("same_direction", h <= 90), ("reverse", h > 90)):
+        assert summary[f"num_{name}"] == rows.sum() > 10
+        assert summary[f"recall@1_{name}"] == pytest.approx(100 * table.correct[rows].mean())
+        assert summary[f"auroc_{name}"] == pytest.approx(
+            100 * roc_auc_score(table.correct[rows], -table.uncertainty[rows]), abs=1e-6)
+        assert summary[f"auroc_{name}_similarity"] == pytest.approx(
+            100 * roc_auc_score(table.correct[rows], -table.uncertainty_similarity[rows]),
+            abs=1e-6)
+
+
+def test_no_headings_no_direction_split():
+    s, paths, emb = make_insession()
+    table = evaluate_insession(s, emb, paths, numpy_matcher)
+    assert np.isnan(table.heading_change_deg).all()
+    assert not any("reverse" in key for key in summarize(table))

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from ualpr.errors import UalprError
 from ualpr.methods import method_class
 from ualpr.methods.evaluate import load_method
 from ualpr.methods.scancontext import (
@@ -101,3 +102,63 @@ def test_preselection_by_ring_keys_and_evaluation_without_runs(tmp_path: Path) -
     assert method_class("scancontext").train_runs.__func__  # nothing to train: returns []
     with pytest.raises(Exception, match="--runs"):
         load_method("standard", [])
+
+
+def _metres_image(points: np.ndarray, height_m: float, reach_m: float = 80.0,
+                  rings: int = 20, sectors: int = 60) -> np.ndarray:
+    """The paper's Scan Context of a raw scan, in metres, by a loop: per polar bin around the
+    sensor (of the points within range `reach_m`) the maximum height above the ground, 0 where
+    empty."""
+    image = np.zeros((rings, sectors))
+    for x, y, z in points[:, :3]:
+        r = math.hypot(x, y)
+        if not 0.1 < math.sqrt(x * x + y * y + z * z) <= reach_m:  # the scanner's range
+            continue
+        ring = min(int(r / reach_m * rings), rings - 1)
+        sector = min(int((math.atan2(y, x) % (2 * math.pi)) / (2 * math.pi) * sectors),
+                     sectors - 1)
+        image[ring, sector] = max(image[ring, sector], z + height_m)
+    return image
+
+
+def test_raw_scans_get_the_papers_scan_context_without_runs(tmp_path: Path) -> None:
+    """On raw scans (the localizer, loop closure) Scan Context needs no run: its own recipe
+    keeps every point within 80 m around the sensor, and the image is the max height above the
+    ground per bin, as the paper computes it in metres (up to the common 1/80 scale, which
+    the column cosines ignore)."""
+    from ualpr.localize import Localizer
+
+    rng = np.random.default_rng(0)
+    n = 3000  # fewer than raw_points: every point is kept
+    r, a = rng.uniform(1, 90, n), rng.uniform(-np.pi, np.pi, n)
+    scan = np.stack([r * np.cos(a), r * np.sin(a), rng.uniform(-1.9, 12, n),
+                     rng.uniform(0, 1, n)], axis=1)
+    loc = Localizer.from_runs("scancontext", [])
+    assert loc.recipe.normalisation == "sensor-origin" and loc.recipe.submap.ground == "none"
+    got = loc.embed_scan(scan).mean[0, 0].view(20, 60).numpy()
+    want = _metres_image(scan, 1.9)
+    np.testing.assert_array_equal(got > 0, want > 0)
+    np.testing.assert_allclose(got * 80.0, want, rtol=1e-5, atol=1e-4)
+    with pytest.raises(UalprError, match="no run folders given"):
+        Localizer.from_runs("standard", [])
+
+
+def test_loop_closure_and_a_map_bundle_with_scan_context(tmp_path: Path) -> None:
+    """A simulated recording's loop closure by Scan Context finds its revisits; its map
+    bundle holds no runs and loads back to the same decisions."""
+    from ualpr.data.raw import read_recording
+    from ualpr.data.synthetic.recordings import DriveConfig, write_recording
+    from ualpr.localize import Localizer
+    from ualpr.localize.session import loop_closure, protocol_evaluation
+
+    folder = write_recording(tmp_path / "rec", "kitti", DriveConfig(laps=2.0, step_m=8.0))
+    rec = read_recording("kitti", folder / "sequences" / "00")
+    loc = Localizer.from_runs("scancontext", [])
+    result = loop_closure(loc, rec, exclude_s=10.0, progress=False)
+    evaluation = protocol_evaluation(result, loc, 10.0)
+    assert evaluation.summary["num_same_direction"] > 10  # the poses' headings reach it
+    assert evaluation.summary["recall@1"] > 50  # a random earlier scan: about 10%
+    bundle = loc.save(tmp_path / "map")
+    back = Localizer.load(bundle)
+    assert back.record["runs"] == [] and len(back) == len(loc)
+    np.testing.assert_array_equal(back.database.mean.numpy(), loc.database.mean.numpy())

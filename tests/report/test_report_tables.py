@@ -14,6 +14,7 @@ from ualpr.report.tables import (
     cost_benefit_table,
     degeneracy_table,
     difference_table,
+    direction_table,
     error_type_table,
     latex_caption,
     main_table,
@@ -398,3 +399,31 @@ def test_a_native_uncertainty_equal_to_the_similarity_is_pointed_out():
     bare = [CellResult("a", "standard", "x", False, {"recall@1": 1.0, "auroc": 2.0,
                                                      "auer": 3.0})]
     assert not main_table(bare, ["x"], "standard").footnotes
+
+
+def _direction_cells():
+    cells = []
+    for method, (same, rev) in {"standard": (80.0, 20.0), "ensemble": (85.0, 10.0)}.items():
+        for ts in ("loop_a", "loop_b"):
+            m = {"recall@1_same_direction": same, "recall@1_reverse": rev,
+                 "auroc_same_direction": same - 10, "auroc_reverse": rev + 40,
+                 "auroc_same_direction_similarity": 1.0, "auroc_reverse_similarity": 2.0,
+                 "num_same_direction": 40, "num_reverse": 30 if ts == "loop_a" else 31}
+            cells.append(CellResult("town", method, ts, novel=ts == "loop_b", metrics=m))
+        cells.append(CellResult("town", method, "cross", novel=False, metrics={"auroc": 1.0}))
+    return cells
+
+
+def test_direction_table_shows_each_groups_numbers_the_counts_and_the_best():
+    t = direction_table(_direction_cells(), ["loop_a", "cross", "loop_b"])
+    assert t.subheader[2:6] == ["same R@1", "reverse R@1", "same AuROC", "reverse AuROC"]
+    assert [g for g, _ in t.groups] == ["", "loop_a", "loop_b"]  # the set without headings: out
+    assert t.rows[0][2:6] == [80.0, 20.0, 70.0, 60.0] and t.rows[1][2:6] == [85.0, 10.0, 75.0, 50.0]
+    assert (1, 2) in t.bold and (0, 3) in t.bold and (0, 2) not in t.bold
+    assert (0, 6) in t.marked and (0, 2) not in t.marked  # loop_b is novel
+    assert "loop_a 40 / 30, loop_b 40 / 31" in t.note
+    sim = direction_table(_direction_cells(), ["loop_a"], suffix="_similarity")
+    assert sim.rows[0][2:6] == [80.0, 20.0, 1.0, 2.0] and "similarity-based" in sim.note
+    assert direction_table(_direction_cells(), ["cross"]) is None
+    assert sum(span for _, span in t.groups) == len(t.header)
+    assert "\\cmidrule(lr){3-6}" in to_latex(t) and "\\cmidrule(lr){7-10}" in to_latex(t)

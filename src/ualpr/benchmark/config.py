@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -17,6 +17,7 @@ from ualpr.configfile import apply_overrides, read_yaml, validate
 from ualpr.devices import DeviceSpec
 from ualpr.errors import ConfigError
 from ualpr.evaluation.bootstrap import BootstrapOptions
+from ualpr.evaluation.protocols import ProtocolOptions
 
 
 class _Strict(BaseModel):
@@ -28,12 +29,29 @@ class DataSection(_Strict):
 
     worlds: str | None = Field(None, description="worlds config, generated into OUT/data")
     root: str | None = Field(None, description="an existing benchmark folder or dataset root")
+    extra: list[str] = Field(default_factory=list, description="more folders of evaluation "
+                             "sets, tested beside the main data's: real recordings that "
+                             "`ualpr prepare` made, say, next to generated worlds")
 
     @model_validator(mode="after")
     def _one(self) -> DataSection:
         if (self.worlds is None) == (self.root is None):
             raise ValueError("give exactly one of data.worlds or data.root")
         return self
+
+
+class ProtocolSection(_Strict):
+    """One test set's protocol settings where they differ from the paper's (`ualpr evaluate`'s
+    flags): short real recordings need a shorter in-session exclusion window than 90 s."""
+
+    exclude_seconds: float = Field(90.0, ge=0, description="in-session exclusion window")
+    revisit_m: float = Field(10.0, gt=0, description="in-session revisit radius")
+    boundary: Literal["paper", "released"] = "paper"
+    positive_m: float | None = Field(None, gt=0, description="cross-run positives radius")
+
+    def options(self) -> ProtocolOptions:
+        return ProtocolOptions(exclude_seconds=self.exclude_seconds, revisit_m=self.revisit_m,
+                               boundary=self.boundary, positive_m=self.positive_m)
 
 
 class MethodEntry(_Strict):
@@ -89,6 +107,9 @@ class BenchmarkConfig(_Strict):
     test_on: list[str] = Field(min_length=1, description="evaluation sets")
     environments: dict[str, str] = Field(
         default_factory=dict, description="set name -> environment, for novel-environment marks")
+    protocols: dict[str, ProtocolSection] = Field(
+        default_factory=dict, description="set name -> its protocol settings (default: the "
+                                          "paper's)")
     methods: dict[str, MethodEntry] = Field(min_length=1)
     ablation: AblationSection = Field(default_factory=AblationSection)
     architectures: ArchitecturesSection | None = None
@@ -102,6 +123,11 @@ class BenchmarkConfig(_Strict):
     def path(self, value: str) -> Path:
         p = Path(value).expanduser()
         return p if p.is_absolute() else (self.base_dir / p).resolve()
+
+    def protocol(self, test_set: str) -> ProtocolOptions:
+        """The protocol settings of `test_set`: its `protocols` entry, else the paper's."""
+        entry = self.protocols.get(test_set)
+        return entry.options() if entry is not None else ProtocolOptions()
 
 
 def load_benchmark_config(path: str | Path,
@@ -147,6 +173,13 @@ def load_benchmark_config(path: str | Path,
     if cfg.data.root is not None and not cfg.path(cfg.data.root).is_dir():
         raise ConfigError(f"{path}: data.root: dataset root {cfg.path(cfg.data.root)} "
                           "is not a folder")
+    for k, extra in enumerate(cfg.data.extra):
+        if not cfg.path(extra).is_dir():
+            raise ConfigError(f"{path}: data.extra.{k}: {cfg.path(extra)} is not a folder (make "
+                              "one with `ualpr prepare`)")
+    for name in cfg.protocols:
+        if name not in cfg.test_on:
+            raise ConfigError(f"{path}: protocols.{name}: not a set of test_on")
     for m in cfg.ablation.ensemble_sizes:
         if m < 1:
             raise ConfigError(f"{path}: ablation.ensemble_sizes: sizes must be >= 1, got {m}")

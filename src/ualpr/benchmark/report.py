@@ -30,6 +30,7 @@ from ualpr.report.tables import (
     cost_benefit_table,
     degeneracy_table,
     difference_table,
+    direction_table,
     error_type_table,
     main_table,
     runtime_table,
@@ -244,6 +245,9 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
     if insession:
         tables.append(("table2_error_types", error_type_table(cells, insession, base,
                                                               level=level)))
+        directions = direction_table(cells, insession)
+        if directions is not None:
+            tables.append(("directions", directions))
     tables.append(("degeneracy", degeneracy_table(checks, names)))
     if runtime:
         tables.append(("table3_runtime", runtime_table(runtime, machine_name(str(runner.device)))))

@@ -42,7 +42,9 @@ MACHINE_DEPENDENT = ("code", "runtime_ms", "machine", "step_seconds")
 CELL_METRICS = ("recall@1", "recall@5", "recall@1%", "auroc", "auer", "auer_released", "aupr",
                 "ece", "fpr@95tpr", "auroc_incorrect_match", "auer_incorrect_match",
                 "auroc_no_match", "auer_no_match", "num_queries", "num_correct",
-                "num_incorrect_match", "num_no_match")
+                "num_incorrect_match", "num_no_match", "recall@1_same_direction",
+                "recall@1_reverse", "auroc_same_direction", "auroc_reverse",
+                "num_same_direction", "num_reverse")
 
 
 def _plain(value: Any) -> Any:

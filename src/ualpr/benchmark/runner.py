@@ -111,7 +111,24 @@ class BenchmarkRunner:
                 evaluation.update(r.folder for r in plan.test_sequences)
                 if plan.train_sequences:
                     training.add(f"{spec.name}_insession")
+        training.update(worlds.training_mixes)
         return evaluation, training
+
+    def extra_sets(self) -> dict[str, Path]:
+        """The evaluation sets of `data.extra`'s folders: {name: folder} (the first folder
+        holding a name wins)."""
+        found: dict[str, Path] = {}
+        for extra in self.cfg.data.extra:
+            folder = self.cfg.path(extra)
+            for p in sorted(folder.glob("*_evaluation_database.pickle")):
+                found.setdefault(p.name.removesuffix("_evaluation_database.pickle"), folder)
+        return found
+
+    def set_folder(self, name: str) -> Path:
+        """The folder of evaluation set `name`: the main data's, else an extra folder."""
+        if (self.data_dir / f"{name}_evaluation_database.pickle").is_file():
+            return self.data_dir
+        return self.extra_sets().get(name, self.data_dir)
 
     def existing_sets(self) -> tuple[set[str], set[str]]:
         d = self.data_dir
@@ -125,6 +142,7 @@ class BenchmarkRunner:
         """Unknown training or test sets are an error before any work starts."""
         planned = self.planned_sets()
         evaluation, training = planned if planned is not None else self.existing_sets()
+        evaluation = evaluation | set(self.extra_sets())
         arch = self.cfg.architectures
         for name in self.cfg.train_on + (arch.train_on if arch else []):
             if name not in training:
@@ -132,8 +150,11 @@ class BenchmarkRunner:
                                   f"(available: {', '.join(sorted(training)) or 'none'})")
         for name in self.cfg.test_on:
             if name not in evaluation:
+                hint = ("" if self.cfg.data.extra else "; sets made elsewhere, such as real "
+                        "recordings `ualpr prepare` made, come from --extra-data DIR")
                 raise ConfigError(f"test_on: unknown evaluation set {name!r} "
-                                  f"(available: {', '.join(sorted(evaluation)) or 'none'})")
+                                  f"(available: {', '.join(sorted(evaluation)) or 'none'}"
+                                  f"{hint})")
 
     def generate(self) -> None:
         if self.cfg.data.worlds is None:
@@ -226,10 +247,11 @@ class BenchmarkRunner:
     def load_test_sets(self) -> list[CrossRunSet | InSessionSet]:
         from ualpr.data.sets import find_evaluation_sets
 
-        return find_evaluation_sets(self.data_dir, self.cfg.test_on)
+        return [find_evaluation_sets(self.set_folder(name), [name])[0]
+                for name in self.cfg.test_on]
 
     def _set_digest(self, s: CrossRunSet | InSessionSet) -> str:
-        files = sorted(self.data_dir.glob(f"{s.name}_evaluation_*.pickle"))
+        files = sorted(self.set_folder(s.name).glob(f"{s.name}_evaluation_*.pickle"))
         return file_digest(*files)
 
     def evaluate(self, train_set: str, method: str, runs: list[Path],
@@ -245,6 +267,9 @@ class BenchmarkRunner:
         out = self.out / "results" / train_set / label
         inputs = {"train": train_key, "runs": [str(r) for r in runs], "options": options,
                   "sets": {s.name: self._set_digest(s) for s in sets},
+                  **({"protocols": {s.name: self.cfg.protocols[s.name].model_dump()
+                                    for s in sets if s.name in self.cfg.protocols}}
+                     if self.cfg.protocols else {}),
                   "intervals": self.cfg.intervals.model_dump(),
                   "method_code": method_code(method_class(method))}
 
@@ -252,7 +277,8 @@ class BenchmarkRunner:
             m = method_class(method).from_runs(runs, options, device=self.device)
             evaluate_method_on_sets(m, sets, out, cache_dir=self.out / "cache",
                                     bootstrap=self.cfg.intervals.options(),
-                                    progress=self.progress)
+                                    progress=self.progress,
+                                    protocols={s.name: self.cfg.protocol(s.name) for s in sets})
             return {}
 
         self.steps.run(f"eval/{train_set}/{label}", inputs, run, self.log)

@@ -27,10 +27,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "ualpr benchmark --config demo --out runs/demo",
             "ualpr benchmark --config smoke --set runtime.queries=5 --set seed=3 --out runs/s3",
             "ualpr benchmark --config paper --data-root /data/lpr --out runs/paper",
+            "ualpr benchmark --config hku --extra-data real/hku --out runs/hku",
             "ualpr benchmark --config my_benchmark.yaml --seed 1 --device cuda --out runs/s1"))
     p.add_argument("--config", type=config_file("benchmark"), default="demo", metavar="NAME|FILE",
-                   help="a shipped benchmark config by name (demo, smoke, paper; found from any "
-                        "folder) or the path of a YAML file")
+                   help="a shipped benchmark config by name (demo, smoke, paper, generalist, "
+                        "hku; found from any folder) or the path of a YAML file")
     p.add_argument("--out", required=True, help="output folder (data, runs, results, report)")
     p.add_argument("--set", dest="overrides", type=key_value, action="append", default=None,
                    metavar="KEY=VALUE",
@@ -41,6 +42,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data-root", metavar="DIR",
                    help="an existing benchmark folder to use instead of the config's data "
                         "(sets data.root, drops data.worlds)")
+    p.add_argument("--extra-data", nargs="+", metavar="DIR", default=None,
+                   help="folders of more evaluation sets, e.g. real recordings `ualpr prepare` "
+                        "made (sets data.extra; the config's test_on names the sets)")
     p.add_argument("--seed", type=seed, default=None,
                    help="train with this seed instead of the config's (one --out per seed; "
                         "`ualpr combine` averages them)")
@@ -55,6 +59,8 @@ def overrides_of(args: argparse.Namespace) -> list[tuple[str, Any]]:
     changes: list[tuple[str, Any]] = []
     if args.data_root is not None:
         changes += [("data.root", os.path.abspath(args.data_root)), ("data.worlds", None)]
+    if args.extra_data is not None:
+        changes.append(("data.extra", [os.path.abspath(d) for d in args.extra_data]))
     return changes + list(args.overrides or [])
 
 

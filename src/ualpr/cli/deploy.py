@@ -46,8 +46,9 @@ def _recording_args(p: argparse.ArgumentParser) -> None:
 def _method_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", required=True,
                    help="a method name (standard, ensemble, ...) or a configs/methods YAML")
-    p.add_argument("--runs", nargs="+", required=True, type=Path, metavar="RUN",
-                   help="its run folder(s), as `ualpr train --method` wrote them")
+    p.add_argument("--runs", nargs="+", default=[], type=Path, metavar="RUN",
+                   help="its run folder(s), as `ualpr train --method` wrote them (none for a "
+                        "handcrafted method: scancontext)")
 
 
 def _common(p: argparse.ArgumentParser) -> None:

@@ -14,7 +14,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ualpr.cli.options import HelpFormatter, add_device_option, examples, positive, seed
+from ualpr.cli.options import (
+    HelpFormatter,
+    add_device_option,
+    add_quiet_option,
+    examples,
+    positive,
+    seed,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -75,6 +82,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help="in-session: resample blocks of this many seconds of scans, since "
                          "neighbouring scans are correlated (default 30)")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    add_quiet_option(p, "progress bar over the embedding")
     p.set_defaults(func=handler)
 
 
@@ -123,13 +131,14 @@ def handler(args: argparse.Namespace) -> int:
     if args.data is not None:
         evaluate_method_on_folder(args.method, args.runs or [], args.data, args.out,
                                   sets=args.sets, cache_dir=args.cache, device=device,
-                                  protocol=protocol, bootstrap=bootstrap, show=show)
+                                  protocol=protocol, bootstrap=bootstrap, show=show,
+                                  progress=not args.quiet)
         return 0
     s = load_evaluation_set(args.database_pickle, args.query_pickle, args.insession_pickle,
                             args.root)
     method = load_method(args.method, args.runs or [], device)
     evaluation = evaluate_method(method, s, cache_dir=args.cache or args.out / "descriptor_cache",
-                                 protocol=protocol, bootstrap=bootstrap)
+                                 protocol=protocol, bootstrap=bootstrap, progress=not args.quiet)
     write_evaluation(args.out, evaluation, {"command": "evaluate", **arguments})
     show(evaluation)
     return 0

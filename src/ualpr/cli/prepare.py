@@ -35,6 +35,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--name", help="set name (default: the first input's folder name)")
     p.add_argument("--poses", type=Path, help="pose file (KITTI poses.txt or generic CSV) when "
                    "not in its default place; one recording only")
+    p.add_argument("--transform", nargs="+", metavar="FILE", default=None,
+                   help="cross-run: per --input, in order, a 4 x 4 transform file (text, '#' "
+                        "comments) mapping that recording's world frame into the common one, "
+                        "or '-' for none (recordings whose poses come from separate SLAM runs)")
     p.add_argument("--workers", type=count, default=2,
                    help="processes (output does not depend on it)")
     g = p.add_argument_group("protocol thresholds")
@@ -94,7 +98,9 @@ def run(args: argparse.Namespace) -> int:
         pose_tolerance_s=args.pose_tolerance_s, on_bad_scan=args.on_bad_scan, seed=args.seed,
     )
     summary = prepare(args.format, args.inputs, args.out, options, workers=args.workers,
-                      poses_path=args.poses, progress=not args.quiet and sys.stderr.isatty())
+                      poses_path=args.poses, progress=not args.quiet and sys.stderr.isatty(),
+                      transforms=None if args.transform is None else
+                      [None if t == "-" else Path(t) for t in args.transform])
     print("\n".join(summary.lines()))
     print(f"  summary: {summary.outputs['summary']}")
     return 0

@@ -174,6 +174,25 @@ def build_training_tuples(
     return tuples
 
 
+def pool_training_tuples(parts: list[dict[int, TrainingTuple]]) -> dict[int, TrainingTuple]:
+    """Several training sets as one, indices renumbered: positives and non-negatives stay
+    within their own part (the parts' coordinates are not comparable), so every other part's
+    submap is a negative, as a different place is."""
+    pooled: dict[int, TrainingTuple] = {}
+    for part in parts:
+        offset = len(pooled)
+        if sorted(part) != list(range(len(part))):
+            raise ValueError("training tuples must be keyed 0..N-1")
+        for i in sorted(part):
+            t = part[i]
+            pooled[offset + i] = TrainingTuple(
+                id=offset + i, timestamp=t.timestamp, rel_scan_filepath=t.rel_scan_filepath,
+                positives=np.asarray(t.positives, np.int64) + offset,
+                non_negatives=np.asarray(t.non_negatives, np.int64) + offset,
+                position=np.asarray(t.position, np.float64).copy())
+    return pooled
+
+
 # --------------------------------------------------------------------------- in-session sets
 def build_insession_set(name: str, root: str | Path, scans: list[Submap]) -> InSessionSet:
     """A MulRan-style in-session set: one run's scans, sorted by time (seconds, required)."""
@@ -204,7 +223,8 @@ def write_insession_set(
     s: InSessionSet, out_dir: str | Path, exclude_s: float = 90.0, revisit_m: float = 10.0
 ) -> Path:
     """Write `<name>_evaluation_database.pickle` in the released code's MulRan layout:
-    `{i: {query, northing, easting, timestamp (s), tt, revisit}}`."""
+    `{i: {query, northing, easting, timestamp (s), tt, revisit}}`, plus `yaw` (radians) where
+    the scan's heading is known: an extra key the released code never reads."""
     path = Path(out_dir) / f"{s.name}_evaluation_database.pickle"
     times = s.timestamps
     if len(times) > 1 and not np.all(np.diff(times) >= 0):
@@ -214,6 +234,7 @@ def write_insession_set(
         i: {
             "query": e.path, "northing": float(e.northing), "easting": float(e.easting),
             "timestamp": float(e.timestamp), "tt": int(tt[i]), "revisit": bool(revisit[i]),
+            **({"yaw": float(e.yaw)} if np.isfinite(e.yaw) else {}),
         }
         for i, e in enumerate(s.scans)
     }

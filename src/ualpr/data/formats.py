@@ -404,13 +404,17 @@ def write_cross_run_pickles(
 
 def read_insession_pickle(path: str | Path) -> dict[int, dict]:
     """The released code's in-session (MulRan) pickle: `{i: {query, northing, easting, timestamp,
-    tt, revisit}}`; only query, northing, easting and timestamp are needed (and checked)."""
+    tt, revisit}}`; only query, northing, easting and timestamp are needed (and checked). ualpr
+    adds an optional `yaw` (the heading, radians), which other tools ignore."""
     path = Path(path)
     obj = safe_load(path)
     _expect(isinstance(obj, dict) and obj, path, "expected a non-empty dict of scans")
     _index_keys(obj, path, "the scans", contiguous=False)
     for i, entry in obj.items():
         _check_place(entry, path, f"scan {i}", timestamp=True)
+        if "yaw" in entry:
+            _expect(_finite(entry["yaw"], 10.0), path, f"scan {i}: 'yaw' must be a finite "
+                    f"heading in radians, found {_clip(repr(entry['yaw']))}")
     return obj
 
 

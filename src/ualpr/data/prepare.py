@@ -59,6 +59,7 @@ from ualpr.data.raw import (
     load_scan,
     planar_positions,
     read_recording,
+    read_transform,
 )
 from ualpr.data.sets import Submap
 from ualpr.errors import ConfigError, DataFormatError, UalprError
@@ -407,11 +408,15 @@ def prepare(
     workers: int = 2,
     poses_path: str | Path | None = None,
     progress: bool = True,
+    transforms: Sequence[str | Path | None] | None = None,
 ) -> PrepareSummary:
     """Turn raw recordings into a benchmark folder; returns (and writes) the summary.
 
     in-session takes exactly one recording; cross-run takes two or more (several `inputs`, or one
-    folder of recordings). Raises `DataFormatError` for bad input files (see docs/prepare.md).
+    folder of recordings). `transforms`: per input, a 4 x 4 transform file mapping that
+    recording's world frame into the common one (None: already in it), for recordings whose
+    poses come from separate SLAM runs. Raises `DataFormatError` for bad input files (see
+    docs/prepare.md).
     """
     start = time.perf_counter()
     options = options.resolved()
@@ -426,13 +431,21 @@ def prepare(
                           f"{len(paths)}")
     if poses_path is not None and len(paths) != 1:
         raise ConfigError("--poses names one pose file, so it takes exactly one recording")
+    if transforms is not None and (len(transforms) != len(inputs) or len(paths) != len(inputs)):
+        raise ConfigError(f"--transform takes one file (or '-') per --input recording: "
+                          f"{len(transforms)} for {len(paths)} recordings")
     recordings = [read_recording(fmt, p, poses_path, options.pose_tolerance_s) for p in paths]
+    for rec, transform in zip(recordings, transforms or [None] * len(recordings), strict=True):
+        if transform is not None:
+            rec.poses = read_transform(transform) @ rec.poses
     names = _run_names(recordings)
     out.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(out)  # what a killed run was writing when it died
     _check_resume(out, {"format": fmt, "inputs": [str(p.resolve()) for p in paths],
                         "poses": str(Path(poses_path).resolve()) if poses_path else None,
-                        "options": asdict(options)})
+                        "options": asdict(options),
+                        **({"transforms": [None if t is None else str(Path(t).resolve())
+                                           for t in transforms]} if transforms else {})})
 
     runs: list[RunSummary] = []
     tasks: list[_Task] = []
@@ -483,7 +496,8 @@ def prepare(
     submaps = [
         [Submap(_submap_path(options, names[r], rec.timestamps[k]),
                 float(planar_positions(rec.poses[k])[0, 0]),
-                float(planar_positions(rec.poses[k])[0, 1]), float(rec.timestamps[k]))
+                float(planar_positions(rec.poses[k])[0, 1]), float(rec.timestamps[k]),
+                float(np.arctan2(rec.poses[k][1, 0], rec.poses[k][0, 0])))
          for k in written[r]]
         for r, rec in enumerate(recordings)
     ]

@@ -192,6 +192,18 @@ def normalise_pointnetvlad(points: np.ndarray) -> np.ndarray:
     return xyz / scale if scale > 0 else xyz
 
 
+def normalise_sensor_origin(points: np.ndarray, reach_m: float,
+                            sensor_height_m: float) -> np.ndarray:
+    """The sensor kept at the origin, metres / `reach_m`, and the ground (`sensor_height_m`
+    below the sensor) at z = -1: a handcrafted descriptor's polar grid stays centred on the
+    scanner and z + 1 is the height above the ground, on the [-1, 1] scale of the benchmark."""
+    xyz = np.array(points[:, :3], np.float64, copy=True)
+    xyz[:, 2] += sensor_height_m
+    xyz /= reach_m
+    xyz[:, 2] -= 1.0
+    return xyz
+
+
 def normalise_mulran(points: np.ndarray) -> np.ndarray:
     """Centred on the mean and in kilometres (metres / 1000), features kept (MulRan style)."""
     out = np.array(points, np.float64, copy=True)

@@ -41,7 +41,9 @@ class InputRecipe:
 
     submap: pp.SubmapConfig = field(default_factory=pp.SubmapConfig)
     frame: Frame = "sensor"
-    normalisation: str = "pointnetvlad"  # what the networks see (`ualpr.data.clouds`)
+    # what the networks see: "pointnetvlad" (`ualpr.data.clouds`), or "sensor-origin"
+    # (`preprocess.normalise_sensor_origin`: a handcrafted descriptor on raw scans)
+    normalisation: Literal["pointnetvlad", "sensor-origin"] = "pointnetvlad"
     known: bool = True
     source: str = ""
     notes: tuple[str, ...] = ()
@@ -96,6 +98,10 @@ class InputRecipe:
         if self.frame == "map-aligned":
             c, s = np.cos(yaw), np.sin(yaw)
             xyz = xyz @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        if self.normalisation == "sensor-origin":
+            reach = min(self.submap.crop_m, self.submap.max_range_m)
+            return pp.normalise_sensor_origin(xyz, reach, self.submap.sensor_height_m or 0.0
+                                              ).astype(np.float32)
         return pp.normalise_pointnetvlad(xyz).astype(np.float32)
 
     # ------------------------------------------------------------------ on disk
@@ -133,7 +139,7 @@ def _check(recipe: InputRecipe, where: str) -> None:
           and isinstance(s.points, int) and 1 <= s.points <= 1_000_000
           and s.ground in ("ransac", "height", "none")
           and recipe.frame in ("sensor", "map-aligned")
-          and recipe.normalisation == "pointnetvlad")
+          and recipe.normalisation in ("pointnetvlad", "sensor-origin"))
     if not ok:
         raise DataFormatError(f"{where}: not a valid input recipe: {recipe.to_dict()}")
 
@@ -187,9 +193,13 @@ def _from_benchmark(summary: dict, pickle_name: str, path: Path) -> InputRecipe:
                   and s.get("file") == pickle_name), None)
     if entry is None:
         raise ValueError(f"no training set {pickle_name!r} listed")
-    insession = str(entry["name"]).endswith("_insession")
-    return InputRecipe(submap, "sensor" if insession else "map-aligned",
-                       source=f"{path.name} ({entry['name']}, ualpr generate)")
+    parts = entry.get("mix_of") or [entry["name"]]
+    frames = {"sensor" if str(p).endswith("_insession") else "map-aligned" for p in parts}
+    notes: tuple[str, ...] = ()
+    if len(frames) > 1:  # a mix of both: raw scans come in the sensor frame
+        notes = ("trained on sensor-frame and map-aligned submaps alike",)
+    return InputRecipe(submap, "map-aligned" if frames == {"map-aligned"} else "sensor",
+                       source=f"{path.name} ({entry['name']}, ualpr generate)", notes=notes)
 
 
 def _from_prepare(summary: dict, path: Path) -> InputRecipe:

@@ -26,12 +26,15 @@ from ualpr.errors import DataFormatError, UalprError
 
 @dataclass(frozen=True)
 class Submap:
-    """One submap: its path relative to the set's root, its planar position, its time in seconds."""
+    """One submap: its path relative to the set's root, its planar position, its time in seconds
+    and the sensor's heading in radians in the map frame (NaN where unknown; in-session sets
+    carry it to tell revisits driven the same way from reverse ones)."""
 
     path: str
     northing: float
     easting: float
     timestamp: float = float("nan")
+    yaw: float = float("nan")
 
 
 @dataclass
@@ -80,6 +83,10 @@ class InSessionSet:
     def positions(self) -> np.ndarray:
         return np.array([[s.northing, s.easting] for s in self.scans], np.float64)
 
+    @property
+    def yaws(self) -> np.ndarray:
+        return np.array([s.yaw for s in self.scans], np.float64)
+
 
 EvaluationSet = CrossRunSet | InSessionSet
 Boundary = Literal["paper", "released"]
@@ -119,12 +126,35 @@ def revisits(positions: np.ndarray, sizes: np.ndarray, radius_m: float) -> np.nd
     return out
 
 
+REVERSE_DEG = 90.0  # a revisit whose heading differs by more than this is driven in reverse
+
+
+def heading_changes(positions: np.ndarray, yaws: np.ndarray, sizes: np.ndarray,
+                    radius_m: float) -> np.ndarray:
+    """Per scan (time-sorted), the heading difference in degrees [0, 180] between the scan and
+    the nearest scan of its database (the first `sizes[i]`) within `radius_m`: about 0 for a
+    revisit driven the same way, about 180 for one driven in reverse. NaN for a scan that is no
+    revisit or whose headings are unknown."""
+    positions = np.asarray(positions, np.float64).reshape(-1, 2)
+    yaws, sizes = np.asarray(yaws, np.float64), np.asarray(sizes, np.int64)
+    out = np.full(len(sizes), np.nan)
+    tree = cKDTree(positions) if len(positions) else None
+    for i in np.flatnonzero(revisits(positions, sizes, radius_m)):
+        hits = np.asarray(tree.query_ball_point(positions[i], r=radius_m), np.int64)
+        hits = hits[hits < sizes[i]]
+        d = np.hypot(*(positions[hits] - positions[i]).T)
+        j = hits[np.lexsort((hits, d))[0]]  # the nearest; ties: the earliest
+        out[i] = np.degrees(abs(np.angle(np.exp(1j * (yaws[i] - yaws[j])))))
+    return out
+
+
 def _submap(entry: dict) -> Submap:
     return Submap(
         path=str(entry["query"]),
         northing=float(entry["northing"]),
         easting=float(entry["easting"]),
         timestamp=float(entry.get("timestamp", float("nan"))),
+        yaw=float(entry.get("yaw", float("nan"))),
     )
 
 

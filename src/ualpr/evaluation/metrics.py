@@ -371,6 +371,34 @@ def error_type_split(
     return out
 
 
+DIRECTIONS = ("same_direction", "reverse")
+
+
+def direction_split(
+    correct: ArrayLike, has_true_match: ArrayLike, heading_change_deg: ArrayLike,
+    uncertainty: ArrayLike, reverse_deg: float = 90.0,
+) -> dict[str, float | int]:
+    """R@1 and AuROC (%) of the revisit queries driven the same way as the place's nearest
+    earlier scan (heading change <= `reverse_deg`) and of those driven in reverse, each over
+    that group's revisits alone (AuROC: telling its correct top-1s from its wrong ones). Empty
+    where no revisit has a heading; NaN for an empty group (AuROC also for a one-class one)."""
+    c, u = _validate(correct, uncertainty)
+    m = _as_labels(has_true_match, "has_true_match")
+    h = np.asarray(heading_change_deg, np.float64).reshape(-1)
+    if m.shape != c.shape or h.shape != c.shape:
+        raise ValueError("correct, has_true_match and heading_change_deg must have equal length")
+    known = m & np.isfinite(h)
+    if not known.any():
+        return {}
+    out: dict[str, float | int] = {}
+    for name, rows in zip(DIRECTIONS, (known & (h <= reverse_deg), known & (h > reverse_deg)),
+                          strict=True):
+        out[f"num_{name}"] = int(rows.sum())
+        out[f"recall@1_{name}"] = float(100.0 * c[rows].mean()) if rows.any() else float("nan")
+        out[f"auroc_{name}"] = auroc(c[rows], u[rows])
+    return out
+
+
 def expected_calibration_error(correct: ArrayLike, p_correct: ArrayLike, bins: int = 15) -> float:
     """Expected calibration error (%) of probabilities of being correct, over `bins` equal-mass
     bins: sum_b (n_b / N) |mean(correct_b) - mean(p_b)|, the queries sorted by p (stable; bins

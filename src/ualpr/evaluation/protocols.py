@@ -29,6 +29,7 @@ from ualpr.data.sets import (
     Boundary,
     CrossRunSet,
     InSessionSet,
+    heading_changes,
     insession_database_sizes,
     revisits,
 )
@@ -348,6 +349,7 @@ def evaluate_insession(
         "first_correct_rank": [_first_true(hit)], "uncertainty": [unc],
         "uncertainty_similarity": [unc_sim], "query_time_s": [times[queries]],
         "query_descriptor_l1": [descriptor_l1(emb)[queries]],
+        "heading_change_deg": [heading_changes(xy, s.yaws[order], sizes, revisit_m)[queries]],
     }
     return _table(s.name, "insession", cols)
 
@@ -360,7 +362,8 @@ def summarize(table: QueryTable, ks: tuple[int, ...] = RECALL_KS) -> dict[str, f
     averaged over pairs with equal weight (in-session: one pair, so correct revisits / revisits).
     Recall@1% uses each row's max(round(num_database / 100), 1). Uncertainty metrics pool every
     row; they are given for the native uncertainty (plain keys) and the similarity one
-    (`_similarity` suffix).
+    (`_similarity` suffix). In-session tables with headings add R@1 and AuROC of same-direction
+    and reverse revisits (`metrics.direction_split`).
     """
     out: dict[str, float | int] = {
         "num_queries": len(table),
@@ -392,8 +395,10 @@ def summarize(table: QueryTable, ks: tuple[int, ...] = RECALL_KS) -> dict[str, f
         for key, value in values.items():
             out[f"{key}{suffix}"] = value
         split = metrics.error_type_split(table.correct, table.has_true_match, u)
+        split.update(metrics.direction_split(table.correct, table.has_true_match,
+                                             table.heading_change_deg, u))
         for key, value in split.items():
-            if key.startswith("num_"):
+            if key.startswith("num_") or (suffix and key.startswith("recall")):
                 out[key] = value
             else:
                 out[f"{key}{suffix}"] = value

@@ -33,6 +33,8 @@ class QueryTable:
     written before they existed: `query_time_s`, the query's timestamp in seconds (in-session
     intervals resample blocks of time), and `query_descriptor_l1`, the L1 norm of the query's
     (member-mean) descriptor (an uncertainty that is only a function of it is degenerate).
+    `heading_change_deg`, in-session only: the heading difference to the nearest true match
+    (about 180 for a revisit driven in reverse), NaN without one or without headings.
     """
 
     set_name: np.ndarray
@@ -53,6 +55,7 @@ class QueryTable:
     error_type: np.ndarray
     query_time_s: np.ndarray | None = field(default=None)
     query_descriptor_l1: np.ndarray | None = field(default=None)
+    heading_change_deg: np.ndarray | None = field(default=None)
 
     def __post_init__(self) -> None:
         n = None
@@ -157,8 +160,9 @@ _KINDS = {
     "top1_path": "str", "top1_distance_m": "float", "correct": "bool", "has_true_match": "bool",
     "first_correct_rank": "int", "uncertainty": "float", "uncertainty_similarity": "float",
     "error_type": "str", "query_time_s": "float", "query_descriptor_l1": "float",
+    "heading_change_deg": "float",
 }
-_OPTIONAL = {"query_time_s", "query_descriptor_l1"}
+_OPTIONAL = {"query_time_s", "query_descriptor_l1", "heading_change_deg"}
 _DTYPES = {"str": np.str_, "int": np.int64, "float": np.float64, "bool": bool}
 _BOOLS = {"true": True, "false": False, "1": True, "0": False}
 

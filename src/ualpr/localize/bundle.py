@@ -54,7 +54,7 @@ def save_bundle(loc: Any, directory: str | Path,
     if directory.exists() and (not directory.is_dir() or any(directory.iterdir())):
         raise UalprError(f"{directory}: exists and is not an empty folder")
     runs = loc.record.get("runs") or []
-    if not runs:
+    if not runs and loc.method.needs_runs:
         raise UalprError("this localiser records no run folders (built from a method object); "
                          "build it with Localizer.from_runs to save a bundle")
     if len(loc) == 0:
@@ -148,10 +148,10 @@ def load_bundle(directory: str | Path, localizer: type, device: str = "auto") ->
     record = read_bundle_record(directory)
     where = directory / BUNDLE_JSON
     runs = record.get("runs")
-    if not isinstance(runs, list) or not runs:
+    config = load_method_config(str(record.get("method")))
+    if not isinstance(runs, list) or (not runs and config.cls.needs_runs):
         raise UalprError(f"{where}: 'runs' must list the bundle's run folders")
     paths = [_inside(directory, r, "a run folder") for r in runs]
-    config = load_method_config(str(record.get("method")))
     options = record.get("options") or {}
     if not isinstance(options, dict):
         raise UalprError(f"{where}: 'options' must be an object")

@@ -155,11 +155,12 @@ class Localizer:
         config = load_method_config(method)
         merged = {**config.options, **dict(options or {})}
         paths = [Path(r).resolve() for r in runs]
-        if not paths:
+        if not paths and config.cls.needs_runs:
             raise UalprError(f"method {config.name!r}: no run folders given")
         built = config.cls.from_runs(paths, merged, device=resolve_device(device))
         record = {"method": config.name, "options": merged, "runs": [str(p) for p in paths]}
-        loc = cls(built, run_recipe(paths[0]), place_radius_m=place_radius_m, record=record)
+        recipe = built.raw_scan_recipe() if not paths else run_recipe(paths[0])
+        loc = cls(built, recipe, place_radius_m=place_radius_m, record=record)
         if database_paths:
             if database_root is None or positions is None:
                 raise UalprError("a map of submaps needs database_root and positions")

@@ -217,7 +217,7 @@ def protocol_evaluation(result: SessionResult, loc: Localizer, radius_m: float) 
     xy = rec.positions()
     if result.mode == "loop-closure":
         scans = [Submap(result.names[i], float(xy[i, 0]), float(xy[i, 1]),
-                        float(rec.timestamps[i])) for i in range(len(rec))]
+                        float(rec.timestamps[i]), yaw_of(rec.poses[i])) for i in range(len(rec))]
         s = InSessionSet(rec.name, rec.root, scans)
         protocol = ProtocolOptions(exclude_seconds=float(result.exclude_s or 0.0),
                                    revisit_m=radius_m)

@@ -237,6 +237,12 @@ class Method(ABC):
     def match(self, query: Embeddings, database: Embeddings, k: int) -> Matches:
         """Top-k database entries for every query, with native and similarity-based uncertainty."""
 
+    def raw_scan_recipe(self) -> Any:
+        """How a raw scan becomes this method's input when no run holds a recipe (an
+        `ualpr.data.recipe.InputRecipe`; a handcrafted descriptor's own), else None: a trained
+        method reads its runs' recipe."""
+        return None
+
     # ------------------------------------------------------------------ building and training
     @classmethod
     @abstractmethod

@@ -71,18 +71,21 @@ def evaluate_method_on_sets(
     method: Method, sets: Sequence[EvaluationSet], out: str | Path, *,
     cache_dir: str | Path | None = None, bootstrap: BootstrapOptions = BootstrapOptions(),
     arguments: Mapping[str, Any] | None = None, show: Show | None = None,
-    progress: bool = False, **protocol: Any,
+    progress: bool = False, protocols: Mapping[str, ProtocolOptions] | None = None,
+    **protocol: Any,
 ) -> dict[str, dict[str, Any]]:
     """Evaluate a built method on each set; writes `out/<set>/{metrics.json, queries.csv,
     config.json}` and returns {set name: metrics}. `protocol`: the `ProtocolOptions` fields
-    (k, exclude_seconds, revisit_m, boundary, positive_m); `show` sees every evaluation."""
+    (k, exclude_seconds, revisit_m, boundary, positive_m) of every set, or `protocols` per set
+    name; `show` sees every evaluation."""
     out = Path(out)
-    options = ProtocolOptions(**protocol)
-    record = _record(options, bootstrap, **(arguments or {"method": method.name,
-                                                          "out": str(out)}))
+    default = ProtocolOptions(**protocol)
     cache = Path(cache_dir) if cache_dir else out / "descriptor_cache"
     results = {}
     for s in sets:
+        options = (protocols or {}).get(s.name, default)
+        record = _record(options, bootstrap, **(arguments or {"method": method.name,
+                                                              "out": str(out)}))
         evaluation = evaluate_method(method, s, cache_dir=cache, protocol=options,
                                      bootstrap=bootstrap, progress=progress)
         results[s.name] = write_evaluation(out / s.name, evaluation, record)
@@ -96,6 +99,7 @@ def evaluate_method_on_folder(
     sets: Sequence[str] | None = None, cache_dir: str | Path | None = None,
     device: str = "cpu", protocol: ProtocolOptions = ProtocolOptions(),
     bootstrap: BootstrapOptions = BootstrapOptions(), show: Show | None = None,
+    progress: bool = False,
 ) -> dict[str, dict[str, Any]]:
     """Evaluate method `method_spec` (name or YAML) from its runs on every set in `data` (or
     `sets` of them). Writes `out/<set>/{metrics.json, queries.csv, config.json}` and
@@ -108,7 +112,7 @@ def evaluate_method_on_folder(
                  "cache": None if cache_dir is None else str(cache_dir), "device": device}
     results = evaluate_method_on_sets(method, found, out, cache_dir=cache_dir,
                                       bootstrap=bootstrap, arguments=arguments, show=show,
-                                      **asdict(protocol))
+                                      progress=progress, **asdict(protocol))
     record = {"method": str(method_spec), "runs": [str(Path(r).resolve()) for r in runs],
               "sets": results}
     write_text_atomic(out / "summary.json", json.dumps(record, indent=2) + "\n")

@@ -43,10 +43,19 @@ class ScanContextOptions:
     max_radius: float = 1.0  # the benchmark submaps' scale (PointNetVLAD [-1, 1])
     candidates: int = 25  # ring-key preselection per query; 0: compare every entry
     batch_size: int = 64
+    # raw scans (`ualpr loop-closure` / `localize`): the paper's 80 m reach, the sensor's height
+    # above the ground, and how many points of each scan are kept
+    raw_reach_m: float = 80.0
+    raw_sensor_height_m: float = 1.9
+    raw_points: int = 16384
 
     def __post_init__(self) -> None:
         if self.rings < 1 or self.sectors < 2 or not self.max_radius > 0:
             raise ValueError("rings >= 1, sectors >= 2 and max_radius > 0 are needed")
+        if not (self.raw_reach_m > 0 and self.raw_sensor_height_m >= 0
+                and 1 <= self.raw_points <= 1_000_000):
+            raise ValueError("raw_reach_m > 0, raw_sensor_height_m >= 0 and 1 <= raw_points "
+                             "<= 1000000 are needed")
 
 
 def scan_context(clouds: torch.Tensor, rings: int = 20, sectors: int = 60,
@@ -113,6 +122,20 @@ class ScanContext(Method):
         super().__init__([], matching_only=True)
         self.options = options or ScanContextOptions()
         self.batch_size = self.options.batch_size
+
+    def raw_scan_recipe(self) -> Any:
+        """Raw scans as the paper takes them: every point within `raw_reach_m` (80 m), the
+        ground kept, the sensor at the polar grid's centre and z + 1 the height above the
+        ground, on the scale of the benchmark's submaps (so one set of options serves both)."""
+        from ualpr.data.preprocess import SubmapConfig
+        from ualpr.data.recipe import InputRecipe
+
+        o = self.options
+        submap = SubmapConfig(min_range_m=0.1, max_range_m=o.raw_reach_m, crop_m=o.raw_reach_m,
+                              ground="none", sensor_height_m=o.raw_sensor_height_m,
+                              points=o.raw_points)
+        return InputRecipe(submap, "sensor", normalisation="sensor-origin",
+                           source="Scan Context on raw scans (Kim and Kim, 2018)")
 
     def embed(self, clouds: torch.Tensor) -> Embeddings:
         o = self.options

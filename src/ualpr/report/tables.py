@@ -342,6 +342,60 @@ def error_type_table(
     return table
 
 
+DIRECTION_METRICS = (
+    ("recall@1_same_direction", "same R@1", +1),
+    ("recall@1_reverse", "reverse R@1", +1),
+    ("auroc_same_direction", "same AuROC", +1),
+    ("auroc_reverse", "reverse AuROC", +1),
+)
+
+
+def direction_table(cells: Sequence[CellResult], test_sets: Sequence[str],
+                    suffix: str = "") -> Table | None:
+    """R@1 and AuROC of the in-session revisits driven the same way and in reverse, per set
+    (point values; the sets' counts in the note). None where no set carries headings."""
+    index = CellIndex(cells)
+    counts = {}
+    for ts in test_sets:
+        for env in index.train_envs:
+            for method in index.methods:
+                cell = index.get(env, method, ts)
+                if cell is not None and "num_reverse" in cell.metrics:
+                    counts[ts] = (int(cell.metrics["num_same_direction"]),
+                                  int(cell.metrics["num_reverse"]))
+    sets = [ts for ts in test_sets if ts in counts]
+    if not sets:
+        return None
+    header = ["trained on", "method"] + [f"{ts} {label}" for ts in sets
+                                         for _, label, _ in DIRECTION_METRICS]
+    table = Table("In-session revisits by direction: driven the same way or in reverse",
+                  header, [], groups=_metric_groups(sets, per=len(DIRECTION_METRICS)),
+                  subheader=["trained on", "method"] + [
+                      label for _ in sets for _, label, _ in DIRECTION_METRICS])
+    for env in index.train_envs:
+        start = len(table.rows)
+        for method in index.methods:
+            row: list[object] = [env, method]
+            for ts in sets:
+                cell = index.get(env, method, ts)
+                for key, _, _ in DIRECTION_METRICS:
+                    name = key if key.startswith("recall") else key + suffix
+                    if cell is not None and cell.novel:
+                        table.marked.add((len(table.rows), len(row)))
+                    row.append(index.value(env, method, ts, name))
+            table.rows.append(row)
+        for col in range(2, len(header)):
+            _bold_best(table, range(start, len(table.rows)), col, +1)
+    table.note = (
+        "A revisit is driven in reverse when its heading differs by more than 90° from the "
+        "nearest earlier scan within the revisit radius. R@1 over that group's revisits; AuROC "
+        "of the " + ("similarity-based" if suffix else "native") + " uncertainty telling its "
+        "correct top-1s from its wrong ones (no-match queries are in neither group). Revisits "
+        "same / reverse: " + ", ".join(f"{ts} {a} / {b}" for ts, (a, b) in counts.items())
+        + ". † marks a novel environment; bold: best per column.")
+    return table
+
+
 def _difference(value: float, reps: np.ndarray | None, base: np.ndarray | None,
                 direction: int, level: float) -> Estimate:
     """A cell that shows a difference to the baseline: its interval is the paired one."""

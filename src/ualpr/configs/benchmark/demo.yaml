@@ -1,17 +1,19 @@
 # The default main job: four generated environments, MinkLoc3D trained on the old town, every
-# method tested on every environment (cross-run) and on two in-session loops. Meant to finish in
+# method tested on every environment (cross-run), on two in-session loops and on an old town
+# seen by a lidar the network never trained on (a narrow 70-degree view, like a Livox Avia). Meant to finish in
 # under 30 minutes on a 2-core laptop CPU; the measured time is in the README.
 name: demo
 description: >
   Procedural worlds (old town, suburb, campus, riverside). MinkLoc3D trained on the old town;
-  the other environments are novel.
+  the other environments are novel, and so is oldtown_avia: an old town recorded with a
+  narrow-view lidar (70 degrees, like a Livox Avia) instead of the 64-beam spinning one.
 seed: 0
 device: auto
 data:
   worlds: ../worlds/demo.yaml
 network: ../train/minkloc3d_demo.yaml
 train_on: [oldtown]
-test_on: [oldtown, suburb, campus, riverside, oldtown_02, riverside_02]
+test_on: [oldtown, suburb, campus, riverside, oldtown_02, riverside_02, oldtown_avia]
 methods:
   standard: {}
   ppe: {}
@@ -26,6 +28,7 @@ methods:
   standard+ratio: {}
   standard+zscore: {}
   standard+learned: {}   # P(top-1 wrong) from retrieval evidence; trained on folds of the old town
+  scancontext: {}        # the handcrafted baseline (Kim and Kim, 2018): nothing to train
 ablation:
   ensemble_sizes: [1, 2, 3, 4, 5]
 runtime: {database: 1000, queries: 10, rounds: 3}

@@ -20,6 +20,7 @@ methods:
   standard+ratio: {}
   standard+zscore: {}
   standard+learned: {}                         # beyond the paper: a learned error model
+  scancontext: {}                              # the handcrafted baseline: nothing to train
 ablation:
   ensemble_sizes: [1, 2, 3]
 runtime: {database: 200, queries: 3, rounds: 1}

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ualpr.configfile import read_yaml, validate
 
@@ -22,11 +23,33 @@ def _ordered_range(v: tuple[float, float], low: float, high: float) -> tuple[flo
     return v
 
 
-class SensorSpec(_Strict):
-    """The simulated lidar (see `lidar.LidarConfig`); defaults resemble a 64-beam Ouster."""
+# Named sensors: `sensor: vlp16`, or `sensor: {preset: vlp16, range_noise_m: 0.03}` to change
+# a field. Vertical fields of view and ranges from the makers' data sheets; columns per turn
+# kept near 1024 so a scan costs about the same. The Avia's non-repetitive rosette is modelled
+# as a uniform grid over its 70.4 x 77.2 degree view (what its 0.1 s integration covers).
+SENSOR_PRESETS: dict[str, dict] = {
+    "vlp16": {"beams": 16, "vfov_deg": (-15.0, 15.0), "max_range_m": 100.0,
+              "range_noise_m": 0.03},                                  # Velodyne VLP-16
+    "hdl32": {"beams": 32, "vfov_deg": (-30.67, 10.67), "max_range_m": 100.0,
+              "range_noise_m": 0.02},                                  # Velodyne HDL-32E
+    "os1-64": {},                                                      # Ouster OS1-64 (default)
+    "os1-128": {"beams": 128, "vfov_deg": (-22.5, 22.5)},              # Ouster OS1-128
+    "avia": {"beams": 80, "vfov_deg": (-38.6, 38.6), "hfov_deg": 70.4, "columns": 2048,
+             "max_range_m": 190.0, "range_noise_m": 0.02},             # Livox Avia
+}
 
+
+class SensorSpec(_Strict):
+    """The simulated lidar (see `lidar.LidarConfig`); defaults resemble a 64-beam Ouster.
+
+    `preset` names one of `SENSOR_PRESETS`, whose values replace the defaults (fields given
+    beside it win); a bare name stands for `{preset: name}`. `hfov_deg`: the horizontal field
+    of view, centred on the forward axis (360 for a spinning lidar)."""
+
+    preset: str | None = None
     beams: int = Field(64, ge=1, le=1024)
     vfov_deg: tuple[float, float] = (-22.5, 22.5)
+    hfov_deg: float = Field(360.0, gt=0, le=360)
     columns: int = Field(1024, ge=8, le=16384)
     max_range_m: float = Field(120.0, gt=0, le=1000)
     min_range_m: float = Field(0.3, ge=0, le=100)
@@ -34,6 +57,19 @@ class SensorSpec(_Strict):
     range_noise_m: float = Field(0.015, ge=0, le=10)
     dropout: float = Field(0.02, ge=0, le=1)
     dropout_far: float = Field(0.25, ge=0, le=1)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_preset(cls, data: object) -> object:
+        if isinstance(data, str):
+            data = {"preset": data}
+        if isinstance(data, dict) and data.get("preset") is not None:
+            name = data["preset"]
+            if name not in SENSOR_PRESETS:
+                raise ValueError(f"unknown sensor preset {name!r}: use one of "
+                                 f"{', '.join(SENSOR_PRESETS)}")
+            data = {**SENSOR_PRESETS[name], **data}
+        return data
 
 
     @field_validator("vfov_deg")
@@ -137,6 +173,8 @@ class EnvironmentSpec(_Strict):
     size_m: tuple[float, float] = (800.0, 800.0)
     cross_run: CrossRunSpec | None = CrossRunSpec()
     insession: InSessionSpec | None = None
+    sensor: SensorSpec | None = Field(None, description="this environment's lidar; default: "
+                                      "the config's `sensor`")
 
     @field_validator("size_m")
     @classmethod
@@ -152,6 +190,31 @@ class WorldsConfig(_Strict):
     submap: SubmapSpec = SubmapSpec()
     variation: VariationSpec = VariationSpec()
     environments: list[EnvironmentSpec] = Field(min_length=1, max_length=100)
+    training_mixes: dict[str, list[str]] = Field(
+        default_factory=dict, description="name -> training sets (an environment's cross-run "
+        "set `<env>`, its in-session one `<env>_insession`) pooled into "
+        "training_queries_<name>.pickle: one network trained on many styles and sensors")
+
+    @model_validator(mode="after")
+    def _mixes(self) -> WorldsConfig:
+        available = {e.name for e in self.environments if e.cross_run is not None} | {
+            f"{e.name}_insession" for e in self.environments
+            if e.insession is not None and e.insession.train_sequences > 0}
+        for name, parts in self.training_mixes.items():
+            if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_-]*", name) or name in available:
+                raise ValueError(f"training_mixes: {name!r} must be a new name (letters, "
+                                 "digits, _ and -)")
+            unknown = [p for p in parts if p not in available]
+            if not parts or unknown:
+                raise ValueError(f"training_mixes.{name}: unknown training set(s) "
+                                 f"{', '.join(map(repr, unknown)) or '(none given)'} "
+                                 f"(available: {', '.join(sorted(available))})")
+        return self
+
+    def sensor_of(self, environment: str) -> SensorSpec:
+        """The lidar that records `environment`: its own, else the config's."""
+        spec = next(e for e in self.environments if e.name == environment)
+        return spec.sensor or self.sensor
 
     @field_validator("environments")
     @classmethod

@@ -24,6 +24,7 @@ import json
 import multiprocessing as mp
 import os
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +42,8 @@ from ualpr.data.preprocess import (
     normalise_mulran,
     normalise_pointnetvlad,
 )
+from ualpr.data.safe_pickle import TrainingTuple
+from ualpr.data.sets import REVERSE_DEG, heading_changes
 from ualpr.data.synthetic.config import WorldsConfig
 from ualpr.data.synthetic.lidar import Lidar, LidarConfig, Pose, Scene, Weather
 from ualpr.data.synthetic.plan import (
@@ -48,7 +51,6 @@ from ualpr.data.synthetic.plan import (
     RunPlan,
     env_key,
     plan_environment,
-    reverse_revisits,
     seed_for,
 )
 from ualpr.fileio import remove_stale_temps, write_text_atomic
@@ -62,16 +64,18 @@ WEATHER = {
 
 
 # --------------------------------------------------------------------------- submaps
-def lidar_config(config: WorldsConfig) -> LidarConfig:
-    s = config.sensor
+def lidar_config(config: WorldsConfig, environment: str | None = None) -> LidarConfig:
+    """The lidar of `environment` (its own sensor, else the config's)."""
+    s = config.sensor if environment is None else config.sensor_of(environment)
     return LidarConfig(s.beams, tuple(s.vfov_deg), s.columns, s.max_range_m, s.min_range_m,
-                       s.mount_height_m, s.range_noise_m, s.dropout, s.dropout_far)
+                       s.mount_height_m, s.range_noise_m, s.dropout, s.dropout_far, s.hfov_deg)
 
 
-def submap_config(config: WorldsConfig) -> SubmapConfig:
+def submap_config(config: WorldsConfig, environment: str | None = None) -> SubmapConfig:
     s = config.submap
+    sensor = config.sensor if environment is None else config.sensor_of(environment)
     return SubmapConfig(s.min_range_m, s.max_range_m, s.crop_m, s.ground, s.ground_threshold_m,
-                        config.sensor.mount_height_m)
+                        sensor.mount_height_m)
 
 
 def render_submap(
@@ -96,8 +100,7 @@ class _Worker:
 
     def __init__(self, config: WorldsConfig, out: Path) -> None:
         self.config, self.out = config, out
-        self.lidar = Lidar(lidar_config(config))
-        self.cfg = submap_config(config)
+        self.lidars: dict[str, tuple[Lidar, SubmapConfig]] = {}
         self.plans: dict[str, EnvPlan] = {}
         self.scenes: dict[tuple, Scene] = {}
 
@@ -119,12 +122,16 @@ class _Worker:
             spec = next(e for e in self.config.environments if e.name == env)
             self.plans[env] = plan_environment(self.config, spec)
         plan = self.plans[env]
+        if env not in self.lidars:
+            self.lidars[env] = (Lidar(lidar_config(self.config, env)),
+                                submap_config(self.config, env))
+        lidar, cfg = self.lidars[env]
         run = next(r for r in plan.runs() if r.folder == folder and r.submap_dir == submap_dir)
         scene = self.scene(plan, run)
         weather = WEATHER[run.conditions["weather"]]
         for i in indices:
             rng = np.random.default_rng(seed_for(self.config.seed, *run.seed_keys, i))
-            arr = render_submap(self.lidar, scene, run.poses[i], weather, rng, self.cfg,
+            arr = render_submap(lidar, scene, run.poses[i], weather, rng, cfg,
                                 run.suffix == ".npy")
             path = self.out / run.path(i)
             if run.suffix == ".npy":
@@ -192,6 +199,7 @@ def write_sets(config: WorldsConfig, plans: list[EnvPlan], out: Path) -> dict:
     """CSVs, then pickles (via `ualpr.data.build`), then benchmark.json: the last writes."""
     sets: list[dict] = []
     envs: list[dict] = []
+    training: dict[str, dict[int, TrainingTuple]] = {}
     for plan in plans:
         for run in plan.runs():
             if run.poses:
@@ -215,6 +223,7 @@ def write_sets(config: WorldsConfig, plans: list[EnvPlan], out: Path) -> dict:
                                            r.clock_hz)]
             tuples = build.build_training_tuples(train, cr.train_positive_m,
                                                  cr.train_non_negative_m)
+            training[name] = tuples
             path = out / f"training_queries_{name}.pickle"
             write_training_pickle(path, tuples)
             sets.append({"name": name, "protocol": "training", "file": path.name,
@@ -226,6 +235,7 @@ def write_sets(config: WorldsConfig, plans: list[EnvPlan], out: Path) -> dict:
             for r in plan.test_sequences:
                 scans = build.read_run_folder(out, r.folder, r.submap_dir, r.csv_name, r.suffix,
                                               r.clock_hz)
+                scans = [replace(sm, yaw=p.yaw) for sm, p in zip(scans, r.poses, strict=True)]
                 s = build.build_insession_set(r.folder, out, scans)
                 path = build.write_insession_set(s, out, ins.exclude_s, ins.revisit_m)
                 tt, revisit = build.insession_cutoffs(s.timestamps, s.positions, ins.exclude_s,
@@ -234,7 +244,8 @@ def write_sets(config: WorldsConfig, plans: list[EnvPlan], out: Path) -> dict:
                              "exclude_s": ins.exclude_s, "revisit_m": ins.revisit_m,
                              "scans": len(scans), "queries": int((tt > 0).sum()),
                              "revisits": int(revisit.sum()),
-                             "reverse_revisits": reverse_revisits(r, tt, revisit, ins.revisit_m),
+                             "reverse_revisits": int((heading_changes(
+                                 s.positions, s.yaws, tt, ins.revisit_m) > REVERSE_DEG).sum()),
                              "no_match_queries": int(((tt > 0) & ~revisit).sum())})
             if plan.train_sequences:
                 train = [sm for r in plan.train_sequences for sm in
@@ -242,6 +253,7 @@ def write_sets(config: WorldsConfig, plans: list[EnvPlan], out: Path) -> dict:
                                                r.suffix, r.clock_hz)]
                 tuples = build.build_training_tuples(train, ins.train_positive_m,
                                                      ins.train_non_negative_m)
+                training[f"{name}_insession"] = tuples
                 path = out / f"training_queries_{name}_insession.pickle"
                 write_training_pickle(path, tuples)
                 sets.append({"name": f"{name}_insession", "protocol": "training",
@@ -251,6 +263,7 @@ def write_sets(config: WorldsConfig, plans: list[EnvPlan], out: Path) -> dict:
                                               + " (separate drives)"})
         envs.append({
             "name": name, "style": plan.spec.style, "size_m": list(plan.spec.size_m),
+            "sensor": config.sensor_of(name).model_dump(mode="json"),
             "seed_spawn_key": [env_key(name)], "utm_origin": list(plan.world.utm_origin),
             "test_regions_easting_northing": [
                 [plan.world.utm_origin[1] + x0, plan.world.utm_origin[0] + y0,
@@ -259,6 +272,13 @@ def write_sets(config: WorldsConfig, plans: list[EnvPlan], out: Path) -> dict:
             "runs": [{"folder": r.folder, "submaps": r.submap_dir, "count": len(r.poses),
                       **r.conditions} for r in plan.runs()],
         })
+    for mix, parts in config.training_mixes.items():
+        tuples = build.pool_training_tuples([training[p] for p in parts])
+        path = out / f"training_queries_{mix}.pickle"
+        write_training_pickle(path, tuples)
+        sets.append({"name": mix, "protocol": "training", "file": path.name, "mix_of": parts,
+                     "tuples": len(tuples), "disjoint_from": "the test regions and sequences "
+                                                            "of its parts"})
     summary = {
         "generator": "ualpr generate",
         "formats": {"cross_run": "PointNetVLAD .bin float64 4096x3 in [-1, 1]",

@@ -30,6 +30,7 @@ class LidarConfig:
     range_noise_m: float = 0.015
     dropout: float = 0.02  # probability of losing a return at zero range
     dropout_far: float = 0.25  # extra probability at max range (grows with (range / max)^2)
+    hfov_deg: float = 360.0  # horizontal field of view, centred on +x (360: spinning)
 
     def beam_elevations(self) -> np.ndarray:
         """Beam elevation angles in radians, ascending, evenly spread over the vertical FOV."""
@@ -158,6 +159,11 @@ class Lidar:
             (np.cos(el) * np.cos(az)).ravel(), (np.cos(el) * np.sin(az)).ravel(), np.sin(el).ravel()
         )
         self._dirs32 = tuple(a.astype(np.float32) for a in self.dirs_sensor)
+        # rays outside a narrow horizontal view never return (none are dropped at 360 degrees,
+        # so a spinning sensor's scans and random draws are unchanged)
+        self.in_view = np.broadcast_to(
+            np.abs(self.azimuths) <= np.deg2rad(c.hfov_deg) / 2 + 1e-12,
+            (len(self.elevations), len(self.azimuths))).ravel()
 
     def scan(
         self, scene: Scene, pose: Pose, rng: np.random.Generator,
@@ -185,7 +191,7 @@ class Lidar:
         # ground plane at z = -h in the level frame
         t = np.full(nrays, np.inf)
         refl = np.zeros(nrays)
-        down = dirs[2] < -1e-9
+        down = (dirs[2] < -1e-9) & self.in_view
         tg = np.where(down, -h / np.where(down, dirs[2], -1.0), np.inf)
         cy, sy = np.cos(pose.yaw), np.sin(pose.yaw)
         g = np.flatnonzero(tg < limit)
@@ -199,7 +205,7 @@ class Lidar:
         if len(idx):
             self._cast_primitives(scene, idx, pose, dirs, h, limit, rng, t, refl)
 
-        hit = np.isfinite(t) & (t < limit) & (t > c.min_range_m)
+        hit = np.isfinite(t) & (t < limit) & (t > c.min_range_m) & self.in_view
         r = t[hit]
         sigma = c.range_noise_m * weather.range_noise_scale
         r = r + rng.normal(0.0, sigma, len(r))

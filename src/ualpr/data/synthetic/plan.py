@@ -207,19 +207,3 @@ def _plan_insession(config: WorldsConfig, plan: EnvPlan, ek: int) -> None:
         rp.poses = poses
         plan.routes[name] = route
         (plan.train_sequences if k < ins.train_sequences else plan.test_sequences).append(rp)
-
-
-def reverse_revisits(run: RunPlan, tt: np.ndarray, revisit: np.ndarray,
-                     revisit_m: float) -> int:
-    """How many revisit queries of an in-session run are driven in the reverse direction: the
-    nearest scan of the query's database heads more than 90 degrees away."""
-    from scipy.spatial import cKDTree
-
-    xy = np.array([[p.x, p.y] for p in run.poses]).reshape(-1, 2)
-    yaw = np.array([p.yaw for p in run.poses])
-    count = 0
-    for i in np.flatnonzero(revisit):
-        _, j = cKDTree(xy[: tt[i]]).query(xy[i], distance_upper_bound=revisit_m)
-        if j < tt[i] and abs(np.angle(np.exp(1j * (yaw[i] - yaw[j])))) > np.pi / 2:
-            count += 1
-    return count
