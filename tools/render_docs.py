@@ -285,7 +285,87 @@ def learned_ablation(doc: dict) -> str:
     return "\n".join(lines) + f"\n\nNovel sets: {', '.join(ab['novel_sets'])}."
 
 
+REAL = {"generalist": REPO / "docs" / "results" / "hku.json",
+        "demo": REPO / "docs" / "results" / "demo_hku.json",
+        "raw": REPO / "docs" / "results" / "hku1_scancontext_raw.json"}
+REAL_SETS = ("HKU_1", "HKU_2", "HKU_cross")
+
+
+def _network_rows(path: Path, label: str) -> list[tuple[str, str, dict]]:
+    """(network, method, {set: cell}) of a results file's real-recording cells."""
+    if not path.is_file():
+        return []
+    doc = json.loads(path.read_text(encoding="utf-8"))
+    train = _train(doc)
+    return [(label if m != "scancontext" else "none (handcrafted)", m, by_set)
+            for m, by_set in doc["cells"][train].items()
+            if any(s in by_set for s in REAL_SETS)]
+
+
+def real_lidar(doc: dict) -> str:
+    """The real development recordings: R@1 / AuROC of every method of the demo's network and
+    of the generalist, and Scan Context; the issue's two goals, met or by how far."""
+    rows = _network_rows(REAL["demo"], "demo (old town only)")
+    general = _network_rows(REAL["generalist"], "generalist")
+    rows += [r for r in general if r[1] != "scancontext" or not any(
+        x[1] == "scancontext" for x in rows)]
+    if not rows:
+        return "No real-recording results committed (docs/results/hku.json, demo_hku.json)."
+    sets = [s for s in REAL_SETS if any(s in r[2] for r in rows)]
+    lines = ["| network | method | " + " | ".join(f"{s} R@1 / AuROC" for s in sets) + " |",
+             "|---|---|" + "---:|" * len(sets)]
+    for net, m, by_set in rows:
+        lines.append(f"| {net} | {_name(m)} | " + " | ".join(
+            f"{_num(by_set.get(s, {}).get('recall@1'))} / {_num(by_set.get(s, {}).get('auroc'))}"
+            for s in sets) + " |")
+    goals = []
+    for s in sets:
+        sc = next((r[2][s]["recall@1"] for r in rows if r[1] == "scancontext" and s in r[2]), None)
+        nets = [(r[2][s]["recall@1"], r[0], r[1]) for r in rows
+                if r[1] != "scancontext" and s in r[2] and r[2][s].get("recall@1") is not None]
+        aurocs = [(r[2][s]["auroc"], r[0], r[1]) for r in rows
+                  if s in r[2] and r[2][s].get("auroc") is not None]
+        if not nets or sc is None or not aurocs:
+            continue
+        best, net, _ = max(nets)
+        top, anet, am = max(aurocs)
+        goals.append(
+            f"{s}: the best network R@1 ({net}, {_num(best)}) is "
+            + (f"{_num(best - sc)} points above" if best > sc else f"{_num(sc - best)} points "
+               "below") + f" Scan Context's {_num(sc)}; the best AuROC ({_name(am)}, {anet}) is "
+            f"{_num(top)}, " + ("meeting 75" if top >= 75 else f"{_num(75 - top)} short of 75"))
+    text = "\n".join(lines)
+    if goals:
+        text += "\n\nThe goals, per recording: " + "; ".join(goals) + "."
+    if REAL["raw"].is_file():
+        raw = json.loads(REAL["raw"].read_text(encoding="utf-8"))
+        m = raw["metrics"]
+        text += (f"\n\nScan Context on the raw scans of {raw['recording']} "
+                 f"(`ualpr loop-closure --method scancontext`, {raw['exclude_s']:g} s): R@1 "
+                 f"{_num(m['recall@1'])}, AuROC {_num(m['auroc'])} over {m['num_queries']} "
+                 "queries.")
+    return text
+
+
+def generalist_vs_demo(doc: dict) -> str:
+    """Standard's R@1 / AuROC per generated test set: the demo's network against the
+    generalist's (the same test sets, byte for byte)."""
+    if not REAL["generalist"].is_file():
+        return "No generalist results committed (docs/results/hku.json)."
+    gen = json.loads(REAL["generalist"].read_text(encoding="utf-8"))
+    g = gen["cells"][_train(gen)]["standard"]
+    d = doc["cells"][_train(doc)]["standard"]
+    sets = [s for s in _sets(doc) if s in g]
+    lines = ["| network (Standard) | " + " | ".join(sets) + " |", "|---|" + "---:|" * len(sets)]
+    for label, cells in (("demo (old town only)", d), ("generalist", g)):
+        lines.append(f"| {label} | " + " | ".join(
+            f"{_num(cells[s].get('recall@1'))} / {_num(cells[s].get('auroc'))}" for s in sets)
+            + " |")
+    return "\n".join(lines)
+
+
 BLOCKS: dict[str, Callable[[dict], str]] = {
+    "real-lidar": real_lidar, "generalist-vs-demo": generalist_vs_demo,
     "demo-learned": demo_learned, "learned-ablation": learned_ablation,
     "demo-loops": demo_loops, "demo-one-pass": demo_one_pass, "demo-directions": demo_directions,
     "demo-table": demo_table, "demo-differences": demo_differences,
