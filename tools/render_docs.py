@@ -286,9 +286,11 @@ def learned_ablation(doc: dict) -> str:
 
 
 REAL = {"generalist": REPO / "docs" / "results" / "hku.json",
-        "demo": REPO / "docs" / "results" / "demo_hku.json",
-        "raw": REPO / "docs" / "results" / "hku1_scancontext_raw.json"}
+        "demo": REPO / "docs" / "results" / "demo_hku.json"}
 REAL_SETS = ("HKU_1", "HKU_2", "HKU_cross")
+# Scan Context on a recording's raw scans: `ualpr loop-closure`'s summary.json, one per set.
+REAL_RAW = {"HKU_1": REPO / "docs" / "results" / "hku1_scancontext_raw.json",
+            "HKU_2": REPO / "docs" / "results" / "hku2_scancontext_raw.json"}
 
 
 def _network_rows(path: Path, label: str) -> list[tuple[str, str, dict]]:
@@ -302,9 +304,42 @@ def _network_rows(path: Path, label: str) -> list[tuple[str, str, dict]]:
             if any(s in by_set for s in REAL_SETS)]
 
 
+def _interval(cell: dict, key: str) -> str:
+    ci = cell.get(f"{key}_ci")
+    return f" [{_num(ci[0])}, {_num(ci[1])}]" if ci else ""
+
+
+def _real_goal(s: str, rows: list[tuple[str, str, dict]], raw: dict | None) -> str | None:
+    """One recording's verdict on the issue's two goals: the best network's R@1 against Scan
+    Context's (on the same submaps and, where committed, on raw scans), and the best AuROC."""
+    sc = next((r[2][s] for r in rows if r[1] == "scancontext" and s in r[2]), None)
+    nets = [r for r in rows if r[1] != "scancontext" and r[2].get(s, {}).get("recall@1")
+            is not None]
+    scored = [r for r in rows if r[2].get(s, {}).get("auroc") is not None]
+    if not nets or sc is None or not scored:
+        return None
+    net, bm, cells = max(nets, key=lambda r: r[2][s]["recall@1"])
+    best = cells[s]["recall@1"]
+    versus = [(sc["recall@1"], f"Scan Context's {_num(sc['recall@1'])}"
+               f"{_interval(sc, 'recall@1')} on the same submaps")]
+    if raw:
+        versus.append((raw["metrics"]["recall@1"],
+                       f"its {_num(raw['metrics']['recall@1'])} on raw scans"))
+    against = " and ".join(
+        (f"{_num(best - r)} points above" if best > r else f"{_num(r - best)} points below")
+        + f" {what}" for r, what in versus)
+    anet, am, acells = max(scored, key=lambda r: r[2][s]["auroc"])
+    top = acells[s]["auroc"]
+    return (f"{s}: the best network R@1 ({_name(bm)}, {net}, {_num(best)}"
+            f"{_interval(cells[s], 'recall@1')}) is {against}; the best AuROC ({_name(am)}, "
+            f"{anet}) is {_num(top)}, "
+            + ("meeting 75" if top >= 75 else f"{_num(75 - top)} short of 75"))
+
+
 def real_lidar(doc: dict) -> str:
     """The real development recordings: R@1 / AuROC of every method of the demo's network and
-    of the generalist, and Scan Context; the issue's two goals, met or by how far."""
+    of the generalist, and Scan Context; the issue's two goals, met or by how far; how many
+    revisits each loop has per direction; Scan Context on raw scans."""
     rows = _network_rows(REAL["demo"], "demo (old town only)")
     general = _network_rows(REAL["generalist"], "generalist")
     rows += [r for r in general if r[1] != "scancontext" or not any(
@@ -318,29 +353,21 @@ def real_lidar(doc: dict) -> str:
         lines.append(f"| {net} | {_name(m)} | " + " | ".join(
             f"{_num(by_set.get(s, {}).get('recall@1'))} / {_num(by_set.get(s, {}).get('auroc'))}"
             for s in sets) + " |")
-    goals = []
-    for s in sets:
-        sc = next((r[2][s]["recall@1"] for r in rows if r[1] == "scancontext" and s in r[2]), None)
-        nets = [(r[2][s]["recall@1"], r[0], r[1]) for r in rows
-                if r[1] != "scancontext" and s in r[2] and r[2][s].get("recall@1") is not None]
-        aurocs = [(r[2][s]["auroc"], r[0], r[1]) for r in rows
-                  if s in r[2] and r[2][s].get("auroc") is not None]
-        if not nets or sc is None or not aurocs:
-            continue
-        best, net, _ = max(nets)
-        top, anet, am = max(aurocs)
-        goals.append(
-            f"{s}: the best network R@1 ({net}, {_num(best)}) is "
-            + (f"{_num(best - sc)} points above" if best > sc else f"{_num(sc - best)} points "
-               "below") + f" Scan Context's {_num(sc)}; the best AuROC ({_name(am)}, {anet}) is "
-            f"{_num(top)}, " + ("meeting 75" if top >= 75 else f"{_num(75 - top)} short of 75"))
+    raws = {s: json.loads(p.read_text(encoding="utf-8")) for s, p in REAL_RAW.items()
+            if p.is_file()}
+    goals = [g for s in sets if (g := _real_goal(s, rows, raws.get(s)))]
     text = "\n".join(lines)
     if goals:
-        text += "\n\nThe goals, per recording: " + "; ".join(goals) + "."
-    if REAL["raw"].is_file():
-        raw = json.loads(REAL["raw"].read_text(encoding="utf-8"))
+        text += ("\n\nThe goals, per recording (R@1 with its 95% block-bootstrap interval): "
+                 + "; ".join(goals) + ".")
+    directions = [f"{s} {c['num_same_direction']} same-direction and {c['num_reverse']} reverse"
+                  for s in sets for c in [rows[0][2].get(s, {})] if "num_reverse" in c]
+    if directions:
+        text += ("\n\nRevisits by direction (within 90 degrees of the earlier heading or not): "
+                 + "; ".join(directions) + ".")
+    for s, raw in raws.items():
         m = raw["metrics"]
-        text += (f"\n\nScan Context on the raw scans of {raw['recording']} "
+        text += (f"\n\nScan Context on the raw scans of {s} "
                  f"(`ualpr loop-closure --method scancontext`, {raw['exclude_s']:g} s): R@1 "
                  f"{_num(m['recall@1'])}, AuROC {_num(m['auroc'])} over {m['num_queries']} "
                  "queries.")
@@ -361,6 +388,12 @@ def generalist_vs_demo(doc: dict) -> str:
         lines.append(f"| {label} | " + " | ".join(
             f"{_num(cells[s].get('recall@1'))} / {_num(cells[s].get('auroc'))}" for s in sets)
             + " |")
+    steps = gen.get("step_seconds", {})
+    if "train" in steps:
+        lines.append(f"\nThe generalist trained in {steps['train'] / 60:.0f} min on "
+                     f"{gen.get('machine') or 'the benchmark machine'}, after "
+                     f"{steps.get('generate', 0) / 60:.0f} min generating its worlds "
+                     "(`step_seconds` of docs/results/hku.json).")
     return "\n".join(lines)
 
 

@@ -76,7 +76,7 @@ class STUNLoss(nn.Module):
                 var: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         loss = stun_loss(teacher, student, var)
         return loss, {"loss": float(loss.detach()),
-                      "teacher_distance": float(((teacher - student) ** 2).sum(-1).mean()),
+                      "teacher_distance": float(((teacher - student.detach()) ** 2).sum(-1).mean()),
                       "variance": float(var.detach().mean())}
 
 

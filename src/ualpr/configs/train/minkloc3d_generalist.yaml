@@ -1,7 +1,7 @@
 # The generalist MinkLoc3D: the demo network's shape and schedule on the pooled training set of
 # six worlds, six lidars and both frames (`configs/worlds/generalist.yaml`), with a random
 # full-yaw rotation per sample so that a place driven the other way is a place seen before.
-# About 6,000 training tuples: under 30 minutes on 2 cores.
+# About 5,100 training tuples: 18 minutes on 2 cores (AMD EPYC; docs/results/hku.json).
 seed: 0
 device: auto
 data:
