@@ -164,7 +164,7 @@ def test_real_recordings_as_test_sets_beside_generated_ones(finished, tmp_path):
             assert math.isfinite(float(row[f"{name} R@1"])), (row["method"], name)
     config = json.loads((finished / "results" / "smoke_town" / "standard" / "HKU_1"
                          / "config.json").read_text())
-    assert config["exclude_seconds"] == 30.0
+    assert config["arguments"]["exclude_seconds"] == 30.0
     results = json.loads((finished / "results.json").read_text())
     cell = results["cells"]["smoke_town"]["scancontext"]["HKU_1"]
     assert cell["novel"] and cell["num_queries"] > 150
