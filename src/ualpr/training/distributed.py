@@ -2,9 +2,10 @@
 
 `init_distributed` reads RANK / WORLD_SIZE / LOCAL_RANK (torchrun sets them) and joins the group
 with gloo on CPU or nccl on CUDA; without them it is a single process and nothing is initialised.
-`gather_with_grad` concatenates every process's embeddings in rank order, keeping the autograd
-graph of the local part, so batch-hard mining sees the whole global batch while each process
-back-propagates only through its own samples.
+`gather_with_grad` concatenates every process's outputs in rank order, keeping the autograd graph
+of the local part, so an objective's loss (batch-hard mining, MLS over positive pairs, a mean)
+is the whole global batch's while each process back-propagates only through its own samples.
+A batch that does not divide by the world size is shared unequally; the gathers allow that.
 """
 
 from __future__ import annotations
@@ -51,19 +52,33 @@ def init_distributed(device_choice: str) -> DistContext:
     return DistContext(rank, world, local_rank, device)
 
 
-def gather_with_grad(x: torch.Tensor, ctx: DistContext) -> torch.Tensor:
-    """All processes' `x` (equal shapes) in rank order; gradients flow into the local part only."""
+def _all_gather(x: torch.Tensor, ctx: DistContext, dim: int) -> list[torch.Tensor]:
+    """Every process's `x` in rank order; their sizes along `dim` may differ (an odd batch is
+    shared unequally), collectives cannot: each part is padded to the longest and cut back."""
+    size = torch.tensor([x.shape[dim]], device=x.device)
+    sizes = [torch.empty_like(size) for _ in range(ctx.world_size)]
+    dist.all_gather(sizes, size)
+    counts = [int(n) for n in sizes]
+    x = x.movedim(dim, 0)
+    padded = x.new_zeros((max(counts), *x.shape[1:]))
+    padded[:len(x)] = x
+    parts = [torch.empty_like(padded) for _ in range(ctx.world_size)]
+    dist.all_gather(parts, padded)
+    return [p[:n].movedim(0, dim) for p, n in zip(parts, counts, strict=True)]
+
+
+def gather_with_grad(x: torch.Tensor, ctx: DistContext, dim: int = 0) -> torch.Tensor:
+    """All processes' `x` joined along `dim` in rank order; gradients flow into the local part
+    only."""
     if not ctx.distributed:
         return x
-    parts = [torch.empty_like(x) for _ in range(ctx.world_size)]
-    dist.all_gather(parts, x.detach().contiguous())
+    parts = _all_gather(x.detach(), ctx, dim)
     parts[ctx.rank] = x
-    return torch.cat(parts)
+    return torch.cat(parts, dim)
 
 
-def gather(x: torch.Tensor, ctx: DistContext) -> torch.Tensor:
+def gather(x: torch.Tensor, ctx: DistContext, dim: int = 0) -> torch.Tensor:
+    """All processes' `x` joined along `dim` in rank order (no gradient)."""
     if not ctx.distributed:
         return x
-    parts = [torch.empty_like(x) for _ in range(ctx.world_size)]
-    dist.all_gather(parts, x.contiguous())
-    return torch.cat(parts)
+    return torch.cat(_all_gather(x, ctx, dim), dim)
