@@ -79,7 +79,8 @@ def test_training_clouds_come_in_seeded_batches_without_a_single_cloud() -> None
 
     dataset = [(torch.rand(16, 3), i) for i in range(9)]
     seen = []
-    tc = TrainingClouds(dataset, 4, seed=3, augment=lambda c, e, s: seen.append((e, s)) or c,
+    tc = TrainingClouds(dataset, 4, seed=3,
+                        augment=lambda c, e, s, offset: seen.append((e, s, offset)) or c,
                         ctx=DistContext())
     first = tc.batches(1)
     assert [len(b) for b in first] == [4, 4]  # 9 clouds: the last single one is left out
@@ -87,4 +88,4 @@ def test_training_clouds_come_in_seeded_batches_without_a_single_cloud() -> None
     assert not all(np.array_equal(a, b) for a, b in zip(first, tc.batches(2), strict=True))
     order = np.random.default_rng([3, 0]).permutation(9)  # epoch 1 = the seed's 0th order
     np.testing.assert_array_equal(np.concatenate(first), order[:8])
-    assert tc.clouds(first[0], epoch=1, step=0).shape == (4, 16, 3) and seen == [(0, 0)]
+    assert tc.clouds(first[0], epoch=1, step=0).shape == (4, 16, 3) and seen == [(0, 0, 0)]

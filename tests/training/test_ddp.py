@@ -14,7 +14,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
 from ualpr.data.sets import load_training_set
-from ualpr.training.distributed import DistContext, init_distributed
+from ualpr.training.distributed import DistContext, gather, gather_with_grad, init_distributed
 from ualpr.training.loop import Objective, Schedule, fit, share
 from ualpr.training.losses import BatchHardTripletLoss
 from ualpr.training.mining import GeographicMasks
@@ -58,7 +58,7 @@ def _worker(rank: int, port: int, pickle_path: str, out_dir: str) -> None:
         net = DistributedDataParallel(_TinyNet())
         loss, stats = compute_loss(net, clouds[part], labels[part], masks,
                                    BatchHardTripletLoss(margin=0.2), ctx)
-        loss.backward()
+        (loss * WORLD).backward()  # as `fit` does: DDP averages, each process owns its slice
         grads = {n: p.grad for n, p in net.module.named_parameters()}
         torch.save({"grads": grads, "stats": stats}, Path(out_dir) / f"rank{rank}.pt")
     finally:
@@ -91,13 +91,17 @@ def test_two_process_gradients_match_one_process_on_the_whole_batch(tiny_world, 
             torch.testing.assert_close(got["grads"][name], p.grad, rtol=1e-5, atol=1e-7)
 
 
+def _line() -> nn.Linear:
+    torch.manual_seed(0)
+    return nn.Linear(4, 1)
+
+
 class _Regression(Objective):
     """A toy objective for the one training loop: least squares on fixed data, batches of 8
-    shared out by `share` (what every method objective does)."""
+    shared out by `share`, the predictions gathered (what every objective does)."""
 
     def __init__(self, ctx: DistContext) -> None:
-        torch.manual_seed(0)
-        super().__init__(nn.Linear(4, 1), ctx)
+        super().__init__(ctx)
         g = torch.Generator().manual_seed(3)
         self.x = torch.randn(32, 4, generator=g)
         self.y = self.x @ torch.tensor([[1.0], [-2.0], [0.5], [3.0]])
@@ -106,9 +110,10 @@ class _Regression(Objective):
         order = np.random.default_rng([0, epoch]).permutation(32)
         return [share(order[s:s + 8], self.ctx) for s in range(0, 32, 8)]
 
-    def loss(self, batch: np.ndarray, epoch: int, step: int):
+    def loss(self, module: nn.Module, batch: np.ndarray, epoch: int, step: int):
         idx = torch.from_numpy(batch)
-        loss = ((self.step_module(self.x[idx]) - self.y[idx]) ** 2).mean()
+        pred = gather_with_grad(module(self.x[idx]), self.ctx)
+        loss = ((pred - gather(self.y[idx], self.ctx)) ** 2).mean()
         return loss, {"loss": float(loss.detach())}
 
 
@@ -118,21 +123,22 @@ def _fit_worker(rank: int, port: int, out_dir: str) -> None:
     torch.set_num_threads(1)
     ctx = init_distributed("cpu")
     try:
-        fit(_Regression(ctx), Path(out_dir), Schedule(3, 0.05), seed=0, progress=False)
+        fit(_line(), _Regression(ctx), Path(out_dir), Schedule(3, 0.05), seed=0, progress=False)
     finally:
         dist.destroy_process_group()
 
 
-def test_every_objective_trains_under_ddp_as_in_one_process(tmp_path) -> None:
-    """The loop wraps any objective's module in DDP: two processes on halves of every batch end
-    at the weights of one process on the whole batches."""
+def test_the_loop_trains_a_toy_objective_under_ddp_as_in_one_process(tmp_path) -> None:
+    """The loop wraps the trained module in DDP: two processes on halves of every batch end at
+    the weights of one process on the whole batches (every real objective:
+    test_ddp_objectives.py)."""
     from safetensors.torch import load_file
 
     mp.spawn(_fit_worker, args=(_free_port(), str(tmp_path / "ddp")), nprocs=WORLD, join=True)
-    fit(_Regression(DistContext()), tmp_path / "one", Schedule(3, 0.05), seed=0,
+    fit(_line(), _Regression(DistContext()), tmp_path / "one", Schedule(3, 0.05), seed=0,
         progress=False)
     ddp, one = load_file(tmp_path / "ddp" / "model.safetensors"), load_file(
         tmp_path / "one" / "model.safetensors")
     for k in one:
         torch.testing.assert_close(ddp[k], one[k], rtol=1e-5, atol=1e-6)
-    assert not torch.equal(one["weight"], _Regression(DistContext()).trained.weight)
+    assert not torch.equal(one["weight"], _line().weight)

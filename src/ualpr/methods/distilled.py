@@ -47,7 +47,7 @@ from ualpr.methods.runs import (
     single_run,
     train_method_run,
 )
-from ualpr.training.distributed import DistContext
+from ualpr.training.distributed import DistContext, gather, gather_with_grad
 from ualpr.training.loop import Objective, Schedule
 
 
@@ -84,6 +84,15 @@ class MultiHeadNetwork(OnDescriptor):
         """(M, B, L) unit descriptors of the heads from the network's descriptors (B, L)."""
         return F.normalize(torch.stack([h(d) for h in self.heads]), dim=-1)
 
+    def forward(self, clouds: Any, *, prepared: bool = False,
+                per_head: bool = False) -> torch.Tensor:
+        """The (B, M * L) descriptors of `clouds`, or with `per_head` the heads' (M, B, L) unit
+        descriptors; `prepared`: `clouds` is what the network's `prepare` made of them.
+        Training asks for the heads in this one call, the forward DDP sees, so that the
+        network and every head are in it."""
+        d = self.net.forward_prepared(clouds) if prepared else self.net(clouds)
+        return self.per_head(d) if per_head else self.from_descriptor(d)
+
     def from_descriptor(self, d: torch.Tensor) -> torch.Tensor:
         heads = self.per_head(d)
         return heads.permute(1, 0, 2).reshape(d.shape[0], -1) / self.num_heads ** 0.5
@@ -104,43 +113,44 @@ class DistillationLoss(nn.Module):
 
 
 class DistilledObjective(Objective):
-    """Head m of the student learns where member m points, on the members' augmented training
-    clouds (one quantisation and one set of kernel maps for all where the networks share
-    them)."""
+    """Head m of the student (the trained module, a `MultiHeadNetwork` whose network is a copy
+    of member 0) learns where member m points, on the members' augmented training clouds (one
+    quantisation and one set of kernel maps for all where the networks share them)."""
 
-    def __init__(self, student: MultiHeadNetwork, members: Sequence[nn.Module],
-                 clouds: TrainingClouds, opts: DistilledTrainOptions, ctx: DistContext) -> None:
-        super().__init__(student, ctx)
+    def __init__(self, members: Sequence[nn.Module], clouds: TrainingClouds,
+                 opts: DistilledTrainOptions, ctx: DistContext) -> None:
+        super().__init__(ctx)
         self.members = list(members)
         self.clouds, self.opts = clouds, opts
-        self.shared = prepare_signature(student.net) is not None and all(
-            prepare_signature(m) == prepare_signature(student.net) for m in self.members)
+        first = prepare_signature(self.members[0])  # the student's too: its network is a copy
+        self.shared = first is not None and all(
+            prepare_signature(m) == first for m in self.members)
         self.loss_fn = DistillationLoss()
 
-    def param_groups(self, lr: float) -> list[dict[str, Any]]:
-        student = self.trained
-        groups = [{"params": list(student.heads.parameters()), "lr": self.opts.lr}]
+    def param_groups(self, module: nn.Module, lr: float) -> list[dict[str, Any]]:
+        groups = [{"params": list(module.heads.parameters()), "lr": self.opts.lr}]
         if self.opts.backbone_lr > 0:
-            groups.append({"params": list(student.net.parameters()), "lr": self.opts.backbone_lr})
+            groups.append({"params": list(module.net.parameters()), "lr": self.opts.backbone_lr})
         return groups
 
-    def train_mode(self) -> None:
-        self.trained.train()
-        self.trained.net.train(self.opts.backbone_lr > 0)  # frozen: keeps its batch statistics
+    def train_mode(self, module: nn.Module) -> None:
+        module.train()
+        module.net.train(self.opts.backbone_lr > 0)  # frozen: keeps its batch statistics
 
     def batches(self, epoch: int) -> list[np.ndarray]:
         return self.clouds.batches(epoch)
 
-    def loss(self, batch: np.ndarray, epoch: int,
+    def loss(self, module: nn.Module, batch: np.ndarray, epoch: int,
              step: int) -> tuple[torch.Tensor, dict[str, float]]:
         clouds = self.clouds.clouds(batch, epoch, step)
-        student = self.trained
-        x = student.net.prepare(clouds) if self.shared else None
+        x = self.members[0].prepare(clouds) if self.shared else None
         with torch.no_grad():
             targets = torch.stack([m(clouds) if x is None else m.forward_prepared(x)
                                    for m in self.members])
-        d = student.net(clouds) if x is None else student.net.forward_prepared(x)
-        return self.loss_fn(student.per_head(d), targets)
+        heads = (module(clouds, per_head=True) if x is None
+                 else module(x, prepared=True, per_head=True))
+        return self.loss_fn(gather_with_grad(heads, self.ctx, dim=1),
+                            gather(targets, self.ctx, dim=1))
 
 
 @dataclass
@@ -272,12 +282,12 @@ def train_distilled(request: TrainRequest, opts: DistilledTrainOptions) -> None:
     student.to(ctx.device).requires_grad_(True)
     if opts.backbone_lr <= 0:
         student.net.requires_grad_(False)
-    objective = DistilledObjective(student, members, TrainingClouds(
+    objective = DistilledObjective(members, TrainingClouds(
         dataset, opts.batch_size, seed, augment, ctx), opts, ctx)
     record = {"method": "distilled", "teacher": str(Path(request.teacher).resolve()),
               "members": [str(p) for p in member_paths],
               "member_fingerprints": [module_fingerprint(m) for m in members],
               "dim": dim, "heads": len(members), "train": asdict(opts), "seed": seed}
-    train_method_run(out, objective, Schedule(opts.epochs, opts.lr, opts.weight_decay), record,
-                     seed=seed, resume=request.resume, progress=request.progress,
+    train_method_run(out, student, objective, Schedule(opts.epochs, opts.lr, opts.weight_decay),
+                     record, seed=seed, resume=request.resume, progress=request.progress,
                      desc="distil epoch")

@@ -46,7 +46,7 @@ from ualpr.methods.runs import (
     single_run,
     train_method_run,
 )
-from ualpr.training.distributed import DistContext
+from ualpr.training.distributed import DistContext, gather, gather_with_grad
 from ualpr.training.loop import Objective, Schedule
 
 LOG_2PI = math.log(2 * math.pi)
@@ -69,6 +69,14 @@ class PPEHead(nn.Module):
         return 1e-6 + torch.exp(self.scale * self.mlp(descriptor) + self.shift)
 
 
+def gaussian(d: torch.Tensor, head: nn.Module,
+             normalize: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mu, variance) of descriptors: `mu` the descriptor (unit length with `normalize`), the
+    variance `head`'s (the head being trained, or its DDP wrapper)."""
+    mu = F.normalize(d, dim=-1) if normalize else d
+    return mu, head(d)
+
+
 class PPENetwork(OnDescriptor):
     """Frozen network + variance head: `forward(clouds) -> (mu, variance)`."""
 
@@ -84,11 +92,8 @@ class PPENetwork(OnDescriptor):
         self.net.eval()  # frozen: its batch norm statistics never move
         return self
 
-    def from_descriptor(self, d: torch.Tensor,
-                        head: nn.Module | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(mu, variance) of descriptors; `head` replaces the head (its DDP wrapper)."""
-        mu = F.normalize(d, dim=-1) if self.normalize else d
-        return mu, (head or self.head)(d)
+    def from_descriptor(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return gaussian(d, self.head, self.normalize)
 
 
 # --------------------------------------------------------------------------- MLS
@@ -290,32 +295,33 @@ def positive_mask(batch: np.ndarray, positives: sparse.csr_matrix) -> torch.Tens
 
 
 class PPEObjective(Objective):
-    """The variance head learns the mutual likelihood score of positive pairs, on descriptors
-    of the training clouds from the frozen network (computed once, through the cache)."""
+    """The variance head (the trained module, a `PPEHead`) learns the mutual likelihood score
+    of positive pairs, on descriptors of the training clouds from the frozen network (computed
+    once, through the cache); every positive pair of the global batch counts, wherever its two
+    halves were computed."""
 
-    def __init__(self, net: PPENetwork, descriptors: torch.Tensor,
-                 positives: Sequence[np.ndarray], batch_pairs: int, seed: int,
-                 ctx: DistContext) -> None:
-        super().__init__(net.head, ctx)
-        self.net, self.descriptors = net, descriptors
+    def __init__(self, descriptors: torch.Tensor, positives: Sequence[np.ndarray],
+                 batch_pairs: int, seed: int, ctx: DistContext, normalize: bool = True) -> None:
+        super().__init__(ctx)
+        self.descriptors, self.normalize = descriptors, normalize
         self.positives, self.batch_pairs, self.seed = positives, batch_pairs, seed
         self.pos_matrix = positive_matrix(positives)
         self.loss_fn = MLSLoss()
 
     def batches(self, epoch: int) -> list[np.ndarray]:
+        rng = np.random.default_rng([self.seed, epoch - 1])
+        return positive_pair_batches(self.positives, self.batch_pairs, rng)
+
+    def loss(self, module: nn.Module, batch: np.ndarray, epoch: int,
+             step: int) -> tuple[torch.Tensor, dict[str, float]]:
         from ualpr.training.loop import share
 
-        rng = np.random.default_rng([self.seed, epoch - 1])
-        # a batch is (anchor, positive) pairs side by side: share whole pairs
-        return [share(b.reshape(-1, 2), self.ctx).reshape(-1)
-                for b in positive_pair_batches(self.positives, self.batch_pairs, rng)]
-
-    def loss(self, batch: np.ndarray, epoch: int,
-             step: int) -> tuple[torch.Tensor, dict[str, float]]:
-        d = self.descriptors[torch.from_numpy(batch).to(self.ctx.device)]
-        mu, var = self.net.from_descriptor(d, self.step_module)
+        # a batch is (anchor, positive) pairs side by side: each process takes whole pairs
+        mine = share(batch.reshape(-1, 2), self.ctx).reshape(-1)
+        d = self.descriptors[torch.from_numpy(mine).to(self.ctx.device)]
+        mu, var = gaussian(d, module, self.normalize)
         mask = positive_mask(batch, self.pos_matrix).to(self.ctx.device)
-        return self.loss_fn(mu, var, mask)
+        return self.loss_fn(gather(mu, self.ctx), gather_with_grad(var, self.ctx), mask)
 
 
 def train_ppe(request: TrainRequest, opts: PPETrainOptions) -> None:
@@ -342,14 +348,15 @@ def train_ppe(request: TrainRequest, opts: PPETrainOptions) -> None:
     descriptors = _frozen_descriptors(backbone, training.root, paths, out / "descriptor_cache",
                                       ctx.device, request.progress).to(ctx.device)
     dim = descriptors.shape[1]
-    net = PPENetwork(backbone, PPEHead(dim, opts.hidden), opts.normalize).to(ctx.device)
-    objective = PPEObjective(net, descriptors, positives, opts.batch_pairs, seed, ctx)
+    head = PPEHead(dim, opts.hidden).to(ctx.device)
+    objective = PPEObjective(descriptors, positives, opts.batch_pairs, seed, ctx,
+                             opts.normalize)
     record = {"method": "ppe", "teacher": str(teacher_run),
               "teacher_fingerprint": module_fingerprint(backbone), "dim": dim,
               "hidden": opts.hidden, "normalize": opts.normalize, "train": asdict(opts),
               "seed": seed}
-    train_method_run(out, objective, Schedule(opts.epochs, opts.lr, opts.weight_decay), record,
-                     seed=seed, resume=request.resume, progress=request.progress,
+    train_method_run(out, head, objective, Schedule(opts.epochs, opts.lr, opts.weight_decay),
+                     record, seed=seed, resume=request.resume, progress=request.progress,
                      desc="ppe epoch")
 
 

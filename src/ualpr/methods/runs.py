@@ -158,18 +158,23 @@ def refuse_to_overwrite(out: Path, resume: bool) -> None:
 # and, once training has finished, `complete: true` and the per-epoch losses.
 
 
-def train_method_run(out: Path, objective: Any, schedule: Any, record: dict[str, Any], *,
-                     seed: int, resume: bool, progress: bool, desc: str) -> None:
-    """Train `objective` into the method run `out`: `method.json` first (incomplete), the loop,
-    then the record marked complete with the per-epoch losses."""
+def train_method_run(out: Path, module: nn.Module, objective: Any, schedule: Any,
+                     record: dict[str, Any], *, seed: int, resume: bool, progress: bool,
+                     desc: str) -> None:
+    """Train `module` on `objective` into the method run `out`: `method.json` first
+    (incomplete), the loop, then the record marked complete with the per-epoch losses (the
+    main process writes it, as it writes everything else of the run)."""
     from ualpr.training.loop import fit
 
-    write_method_json(out, {**record, "complete": False})
-    history = fit(objective, out, schedule, seed=seed, resume=resume, progress=progress,
-                  desc=desc)
+    main = objective.ctx.is_main
+    if main:
+        write_method_json(out, {**record, "complete": False})
+    history = fit(module, objective, out, schedule, seed=seed, resume=resume,
+                  progress=progress, desc=desc)
     record.update(complete=True, log=[{"epoch": int(r["epoch"]), "loss": r.get("loss")}
                                       for r in history])
-    write_method_json(out, record)
+    if main:
+        write_method_json(out, record)
 
 
 def load_run_weights(run: Path, module: nn.Module, what: str, legacy: str) -> nn.Module:
@@ -188,7 +193,8 @@ class TrainingClouds:
     """The training clouds a student learns on, as STUN and the distilled ensemble do: a new
     order every epoch (from (seed, epoch)), batches of `batch_size` (a last single cloud is
     skipped: batch norm cannot train on one), this process's share of each, and the teacher
-    run's augmentation (the same clouds go to the teacher and the student)."""
+    run's augmentation (the same clouds go to the teacher and the student), drawn for each
+    cloud's place in the whole batch, so a share is augmented as in one process."""
 
     def __init__(self, dataset: Any, batch_size: int, seed: int, augment: Any,
                  ctx: Any) -> None:
@@ -196,21 +202,22 @@ class TrainingClouds:
         self.augment, self.ctx = augment, ctx
 
     def batches(self, epoch: int) -> list[np.ndarray]:
-        """Epoch `epoch`'s batches of cloud indices (epochs count from 1)."""
-        from ualpr.training.loop import share
-
+        """Epoch `epoch`'s global batches of cloud indices (epochs count from 1)."""
         order = np.random.default_rng([self.seed, epoch - 1]).permutation(len(self.dataset))
         out = []
         for s in range(0, len(order), self.batch_size):
             idx = order[s:s + self.batch_size]
             if len(idx) >= 2:
-                out.append(share(idx, self.ctx))
+                out.append(idx)
         return out
 
-    def clouds(self, idx: np.ndarray, epoch: int, step: int) -> torch.Tensor:
-        """The augmented clouds of one batch, on the training device."""
-        clouds = torch.stack([self.dataset[int(i)][0] for i in idx])
-        return self.augment(clouds, epoch - 1, step).to(self.ctx.device)
+    def clouds(self, batch: np.ndarray, epoch: int, step: int) -> torch.Tensor:
+        """This process's share of a global batch's augmented clouds, on the training device."""
+        from ualpr.training.loop import share_slice
+
+        part = share_slice(len(batch), self.ctx)
+        clouds = torch.stack([self.dataset[int(i)][0] for i in batch[part]])
+        return self.augment(clouds, epoch - 1, step, offset=part.start).to(self.ctx.device)
 
 
 # --------------------------------------------------------------------------- links and copies

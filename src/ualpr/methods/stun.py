@@ -39,7 +39,7 @@ from ualpr.methods.runs import (
     single_run,
     train_method_run,
 )
-from ualpr.training.distributed import DistContext
+from ualpr.training.distributed import DistContext, gather, gather_with_grad
 from ualpr.training.loop import Objective, Schedule
 
 
@@ -81,12 +81,11 @@ class STUNLoss(nn.Module):
 
 
 class STUNObjective(Objective):
-    """The student learns the frozen teacher's descriptor and a variance, on the teacher's
-    augmented training clouds."""
+    """The student (the trained module, a `STUNStudent`) learns the frozen teacher's
+    descriptor and a variance, on the teacher's augmented training clouds."""
 
-    def __init__(self, student: STUNStudent, teacher: nn.Module, clouds: TrainingClouds,
-                 ctx: DistContext) -> None:
-        super().__init__(student, ctx)
+    def __init__(self, teacher: nn.Module, clouds: TrainingClouds, ctx: DistContext) -> None:
+        super().__init__(ctx)
         self.teacher = teacher
         self.clouds = clouds
         self.loss_fn = STUNLoss()
@@ -94,13 +93,14 @@ class STUNObjective(Objective):
     def batches(self, epoch: int) -> list[np.ndarray]:
         return self.clouds.batches(epoch)
 
-    def loss(self, batch: np.ndarray, epoch: int,
+    def loss(self, module: nn.Module, batch: np.ndarray, epoch: int,
              step: int) -> tuple[torch.Tensor, dict[str, float]]:
         clouds = self.clouds.clouds(batch, epoch, step)
         with torch.no_grad():
             t = self.teacher(clouds)
-        mu, var = self.step_module(clouds)
-        return self.loss_fn(t, mu, var)
+        mu, var = module(clouds)
+        return self.loss_fn(gather(t, self.ctx), gather_with_grad(mu, self.ctx),
+                            gather_with_grad(var, self.ctx))
 
 
 @dataclass
@@ -226,11 +226,11 @@ def train_stun(request: TrainRequest, opts: STUNTrainOptions) -> None:
     student = STUNStudent(net, dim, opts.normalized_head).to(ctx.device)
     for p in student.parameters():
         p.requires_grad_(True)
-    objective = STUNObjective(student, teacher, TrainingClouds(dataset, opts.batch_size, seed,
-                                                               augment, ctx), ctx)
+    objective = STUNObjective(teacher, TrainingClouds(dataset, opts.batch_size, seed, augment,
+                                                      ctx), ctx)
     record = {"method": "stun", "teacher": str(teacher_run),
               "teacher_fingerprint": module_fingerprint(teacher), "dim": dim,
               "train": asdict(opts), "seed": seed}
-    train_method_run(out, objective, Schedule(opts.epochs, opts.lr, opts.weight_decay), record,
-                     seed=seed, resume=request.resume, progress=request.progress,
+    train_method_run(out, student, objective, Schedule(opts.epochs, opts.lr, opts.weight_decay),
+                     record, seed=seed, resume=request.resume, progress=request.progress,
                      desc="stun epoch")

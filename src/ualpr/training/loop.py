@@ -1,12 +1,17 @@
 """One training loop for every objective: the base network's triplets, packed members, PPE's MLS
 head, STUN's student and the distilled heads.
 
-An `Objective` owns what differs between them: the module it trains, the batches of an epoch
-(this process's share of every global batch) and the loss of a batch, a `(loss, stats)` pair.
-`fit` owns what is the same: a seed per epoch, the Adam optimiser and its step schedule, one
-progress bar and one line per epoch, `metrics.csv`, a checkpoint after every epoch in the one
-format of `ualpr.training.checkpoints` (safetensors weights + JSON state, optimiser included),
-resume from the last complete epoch, the final `model.safetensors`, and DDP under torchrun.
+`fit(module, objective, ...)` trains `module`; an `Objective` owns what differs between runs:
+the batches of an epoch and the loss of a batch, a `(loss, stats)` pair. `fit` owns what is the
+same: a seed per epoch, the Adam optimiser and its step schedule, one progress bar and one line
+per epoch, `metrics.csv`, a checkpoint after every epoch in the one format of
+`ualpr.training.checkpoints` (safetensors weights + JSON state, optimiser included), resume
+from the last complete epoch, the final `model.safetensors`, and DDP under torchrun.
+
+The objective never holds the trained module: `fit` hands it to `loss` on every step, wrapped in
+DistributedDataParallel under torchrun, so the network cannot be run around the wrapper (DDP
+averages only the gradients of what went through its forward; anything else trains each
+process apart, and only process 0's weights would be saved).
 
 Epochs are numbered from 1. Resuming after epoch k replays epochs k+1.. exactly as an
 uninterrupted run would: every epoch reseeds torch from (seed, epoch), and objectives derive
@@ -42,56 +47,66 @@ def epoch_seed(seed: int, epoch: int) -> int:
     return int(np.random.SeedSequence([seed, epoch]).generate_state(1, np.uint64)[0] >> 1)
 
 
+def share_slice(n: int, ctx: DistContext) -> slice:
+    """Where this process's contiguous part of a global batch of `n` lies (`np.array_split`'s
+    parts: the first `n % world_size` processes take one more)."""
+    size, extra = divmod(n, ctx.world_size)
+    start = ctx.rank * size + min(ctx.rank, extra)
+    return slice(start, start + size + int(ctx.rank < extra))
+
+
 def share(indices: np.ndarray, ctx: DistContext) -> np.ndarray:
     """This process's part of a global batch (all of it in a single process)."""
     if not ctx.distributed:
         return indices
-    return np.array_split(indices, ctx.world_size)[ctx.rank]
+    return indices[share_slice(len(indices), ctx)]
 
 
-class Objective(nn.Module, ABC):
-    """What one training run minimises.
+class Objective(ABC):
+    """What one training run minimises, on the module `fit` trains and hands to `loss`.
 
-    `trained` is the module whose weights are optimised and saved; `step_module` is what `loss`
-    calls to run it (the loop replaces it by its DDP wrapper when training on several
-    processes). Subclasses define `batches` and `loss`, and may refine the rest.
+    Under torchrun every process runs its share of each global batch through the module (one
+    forward of it per step: all that trains must go through that forward) and gathers the
+    outputs (`ualpr.training.distributed.gather_with_grad`), so the loss is the global batch's
+    and agrees on every process. Subclasses define `batches` and `loss`, and may refine the
+    rest; frozen networks (teachers) are theirs to hold, the trained module is not.
     """
 
-    def __init__(self, trained: nn.Module, ctx: DistContext = DistContext()) -> None:
-        super().__init__()
-        self.trained = trained
+    def __init__(self, ctx: DistContext = DistContext()) -> None:
         self.ctx = ctx
-        self.step_module: nn.Module = trained
 
     @abstractmethod
     def batches(self, epoch: int) -> Iterable[Any]:
-        """This process's batches of epoch `epoch`, in order."""
+        """The batches of epoch `epoch`, in order, as this process iterates them (each global
+        batch, or this process's share of it)."""
 
     @abstractmethod
-    def loss(self, batch: Any, epoch: int, step: int) -> tuple[torch.Tensor, dict[str, float]]:
-        """The loss of one batch (what DDP's averaged gradient should be the gradient of) and
-        statistics of it to average over the epoch."""
+    def loss(self, module: nn.Module, batch: Any, epoch: int,
+             step: int) -> tuple[torch.Tensor, dict[str, float]]:
+        """The loss of one global batch and statistics of it to average over the epoch, with
+        this process's share run through `module` (the trained module, or its DDP wrapper)."""
 
-    def param_groups(self, lr: float) -> list[dict[str, Any]]:
-        """The optimiser's parameter groups: every trainable parameter of `trained` at `lr`."""
-        return [{"params": [p for p in self.trained.parameters() if p.requires_grad], "lr": lr}]
+    def param_groups(self, module: nn.Module, lr: float) -> list[dict[str, Any]]:
+        """The optimiser's parameter groups of the trained module: every trainable parameter
+        at `lr`."""
+        return [{"params": [p for p in module.parameters() if p.requires_grad], "lr": lr}]
 
-    def train_mode(self) -> None:
-        """Put what trains into training mode at the start of every epoch."""
-        self.trained.train()
+    def train_mode(self, module: nn.Module) -> None:
+        """Put the trained module into training mode at the start of every epoch."""
+        module.train()
 
     def epoch_info(self) -> dict[str, float]:
         """Extra columns of this epoch's metrics row, taken before `end_epoch`."""
         return {}
 
-    def end_epoch(self, epoch: int, row: dict[str, float]) -> None:
+    def end_epoch(self, epoch: int, row: dict[str, float]) -> None:  # noqa: B027 - optional
         """What changes between epochs (the triplet sampler grows its batches)."""
 
     def state(self) -> dict[str, Any]:
         """JSON-able state a resume needs beyond the weights and the optimiser."""
         return {}
 
-    def load_state(self, state: dict[str, Any], where: Path) -> None:
+    def load_state(self, state: dict[str, Any], where: Path) -> None:  # noqa: B027 - optional
         """Restore `state()` from a checkpoint; a state that does not fit is a DataFormatError."""
 
     def postfix(self, stats: dict[str, float]) -> dict[str, str]:
@@ -151,13 +166,17 @@ def _resume(run_dir: Path, device: torch.device, modules: dict[str, Any],
 
 
 def fit(
-    objective: Objective, run_dir: str | Path, schedule: Schedule, *, seed: int,
-    resume: bool = False, progress: bool = True, desc: str = "epoch",
+    module: nn.Module, objective: Objective, run_dir: str | Path, schedule: Schedule, *,
+    seed: int, resume: bool = False, progress: bool = True, desc: str = "epoch",
     keep_checkpoints: int | None = None, on_epoch_end: EpochCallback | None = None,
     writer: Any = None,
 ) -> list[dict[str, float]]:
-    """Train `objective` for `schedule`; returns the per-epoch metrics. Writes
+    """Train `module` on `objective` for `schedule`; returns the per-epoch metrics. Writes
     `run_dir/checkpoints/`, `metrics.csv` and `model.safetensors` (the main process does).
+
+    Under torchrun the module is wrapped in DDP, which averages the processes' gradients; each
+    process back-propagates the global batch's loss through its own share only, so the loss is
+    multiplied by the world size to make the average the global batch's gradient.
 
     `on_epoch_end(epoch, row)` runs after each epoch's checkpoint is written (an exception there
     stops training like a kill would); `writer` is an optional scalar logger with
@@ -167,28 +186,29 @@ def fit(
 
     run_dir = Path(run_dir)
     ctx = objective.ctx
-    optimizer = torch.optim.Adam(objective.param_groups(schedule.lr), lr=schedule.lr,
+    optimizer = torch.optim.Adam(objective.param_groups(module, schedule.lr), lr=schedule.lr,
                                  weight_decay=schedule.weight_decay)
     scheduler = (torch.optim.lr_scheduler.MultiStepLR(optimizer, list(schedule.milestones),
                                                       schedule.gamma)
                  if schedule.milestones else None)
-    modules = {"model": objective.trained, "optimizer": optimizer, "scheduler": scheduler}
+    modules = {"model": module, "optimizer": optimizer, "scheduler": scheduler}
     start, history = _resume(run_dir, ctx.device, modules, objective) if resume else (0, [])
+    step_module = module
     if ctx.distributed:
         local = [ctx.device.index] if ctx.device.type == "cuda" else None
-        objective.step_module = DistributedDataParallel(objective.trained, device_ids=local)
+        step_module = DistributedDataParallel(module, device_ids=local)
     for epoch in range(start + 1, schedule.epochs + 1):
         torch.manual_seed(epoch_seed(seed, epoch))
-        objective.train_mode()
+        objective.train_mode(module)
         sums: dict[str, float] = {}
         batches = 0
         t0 = time.perf_counter()
         bar = tqdm(objective.batches(epoch), desc=f"{desc} {epoch}/{schedule.epochs}",
                    leave=False, disable=not (progress and ctx.is_main), dynamic_ncols=True)
         for step, batch in enumerate(bar):
-            loss, stats = objective.loss(batch, epoch, step)
+            loss, stats = objective.loss(step_module, batch, epoch, step)
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            (loss * ctx.world_size).backward()
             optimizer.step()
             batches += 1
             for k, v in stats.items():
@@ -205,7 +225,7 @@ def fit(
         history.append(row)
         if ctx.is_main:
             ckpt.save_state(ckpt.checkpoint_path(run_dir, epoch), {
-                "epoch": epoch, "model": objective.trained.state_dict(),
+                "epoch": epoch, "model": module.state_dict(),
                 "optimizer": optimizer.state_dict(),
                 "scheduler": None if scheduler is None else scheduler.state_dict(),
                 "objective": objective.state(), "history": history,
@@ -222,7 +242,7 @@ def fit(
         if on_epoch_end is not None:
             on_epoch_end(epoch, row)
     if ctx.is_main:
-        ckpt.save_weights(run_dir / ckpt.MODEL_NAME, objective.trained)
+        ckpt.save_weights(run_dir / ckpt.MODEL_NAME, module)
     if ctx.distributed:
         torch.distributed.barrier()
     return history

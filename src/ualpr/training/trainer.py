@@ -9,8 +9,9 @@ two hazards of MKL first): the model is initialised after `torch.manual_seed(see
 loop reseeds torch and the sampler's and augmentation's generators from (seed, epoch).
 
 Launched by torchrun, each process trains on a slice of every global batch; embeddings are
-gathered for mining and the loss is scaled by the world size, because DDP averages gradients
-while each process back-propagates only through its own slice.
+gathered for mining, so every process computes the global batch's loss (the loop scales it by
+the world size, because DDP averages gradients while each process back-propagates only through
+its own slice).
 """
 
 from __future__ import annotations
@@ -71,8 +72,8 @@ def compute_loss(
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Loss on the global batch from this process's slice (the whole batch in one process).
 
-    The returned loss is scaled so that DDP's gradient averaging yields the gradient of the
-    global-batch loss; the stats describe the global batch and agree on every process.
+    The loss and the stats describe the global batch and agree on every process (its gradient
+    flows through this process's slice only; `fit` scales it for DDP's averaging).
     `members` > 1: the descriptor holds that many members side by side (a packed ensemble),
     each learning from its own loss, as separately trained members would (one loss on the
     joined descriptor would train one network, not an ensemble).
@@ -81,21 +82,19 @@ def compute_loss(
     all_labels = gather(labels.to(ctx.device), ctx)
     pos, neg = masks(all_labels)
     if members == 1:
-        loss, stats = loss_fn(embeddings, pos, neg)
-        return loss * ctx.world_size, stats
+        return loss_fn(embeddings, pos, neg)
     parts = [loss_fn(e, pos, neg) for e in embeddings.chunk(members, dim=1)]
     loss = torch.stack([p[0] for p in parts]).mean()
     stats = {k: sum(p[1][k] for p in parts) / members for k in parts[0][1]}
-    return loss * ctx.world_size, stats
+    return loss, stats
 
 
 class TripletObjective(Objective):
     """Batch-hard triplets over batches of positive pairs, with the config's augmentation; the
     batch grows when too few triplets still violate the margin."""
 
-    def __init__(self, cfg: TrainConfig, model: nn.Module, training_set: TrainingSet,
-                 ctx: DistContext) -> None:
-        super().__init__(model, ctx)
+    def __init__(self, cfg: TrainConfig, training_set: TrainingSet, ctx: DistContext) -> None:
+        super().__init__(ctx)
         self.cfg = cfg
         self.masks = GeographicMasks(training_set)
         self.sampler = PairBatchSampler(
@@ -114,13 +113,13 @@ class TripletObjective(Objective):
         self.sampler.set_epoch(epoch)
         return self.loader
 
-    def loss(self, batch: tuple[torch.Tensor, torch.Tensor], epoch: int,
+    def loss(self, module: nn.Module, batch: tuple[torch.Tensor, torch.Tensor], epoch: int,
              step: int) -> tuple[torch.Tensor, dict[str, float]]:
         clouds, labels = batch
         clouds = self.augment(clouds, epoch, step, offset=self.ctx.rank * len(clouds))
         clouds = clouds.to(self.ctx.device, non_blocking=True)
-        return compute_loss(self.step_module, clouds, labels, self.masks, self.loss_fn,
-                            self.ctx, self.cfg.loss.members)
+        return compute_loss(module, clouds, labels, self.masks, self.loss_fn, self.ctx,
+                            self.cfg.loss.members)
 
     def epoch_info(self) -> dict[str, float]:
         return {"batch_size": self.sampler.batch_size}
@@ -251,14 +250,15 @@ def train(
     torch.manual_seed(cfg.seed)
     model = model_factory() if model_factory is not None else build_model(cfg.model.name,
                                                                           **cfg.model.kwargs)
-    objective = TripletObjective(cfg, model.to(ctx.device), training_set, ctx)
+    model = model.to(ctx.device)
+    objective = TripletObjective(cfg, training_set, ctx)
     schedule = Schedule(cfg.train.epochs, cfg.train.lr, cfg.train.weight_decay,
                         tuple(cfg.train.milestones), cfg.train.gamma)
     writer = _tensorboard(run_dir, cfg.tensorboard) if ctx.is_main else None
     try:
-        fit(objective, run_dir, schedule, seed=cfg.seed, resume=resuming, progress=progress,
-            keep_checkpoints=cfg.keep_checkpoints, on_epoch_end=on_epoch_end, writer=writer,
-            desc=f"{label} epoch" if label else "epoch")
+        fit(model, objective, run_dir, schedule, seed=cfg.seed, resume=resuming,
+            progress=progress, keep_checkpoints=cfg.keep_checkpoints, on_epoch_end=on_epoch_end,
+            writer=writer, desc=f"{label} epoch" if label else "epoch")
     finally:
         if writer is not None:
             writer.close()
