@@ -12,12 +12,31 @@ plot, so every stretch of street looks different and places can be recognised.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
 from ualpr.data.synthetic.world import RoadGraph, World, WorldBuilder
 
 STYLES = ("oldtown", "suburb", "campus", "riverside")
+
+
+@dataclass(frozen=True)
+class Streets:
+    """A style's streets: junction spacing, street widths and the ends of each street that
+    `frontage` keeps clear (a recording's route roads are laid out to the same measures)."""
+
+    spacing_m: float
+    width_m: tuple[float, float]
+    clear_m: float
+
+
+STREETS = {
+    "oldtown": Streets(60.0, (6.0, 9.0), 6.0),
+    "suburb": Streets(95.0, (7.0, 9.0), 7.0),
+    "campus": Streets(140.0, (14.0, 20.0), 14.0),
+    "riverside": Streets(80.0, (7.0, 8.0), 8.0),
+}
 
 
 def grid_roads(
@@ -95,8 +114,11 @@ def _yaw(v: np.ndarray) -> float:
 
 
 # --------------------------------------------------------------------------- styles
-def oldtown(rng: np.random.Generator, size: tuple[float, float]) -> World:
-    roads = grid_roads(rng, size, spacing=60.0, jitter=14.0, drop=0.18, width=(6.0, 9.0))
+def oldtown(rng: np.random.Generator, size: tuple[float, float],
+            roads: RoadGraph | None = None) -> World:
+    st = STREETS["oldtown"]
+    if roads is None:
+        roads = grid_roads(rng, size, st.spacing_m, jitter=14.0, drop=0.18, width=st.width_m)
     wb = WorldBuilder()
     sidewalk = 1.8
 
@@ -120,7 +142,7 @@ def oldtown(rng: np.random.Generator, size: tuple[float, float]) -> World:
                 wb.cylinder(q[0], q[1], 0.12, 0.0, 0.9, 0.5)
         return length
 
-    frontage(roads, rng, clear=6.0, place=place)
+    frontage(roads, rng, clear=st.clear_m, place=place)
     _squares(wb, roads, rng, count=max(1, int(size[0] * size[1] / 120_000)))
     wb.keep_clear_of(roads)
     return World("", "oldtown", wb.build(0.12), roads, np.array(wb.foliage, bool),
@@ -139,8 +161,11 @@ def _squares(wb: WorldBuilder, roads: RoadGraph, rng: np.random.Generator, count
             wb.tree(q[0], q[1], rng, height=7, crown=2.2)
 
 
-def suburb(rng: np.random.Generator, size: tuple[float, float]) -> World:
-    roads = grid_roads(rng, size, spacing=95.0, jitter=20.0, drop=0.12, width=(7.0, 9.0))
+def suburb(rng: np.random.Generator, size: tuple[float, float],
+           roads: RoadGraph | None = None) -> World:
+    st = STREETS["suburb"]
+    if roads is None:
+        roads = grid_roads(rng, size, st.spacing_m, jitter=20.0, drop=0.12, width=st.width_m)
     wb = WorldBuilder()
 
     def place(p: np.ndarray, u: np.ndarray, n: np.ndarray, hw: float, room: float) -> float:
@@ -180,15 +205,18 @@ def suburb(rng: np.random.Generator, size: tuple[float, float]) -> World:
                 wb.pole(q[0], q[1], rng.uniform(5, 7), 0.1)
         return plot
 
-    frontage(roads, rng, clear=7.0, place=place)
+    frontage(roads, rng, clear=st.clear_m, place=place)
     wb.keep_clear_of(roads)
     return World("", "suburb", wb.build(0.14), roads, np.array(wb.foliage, bool),
                  (0.0, 0.0, size[0], size[1]), parking_rate=0.12, pedestrian_rate=0.8,
                  sidewalk_m=2.0)
 
 
-def campus(rng: np.random.Generator, size: tuple[float, float]) -> World:
-    roads = grid_roads(rng, size, spacing=140.0, jitter=4.0, drop=0.05, width=(14.0, 20.0))
+def campus(rng: np.random.Generator, size: tuple[float, float],
+           roads: RoadGraph | None = None) -> World:
+    st = STREETS["campus"]
+    if roads is None:
+        roads = grid_roads(rng, size, st.spacing_m, jitter=4.0, drop=0.05, width=st.width_m)
     wb = WorldBuilder()
 
     def place(p: np.ndarray, u: np.ndarray, n: np.ndarray, hw: float, room: float) -> float:
@@ -218,7 +246,7 @@ def campus(rng: np.random.Generator, size: tuple[float, float]) -> World:
                    rng.uniform(4, 8), 0.45)
         return length + float(rng.uniform(2, 10))
 
-    frontage(roads, rng, clear=14.0, place=place)
+    frontage(roads, rng, clear=st.clear_m, place=place)
     # rows of avenue trees and light poles, regular like a planned campus, with missing ones
     for (a, b), w in zip(roads.edges, roads.widths):
         pa, pb = roads.nodes[a], roads.nodes[b]
@@ -243,11 +271,12 @@ def campus(rng: np.random.Generator, size: tuple[float, float]) -> World:
                  sidewalk_m=4.0)
 
 
-def riverside(rng: np.random.Generator, size: tuple[float, float]) -> World:
-    """A river road and a parallel back road joined by a few cross streets (so routes can loop)."""
+def _river_roads(rng: np.random.Generator, size: tuple[float, float],
+                 width: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, RoadGraph]:
+    """The river road, the parallel back road and the cross streets joining them."""
     sx, sy = size
     river_y = 0.3 * sy
-    xs = np.arange(0.0, sx + 1e-6, 80.0)
+    xs = np.arange(0.0, sx + 1e-6, STREETS["riverside"].spacing_m)
     main = np.column_stack([xs, river_y + 12 * np.sin(xs / 230.0 + rng.uniform(0, 6))])
     back = np.column_stack([xs, river_y + rng.uniform(160, 200) + 8 * np.sin(xs / 170.0)])
     nodes = np.concatenate([main, back])
@@ -256,11 +285,13 @@ def riverside(rng: np.random.Generator, size: tuple[float, float]) -> World:
     cross = sorted({0, m - 1, *rng.choice(np.arange(2, m - 2), size=max(1, m // 5), replace=False)})
     edges += [(int(i), int(m + i)) for i in cross]
     edges_arr = np.array(edges, np.int64)
-    widths = np.where(np.arange(len(edges_arr)) < m - 1, 8.0, 7.0)
-    roads = RoadGraph(nodes, edges_arr, widths)
-    wb = WorldBuilder()
-    # river side of the main road: railing posts, sparse trees and benches on the embankment
-    for i in range(m - 1):
+    widths = np.where(np.arange(len(edges_arr)) < m - 1, width[1], width[0])
+    return main, back, RoadGraph(nodes, edges_arr, widths)
+
+
+def _embankment(wb: WorldBuilder, main: np.ndarray, rng: np.random.Generator) -> None:
+    """The river side of the main road: railing posts, sparse trees and benches."""
+    for i in range(len(main) - 1):
         a, b = main[i], main[i + 1]
         length = float(np.hypot(*(b - a)))
         u = (b - a) / length
@@ -278,8 +309,27 @@ def riverside(rng: np.random.Generator, size: tuple[float, float]) -> World:
             q = a + u * rng.uniform(0, length) + n * 4.5
             wb.box(q[0], q[1], _yaw(u), 2.0, 0.6, 0.0, 0.5, 0.4)
 
+
+def riverside(rng: np.random.Generator, size: tuple[float, float],
+              roads: RoadGraph | None = None) -> World:
+    """A river road and a parallel back road joined by a few cross streets (so routes can loop).
+
+    Given `roads` (a recording's route), no river: its land side lines them (warehouses, yards,
+    fields, tree clusters) with power poles along every street."""
+    st = STREETS["riverside"]
+    sx, sy = size
+    river_y = 0.3 * sy
+    wb = WorldBuilder()
+    river = roads is None
+    if river:
+        main, back, roads = _river_roads(rng, size, st.width_m)
+        _embankment(wb, main, rng)
+        pole_lines = list(zip(back[:-1], back[1:]))
+    else:
+        pole_lines = list(roads.nodes[roads.edges])
+
     def place(p: np.ndarray, u: np.ndarray, n: np.ndarray, hw: float, room: float) -> float:
-        if n @ np.array([0.0, 1.0]) < 0 and abs(p[1] - river_y) < 40:
+        if river and n @ np.array([0.0, 1.0]) < 0 and abs(p[1] - river_y) < 40:
             return room + 1.0  # the river side is handled above
         kind = rng.choice(["warehouse", "field", "yard", "trees"], p=[0.35, 0.3, 0.15, 0.2])
         if kind == "warehouse":
@@ -316,38 +366,38 @@ def riverside(rng: np.random.Generator, size: tuple[float, float]) -> World:
             wb.cylinder(q[0], q[1], 0.75, 0.0, 1.2, 0.35)
         return length
 
-    frontage(roads, rng, clear=8.0, place=place)
-    # power line poles along the back road
-    for i in range(m - 1):
-        a, b = back[i], back[i + 1]
+    frontage(roads, rng, clear=st.clear_m, place=place)
+    for a, b in pole_lines:  # power line poles (along the back road beside a river)
         u = (b - a) / np.hypot(*(b - a))
         for s in np.arange(rng.uniform(0, 10), np.hypot(*(b - a)), 45.0):
             q = a + u * s + np.array([-u[1], u[0]]) * 6.5
             wb.pole(q[0], q[1], 10.0, 0.15, arm=2.0, yaw=_yaw(u) + np.pi / 2)
     wb.keep_clear_of(roads)
     scene = wb.build(0.18)
-    cell = 2.0
-    ny, nx = int(np.ceil(sy / cell)) + 1, int(np.ceil(sx / cell)) + 1
-    ys = (np.arange(ny) + 0.5) * cell
-    xs_c = (np.arange(nx) + 0.5) * cell
-    bank = np.interp(xs_c, main[:, 0], main[:, 1]) - 9.0  # water begins 9 m from the centre line
-    scene.water = ys[:, None] < bank[None, :]
-    scene.water_origin, scene.water_cell_m = (0.0, 0.0), cell
-    # drop anything standing in the water
-    keep_b = scene.boxes[:, 1] > np.interp(scene.boxes[:, 0], main[:, 0], main[:, 1]) - 9.0
-    scene.boxes = scene.boxes[keep_b]
+    if river:
+        cell = 2.0
+        ny, nx = int(np.ceil(sy / cell)) + 1, int(np.ceil(sx / cell)) + 1
+        ys = (np.arange(ny) + 0.5) * cell
+        xs_c = (np.arange(nx) + 0.5) * cell
+        bank = np.interp(xs_c, main[:, 0], main[:, 1]) - 9.0  # water from 9 m off the centre
+        scene.water = ys[:, None] < bank[None, :]
+        scene.water_origin, scene.water_cell_m = (0.0, 0.0), cell
+        # drop anything standing in the water
+        keep_b = scene.boxes[:, 1] > np.interp(scene.boxes[:, 0], main[:, 0], main[:, 1]) - 9.0
+        scene.boxes = scene.boxes[keep_b]
     return World("", "riverside", scene, roads, np.array(wb.foliage, bool),
                  (0.0, 0.0, sx, sy), parking_rate=0.04, pedestrian_rate=0.5, sidewalk_m=2.5)
 
 
-_BUILDERS: dict[str, Callable[[np.random.Generator, tuple[float, float]], World]] = {
+_BUILDERS: dict[str, Callable[..., World]] = {
     "oldtown": oldtown, "suburb": suburb, "campus": campus, "riverside": riverside,
 }
 
 
 def build_world(name: str, style: str, seed: np.random.SeedSequence,
-                size: tuple[float, float]) -> World:
-    """The world of environment `name` in `style`, fully determined by `seed`."""
-    world = _BUILDERS[style](np.random.default_rng(seed), size)
+                size: tuple[float, float], roads: RoadGraph | None = None) -> World:
+    """The world of environment `name` in `style`, fully determined by `seed`: on the style's
+    own streets, or lining `roads` (a recording's route) with the style's buildings."""
+    world = _BUILDERS[style](np.random.default_rng(seed), size, roads)
     world.name = name
     return world
