@@ -9,6 +9,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ualpr.configfile import read_yaml, validate
+from ualpr.data.synthetic.lidar import LidarConfig
 
 
 class _Strict(BaseModel):
@@ -71,6 +72,11 @@ class SensorSpec(_Strict):
             data = {**SENSOR_PRESETS[name], **data}
         return data
 
+    def lidar_config(self) -> LidarConfig:
+        """The simulated lidar this describes."""
+        return LidarConfig(self.beams, tuple(self.vfov_deg), self.columns, self.max_range_m,
+                           self.min_range_m, self.mount_height_m, self.range_noise_m,
+                           self.dropout, self.dropout_far, self.hfov_deg)
 
     @field_validator("vfov_deg")
     @classmethod

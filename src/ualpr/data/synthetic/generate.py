@@ -66,9 +66,7 @@ WEATHER = {
 # --------------------------------------------------------------------------- submaps
 def lidar_config(config: WorldsConfig, environment: str | None = None) -> LidarConfig:
     """The lidar of `environment` (its own sensor, else the config's)."""
-    s = config.sensor if environment is None else config.sensor_of(environment)
-    return LidarConfig(s.beams, tuple(s.vfov_deg), s.columns, s.max_range_m, s.min_range_m,
-                       s.mount_height_m, s.range_noise_m, s.dropout, s.dropout_far, s.hfov_deg)
+    return (config.sensor if environment is None else config.sensor_of(environment)).lidar_config()
 
 
 def submap_config(config: WorldsConfig, environment: str | None = None) -> SubmapConfig:
