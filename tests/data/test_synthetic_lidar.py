@@ -90,3 +90,48 @@ def test_dropout_removes_returns(dropout: float) -> None:
     pts, _ = _scan(Scene(), cfg=cfg)
     full, _ = _scan(Scene())
     assert len(pts) == pytest.approx(len(full) * (1 - dropout), rel=0.05)
+
+
+def test_pairs_enumerate_each_primitive_s_columns_then_beams() -> None:
+    from ualpr.data.synthetic.lidar import _pair_rays
+
+    rng = np.random.default_rng(5)
+    columns, beams = 64, 16
+    c0 = rng.integers(-5, columns, 40)  # spans may wrap around the first column
+    ncol, b0 = rng.integers(1, 20, 40), rng.integers(0, beams - 1, 40)
+    nbeam = np.minimum(rng.integers(1, 8, 40), beams - b0)
+    expect = [b * columns + c % columns for c0_, nc, b0_, nb in zip(c0, ncol, b0, nbeam)
+              for c in range(c0_, c0_ + nc) for b in range(b0_, b0_ + nb)]
+    assert _pair_rays(c0, ncol, b0, nbeam, columns).tolist() == expect
+
+
+@pytest.mark.parametrize("chunk", [7, 10**9])
+def test_casting_in_chunks_is_casting_in_one_go(monkeypatch, chunk: int) -> None:
+    """Rays are tested against primitives a cache-sized chunk at a time; any chunk size gives
+    the same scan to the bit and leaves the generator where one go would (foliage draws)."""
+    from ualpr.data.synthetic import lidar as module
+
+    rng = np.random.default_rng(4)
+    n = 80
+    scene = Scene(
+        boxes=np.column_stack([rng.uniform(-25, 25, (n, 2)), rng.uniform(0, 3, n),
+                               rng.uniform(0.5, 4, (n, 2)), np.zeros(n), rng.uniform(1, 12, n),
+                               rng.uniform(0.2, 0.8, n)]),
+        cylinders=np.column_stack([rng.uniform(-25, 25, (n, 2)), np.full(n, 0.2), np.zeros(n),
+                                   rng.uniform(1, 6, n), rng.uniform(0.2, 0.8, n)]),
+        ellipsoids=np.column_stack([rng.uniform(-25, 25, (n, 2)), rng.uniform(3, 8, n),
+                                    rng.uniform(1, 3, n), rng.uniform(1, 2, n),
+                                    np.full(n, 0.3), np.full(n, 0.4), np.zeros(n)]),
+    )
+    lidar, pose = Lidar(LidarConfig(beams=16, columns=256)), Pose(1.0, -2.0, 0.7, 0.01, -0.02)
+
+    def scan() -> tuple[np.ndarray, np.ndarray, float]:
+        gen = np.random.default_rng(0)
+        pts, refl = lidar.scan(scene, pose, gen)
+        return pts, refl, gen.random()
+
+    pts, refl, after = scan()
+    monkeypatch.setattr(module, "_CHUNK", chunk)
+    pts2, refl2, after2 = scan()
+    assert pts.tobytes() == pts2.tobytes() and refl.tobytes() == refl2.tobytes()
+    assert after == after2

@@ -3,6 +3,8 @@
 Pure numpy. Speed comes from azimuth (and elevation) binning: each primitive is tested only
 against the rays of the columns its azimuth span covers and the beams its elevation span covers,
 so a scan costs a few ray-primitive tests per ray instead of one per primitive in the world.
+Those tests run a cache-sized chunk of primitives at a time, with each primitive's own terms
+formed before they are repeated along its rays (twice as fast as one pass, the same bits).
 The scene is given in world coordinates; scans come back in the sensor frame (x forward, y left,
 z up, origin at the optical centre), tilted by the platform's pitch and roll like a real mount.
 """
@@ -159,6 +161,7 @@ class Lidar:
             (np.cos(el) * np.cos(az)).ravel(), (np.cos(el) * np.sin(az)).ravel(), np.sin(el).ravel()
         )
         self._dirs32 = tuple(a.astype(np.float32) for a in self.dirs_sensor)
+        self._dirs_rows = np.column_stack(self.dirs_sensor)  # (rays, 3): one gather per point
         # rays outside a narrow horizontal view never return (none are dropped at 360 degrees,
         # so a spinning sensor's scans and random draws are unchanged)
         self.in_view = np.broadcast_to(
@@ -180,13 +183,12 @@ class Lidar:
         if max_range_m is not None:
             limit = min(limit, max_range_m)
         tilt = _tilt_matrix(pose.pitch, pose.roll)
-        sx, sy_, sz = self.dirs_sensor
         d32 = self._dirs32
         tilt32 = tilt.astype(np.float32)
         dirs = tuple(tilt32[i, 0] * d32[0] + tilt32[i, 1] * d32[1] + tilt32[i, 2] * d32[2]
                      for i in range(3))
         h = c.mount_height_m
-        nrays = len(sx)
+        nrays = len(d32[0])
 
         # ground plane at z = -h in the level frame
         t = np.full(nrays, np.inf)
@@ -213,7 +215,7 @@ class Lidar:
         keep = (rng.random(len(r)) >= p_drop) & (r > c.min_range_m)
         rays = np.flatnonzero(hit)[keep]
         rk = r[keep]
-        points = np.column_stack([sx[rays] * rk, sy_[rays] * rk, sz[rays] * rk])
+        points = self._dirs_rows[rays] * rk[:, None]
         reflectance = np.clip(refl[rays] + rng.normal(0.0, 0.03, len(rays)), 0.0, 1.0)
         return points, reflectance
 
@@ -258,19 +260,11 @@ class Lidar:
         kinds = bounds[:, 5].astype(np.int64)
         offsets = np.concatenate([[0], np.cumsum([len(scene.boxes), len(scene.cylinders)])])
         f32 = np.float32
-        hits_ray, hits_t, hits_refl = [], [], []
+        hits: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # ray, range, reflectance
         for kind in (BOX, CYLINDER, ELLIPSOID):
             sel = np.flatnonzero((kinds == kind) & (count > 0))
             if len(sel) == 0:
                 continue
-            n = count[sel]
-            total = int(n.sum())
-            owner = np.repeat(np.arange(len(sel)), n)
-            local = np.arange(total) - np.repeat(np.cumsum(n) - n, n)
-            nb = nbeam[sel][owner]
-            col = (c0[sel][owner] + local // nb) % c.columns
-            ray = (b0[sel][owner] + local % nb) * c.columns + col
-            d = (dirs[0][ray], dirs[1][ray], dirs[2][ray])
             rows = idx[sel] - offsets[kind]
             plx, ply = lx[sel].astype(f32), ly[sel].astype(f32)
             if kind == BOX:
@@ -278,20 +272,34 @@ class Lidar:
                 yaw = p[:, 2] - pose.yaw
                 cb, sb = np.cos(yaw).astype(f32), np.sin(yaw).astype(f32)
                 ox, oy = -(plx * cb + ply * sb), -(-plx * sb + ply * cb)  # origin in box frame
-                tt = _hit_boxes(d, owner, cb, sb, ox, oy, p[:, 3].astype(f32),
-                                p[:, 4].astype(f32), (p[:, 5] - h).astype(f32),
-                                (p[:, 6] - h).astype(f32))
+                params = (cb, sb, ox, oy, p[:, 3].astype(f32), p[:, 4].astype(f32),
+                          (p[:, 5] - h).astype(f32), (p[:, 6] - h).astype(f32))
                 rf = p[:, 7]
             elif kind == CYLINDER:
                 p = scene.cylinders[rows]
-                tt = _hit_cylinders(d, plx[owner], ply[owner], p[owner, 2].astype(f32),
-                                    (p[owner, 3] - h).astype(f32), (p[owner, 4] - h).astype(f32))
+                params = (plx, ply, p[:, 2].astype(f32), (p[:, 3] - h).astype(f32),
+                          (p[:, 4] - h).astype(f32))
                 rf = p[:, 5]
             else:
                 p = scene.ellipsoids[rows]
-                tt, tfar = _hit_ellipsoids(d, plx[owner], ply[owner],
-                                           (p[owner, 2] - h).astype(f32),
-                                           p[owner, 3].astype(f32), p[owner, 4].astype(f32))
+                params = (plx, ply, (p[:, 2] - h).astype(f32), p[:, 3].astype(f32),
+                          p[:, 4].astype(f32))
+                rf = p[:, 5]
+            foliage = []
+            for a, b in _chunks(count[sel]):
+                n = count[sel[a:b]]
+                ray = _pair_rays(c0[sel[a:b]], ncol[sel[a:b]], b0[sel[a:b]], nbeam[sel[a:b]],
+                                 c.columns)
+                d = (dirs[0][ray], dirs[1][ray], dirs[2][ray])
+                out = _HITS[kind](d, n, *(q[a:b] for q in params))
+                owner = a + np.repeat(np.arange(b - a), n)
+                if kind == ELLIPSOID:
+                    foliage.append((ray, *out, owner))
+                    continue
+                good = np.flatnonzero(out < limit)
+                hits.append((ray[good], out[good].astype(np.float64), rf[owner[good]]))
+            if foliage:  # the crowns' random draws come for all their rays at once
+                ray, tt, tfar, owner = (np.concatenate(v) for v in zip(*foliage))
                 porosity = p[owner, 6]
                 hitmask = np.flatnonzero(np.isfinite(tt))
                 por = porosity[hitmask]
@@ -301,39 +309,61 @@ class Lidar:
                     sub = tt[hitmask] + depth * (por > 0)
                     sub[u < por] = np.inf
                     tt[hitmask] = sub
-                rf = p[:, 5]
-            good = np.flatnonzero(tt < limit)
-            hits_ray.append(ray[good])
-            hits_t.append(tt[good].astype(np.float64))
-            hits_refl.append(rf[owner[good]])
-        if not hits_ray:
-            return
-        ray = np.concatenate(hits_ray)
-        tt = np.concatenate(hits_t)
-        rf = np.concatenate(hits_refl)
-        np.minimum.at(t, ray, tt)
-        win = tt == t[ray]
-        refl[ray[win]] = rf[win]
+                good = np.flatnonzero(tt < limit)
+                hits.append((ray[good], tt[good].astype(np.float64), rf[owner[good]]))
+        for ray, tt, _ in hits:
+            np.minimum.at(t, ray, tt)
+        for ray, tt, rf in hits:  # the nearest hit's reflectance; of equals, the last one's
+            win = tt == t[ray]
+            refl[ray[win]] = rf[win]
+
+
+_CHUNK = 16384  # ray-primitive pairs tested at once, so the temporaries stay in the CPU's cache
+
+
+def _chunks(n: np.ndarray) -> list[tuple[int, int]]:
+    """Consecutive groups [a, b) of primitives testing about `_CHUNK` rays between them (one
+    testing more is a group of its own); `n`: the rays of each primitive."""
+    group = (np.cumsum(n) - n) // _CHUNK
+    starts = np.flatnonzero(np.diff(group, prepend=-1))
+    return list(zip(starts.tolist(), np.append(starts[1:], len(n)).tolist()))
+
+
+def _pair_rays(c0: np.ndarray, ncol: np.ndarray, b0: np.ndarray, nbeam: np.ndarray,
+               columns: int) -> np.ndarray:
+    """The rays each primitive is tested against, primitive by primitive, column by column,
+    beam by beam: column `c0 + j` (wrapped) and beam `b0 + i` for j < ncol, i < nbeam.
+
+    Built per (primitive, column) block first, so the only work per ray is two repeats and
+    two additions (no division), as the binning's pairs number a few per ray.
+    """
+    block = np.repeat(np.arange(len(c0)), ncol)
+    j = np.arange(len(block)) - np.repeat(np.cumsum(ncol) - ncol, ncol)
+    base = b0[block] * columns + (c0[block] + j) % columns  # the ray of the block's first beam
+    nb = nbeam[block]
+    beam = np.arange(int(nb.sum())) - np.repeat(np.cumsum(nb) - nb, nb)
+    return np.repeat(base, nb) + beam * columns
 
 
 def _hit_boxes(
-    d: tuple[np.ndarray, ...], owner: np.ndarray, c: np.ndarray, s: np.ndarray,
+    d: tuple[np.ndarray, ...], n: np.ndarray, c: np.ndarray, s: np.ndarray,
     ox: np.ndarray, oy: np.ndarray, hx: np.ndarray, hy: np.ndarray, z0: np.ndarray,
     z1: np.ndarray,
 ) -> np.ndarray:
     """Entry distance of rays from the origin into yaw-rotated boxes (slab test); inf on a miss.
 
-    Box parameters are per box (origin already in the box frame); `owner` maps rays to boxes.
+    Box parameters are per box (origin already in the box frame), `n` rays of each. Terms of
+    a box alone are formed before they are repeated along its rays: the same float32 values as
+    forming them per ray, for less work per ray.
     """
-    c, s, ox, oy = c[owner], s[owner], ox[owner], oy[owner]
-    hx, hy = hx[owner], hy[owner]
+    c, s = np.repeat(c, n), np.repeat(s, n)
     dx = d[0] * c + d[1] * s
     dy = d[1] * c - d[0] * s
     with np.errstate(divide="ignore", invalid="ignore"):
         ix, iy, iz = 1.0 / dx, 1.0 / dy, 1.0 / d[2]
-        ax, bx = (-hx - ox) * ix, (hx - ox) * ix
-        ay, by = (-hy - oy) * iy, (hy - oy) * iy
-        az, bz = z0[owner] * iz, z1[owner] * iz
+        ax, bx = np.repeat(-hx - ox, n) * ix, np.repeat(hx - ox, n) * ix
+        ay, by = np.repeat(-hy - oy, n) * iy, np.repeat(hy - oy, n) * iy
+        az, bz = np.repeat(z0, n) * iz, np.repeat(z1, n) * iz
         near = np.fmax(np.fmax(np.fmin(ax, bx), np.fmin(ay, by)), np.fmin(az, bz))
         far = np.fmin(np.fmin(np.fmax(ax, bx), np.fmax(ay, by)), np.fmax(az, bz))
     near[(near > far) | (near <= 0)] = np.inf
@@ -341,13 +371,15 @@ def _hit_boxes(
 
 
 def _hit_cylinders(
-    d: tuple[np.ndarray, ...], cx: np.ndarray, cy: np.ndarray, r: np.ndarray, z0: np.ndarray,
-    z1: np.ndarray,
+    d: tuple[np.ndarray, ...], n: np.ndarray, cx: np.ndarray, cy: np.ndarray, r: np.ndarray,
+    z0: np.ndarray, z1: np.ndarray,
 ) -> np.ndarray:
-    """Entry distance into vertical cylinders (side wall or top cap); inf on a miss."""
+    """Entry distance into vertical cylinders (side wall or top cap); inf on a miss. Cylinder
+    parameters (centre in the sensor's level frame) are per cylinder, `n` rays of each."""
+    cc = np.repeat(cx**2 + cy**2 - r**2, n)
+    cx, cy, r, z0, z1 = (np.repeat(v, n) for v in (cx, cy, r, z0, z1))
     a = d[0] ** 2 + d[1] ** 2
     b = -2.0 * (d[0] * cx + d[1] * cy)
-    cc = cx**2 + cy**2 - r**2
     disc = b * b - 4 * a * cc
     with np.errstate(divide="ignore", invalid="ignore"):
         side = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
@@ -360,18 +392,23 @@ def _hit_cylinders(
 
 
 def _hit_ellipsoids(
-    d: tuple[np.ndarray, ...], cx: np.ndarray, cy: np.ndarray, cz: np.ndarray, r: np.ndarray,
-    rz: np.ndarray,
+    d: tuple[np.ndarray, ...], n: np.ndarray, cx: np.ndarray, cy: np.ndarray, cz: np.ndarray,
+    r: np.ndarray, rz: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Entry and exit distances into spheroids with vertical axis; inf on a miss."""
+    """Entry and exit distances into spheroids with vertical axis; inf on a miss. Spheroid
+    parameters are per spheroid, `n` rays of each."""
     ox, oy, oz = -cx / r, -cy / r, -cz / rz
+    cc = np.repeat(ox * ox + oy * oy + oz * oz - 1.0, n)
+    ox, oy, oz, r, rz = (np.repeat(v, n) for v in (ox, oy, oz, r, rz))
     dx, dy, dz = d[0] / r, d[1] / r, d[2] / rz
     a = dx * dx + dy * dy + dz * dz
     b = 2.0 * (ox * dx + oy * dy + oz * dz)
-    cc = ox * ox + oy * oy + oz * oz - 1.0
     disc = b * b - 4 * a * cc
     sq = np.sqrt(np.maximum(disc, 0))
     near = (-b - sq) / (2 * a)
     far = (-b + sq) / (2 * a)
     ok = (disc >= 0) & (near > 0)
     return np.where(ok, near, np.inf), np.where(ok, far, np.inf)
+
+
+_HITS = {BOX: _hit_boxes, CYLINDER: _hit_cylinders, ELLIPSOID: _hit_ellipsoids}
