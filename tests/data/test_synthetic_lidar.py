@@ -105,15 +105,9 @@ def test_pairs_enumerate_each_primitive_s_columns_then_beams() -> None:
     assert _pair_rays(c0, ncol, b0, nbeam, columns).tolist() == expect
 
 
-@pytest.mark.parametrize("chunk", [7, 10**9])
-def test_casting_in_chunks_is_casting_in_one_go(monkeypatch, chunk: int) -> None:
-    """Rays are tested against primitives a cache-sized chunk at a time; any chunk size gives
-    the same scan to the bit and leaves the generator where one go would (foliage draws)."""
-    from ualpr.data.synthetic import lidar as module
-
-    rng = np.random.default_rng(4)
-    n = 80
-    scene = Scene(
+def _clutter(rng: np.random.Generator, n: int = 80) -> Scene:
+    """Boxes, poles and porous crowns all around the origin, some over it."""
+    return Scene(
         boxes=np.column_stack([rng.uniform(-25, 25, (n, 2)), rng.uniform(0, 3, n),
                                rng.uniform(0.5, 4, (n, 2)), np.zeros(n), rng.uniform(1, 12, n),
                                rng.uniform(0.2, 0.8, n)]),
@@ -123,15 +117,33 @@ def test_casting_in_chunks_is_casting_in_one_go(monkeypatch, chunk: int) -> None
                                     rng.uniform(1, 3, n), rng.uniform(1, 2, n),
                                     np.full(n, 0.3), np.full(n, 0.4), np.zeros(n)]),
     )
+
+
+def _scan_and_after(lidar: Lidar, scene: Scene, pose: Pose) -> tuple[bytes, bytes, float]:
+    gen = np.random.default_rng(0)
+    pts, refl = lidar.scan(scene, pose, gen)
+    return pts.tobytes(), refl.tobytes(), gen.random()
+
+
+@pytest.mark.parametrize("chunk", [7, 10**9])
+def test_casting_in_chunks_is_casting_in_one_go(monkeypatch, chunk: int) -> None:
+    """Rays are tested against primitives a cache-sized chunk at a time; any chunk size gives
+    the same scan to the bit and leaves the generator where one go would (foliage draws)."""
+    from ualpr.data.synthetic import lidar as module
+
     lidar, pose = Lidar(LidarConfig(beams=16, columns=256)), Pose(1.0, -2.0, 0.7, 0.01, -0.02)
-
-    def scan() -> tuple[np.ndarray, np.ndarray, float]:
-        gen = np.random.default_rng(0)
-        pts, refl = lidar.scan(scene, pose, gen)
-        return pts, refl, gen.random()
-
-    pts, refl, after = scan()
+    scene = _clutter(np.random.default_rng(4))
+    before = _scan_and_after(lidar, scene, pose)
     monkeypatch.setattr(module, "_CHUNK", chunk)
-    pts2, refl2, after2 = scan()
-    assert pts.tobytes() == pts2.tobytes() and refl.tobytes() == refl2.tobytes()
-    assert after == after2
+    assert _scan_and_after(lidar, scene, pose) == before
+
+
+@pytest.mark.parametrize("yaw", [0.0, 2.9, -3.1])
+def test_a_narrow_view_skips_only_what_it_cannot_see(monkeypatch, yaw: float) -> None:
+    """Boxes and poles are tested only against the rays of the view (their spans cut to it,
+    wrapped spans included); the scan is the same to the bit as testing them all."""
+    lidar, pose = Lidar(LidarConfig(beams=16, columns=256, hfov_deg=70.0)), Pose(0, 0, yaw)
+    scene = _clutter(np.random.default_rng(6))
+    cut = _scan_and_after(lidar, scene, pose)
+    monkeypatch.setattr(Lidar, "_in_view", lambda self, c0, ncol: (c0, ncol))
+    assert _scan_and_after(lidar, scene, pose) == cut

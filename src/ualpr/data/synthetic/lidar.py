@@ -4,7 +4,8 @@ Pure numpy. Speed comes from azimuth (and elevation) binning: each primitive is 
 against the rays of the columns its azimuth span covers and the beams its elevation span covers,
 so a scan costs a few ray-primitive tests per ray instead of one per primitive in the world.
 Those tests run a cache-sized chunk of primitives at a time, with each primitive's own terms
-formed before they are repeated along its rays (twice as fast as one pass, the same bits).
+formed before they are repeated along its rays (twice as fast as one pass, the same bits); a
+narrow view (the Avia's) tests boxes and poles only against the rays it has.
 The scene is given in world coordinates; scans come back in the sensor frame (x forward, y left,
 z up, origin at the optical centre), tilted by the platform's pitch and roll like a real mount.
 """
@@ -219,6 +220,21 @@ class Lidar:
         reflectance = np.clip(refl[rays] + rng.normal(0.0, 0.03, len(rays)), 0.0, 1.0)
         return points, reflectance
 
+    def _in_view(self, c0: np.ndarray, ncol: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Column spans (first column, count; they may wrap) cut to the horizontal view where
+        they meet it in one piece, so the columns tested keep their order; empty where they
+        miss it, whole where they meet it twice (a primitive around the sensor)."""
+        columns = self.config.columns
+        view = np.flatnonzero(self.in_view[:columns])  # beam 0's columns: the view's
+        lo = np.stack([np.maximum(c0, view[0] + k) for k in (-columns, 0, columns)])
+        hi = np.stack([np.minimum(c0 + ncol, view[-1] + 1 + k) for k in (-columns, 0, columns)])
+        meets = hi > lo
+        pieces = meets.sum(axis=0)
+        first = (meets.argmax(axis=0), np.arange(len(c0)))
+        one = pieces == 1
+        return (np.where(one, lo[first], c0),
+                np.where(one, (hi - lo)[first], np.where(pieces == 0, 0, ncol)))
+
     # ------------------------------------------------------------------ primitives
     def _cast_primitives(
         self, scene: Scene, idx: np.ndarray, pose: Pose, dirs: tuple[np.ndarray, ...], h: float,
@@ -255,13 +271,18 @@ class Lidar:
         if not self.prune:  # every primitive against every ray (for testing the binning)
             c0, ncol = np.zeros_like(c0), np.full_like(ncol, c.columns)
             b0, nbeam = np.zeros_like(b0), np.full_like(nbeam, c.beams)
-        count = ncol * nbeam
+        # rays out of a narrow view never return: boxes and cylinders skip them (crowns test
+        # theirs, as their random draws are made for every hit)
+        viewed = (c0, ncol) if c.hfov_deg >= 360 or not self.prune else self._in_view(c0, ncol)
+        spans = {BOX: viewed, CYLINDER: viewed, ELLIPSOID: (c0, ncol)}
 
         kinds = bounds[:, 5].astype(np.int64)
         offsets = np.concatenate([[0], np.cumsum([len(scene.boxes), len(scene.cylinders)])])
         f32 = np.float32
         hits: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # ray, range, reflectance
         for kind in (BOX, CYLINDER, ELLIPSOID):
+            first, ncols = spans[kind]
+            count = ncols * nbeam
             sel = np.flatnonzero((kinds == kind) & (count > 0))
             if len(sel) == 0:
                 continue
@@ -288,8 +309,8 @@ class Lidar:
             foliage = []
             for a, b in _chunks(count[sel]):
                 n = count[sel[a:b]]
-                ray = _pair_rays(c0[sel[a:b]], ncol[sel[a:b]], b0[sel[a:b]], nbeam[sel[a:b]],
-                                 c.columns)
+                ray = _pair_rays(first[sel[a:b]], ncols[sel[a:b]], b0[sel[a:b]],
+                                 nbeam[sel[a:b]], c.columns)
                 d = (dirs[0][ray], dirs[1][ray], dirs[2][ray])
                 out = _HITS[kind](d, n, *(q[a:b] for q in params))
                 owner = a + np.repeat(np.arange(b - a), n)
