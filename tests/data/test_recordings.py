@@ -1,7 +1,7 @@
 """Long simulated recordings (`ualpr generate --recording --route ...`): smooth routes with the
 revisits they promise, the length and scan rate honoured, each sensor preset's view in the
-scans and the default loop byte for byte as before. Poses alone are cheap; scans are cast only
-with few, small ones."""
+scans, the default loop byte for byte as before, and the command line writing a recording the
+raw readers take. Poses alone are cheap; scans are cast only with few, small ones."""
 
 from __future__ import annotations
 
@@ -13,9 +13,12 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from ualpr.cli import build_parser, main
+from ualpr.data.raw import discover_recordings, read_recording
 from ualpr.data.synthetic.config import SENSOR_PRESETS, SensorSpec
 from ualpr.data.synthetic.lidar import Lidar, LidarConfig, Pose
 from ualpr.data.synthetic.recordings import (
+    ROUTES,
     DriveConfig,
     drive_options,
     drive_poses,
@@ -196,3 +199,62 @@ def test_the_default_loop_is_byte_for_byte_as_before(tmp_path: Path):
               for name in ("times.txt", "poses.txt", "calib.txt")}
     assert digest == {"times.txt": "70016d6a2e39703c", "poses.txt": "5002e18dbf37f090",
                       "calib.txt": "a58a26cfafdb843f"}
+
+
+@pytest.mark.parametrize("layout,argv,scans", [
+    ("kitti", ["--route", "out-and-back", "--length-m", "600", "--spacing-m", "40",
+               "--sensor", "avia"], 16),
+    ("mulran", ["--route", "figure-eight", "--length-m", "1000", "--laps", "2", "--rate-hz",
+                "0.1", "--sensor", "vlp16", "--style", "campus"], 11),
+])
+def test_the_command_writes_a_recording_the_readers_take(tmp_path: Path, layout: str,
+                                                         argv: list[str], scans: int):
+    out = tmp_path / "rec"
+    assert main(["generate", "--recording", layout, *argv, "--seed", "1", "--out",
+                 str(out)]) == 0
+    rec = read_recording(layout, discover_recordings(layout, [out])[0])
+    assert len(rec) == scans
+    options = dict(zip(argv[::2], argv[1::2]))
+    cfg = drive_options(options["--route"], length_m=float(options["--length-m"]),
+                        spacing_m=float(options.get("--spacing-m", 0)) or None,
+                        rate_hz=float(options.get("--rate-hz", 0)) or None,
+                        laps=float(options.get("--laps", 0)) or None,
+                        style=options.get("--style"), sensor=options["--sensor"])
+    times, poses = drive_poses(cfg)
+    if layout == "kitti":  # KITTI's poses start at the first scan's
+        np.testing.assert_allclose(rec.poses, np.linalg.inv(poses[0]) @ poses, atol=1e-6)
+        np.testing.assert_allclose(rec.timestamps, times, atol=1e-6)
+    else:
+        np.testing.assert_allclose(rec.poses, poses, atol=1e-6)
+    points = rec.load(rec.paths[scans // 2])
+    assert points.shape[1] == 4 and len(points) > 100
+    if options["--sensor"] == "avia":
+        assert np.degrees(np.abs(np.arctan2(points[:, 1], points[:, 0]))).max() < 35.5
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--rate-hz", "10", "--spacing-m", "1"], "give --spacing-m or --rate-hz, not both"),
+    (["--route", "out-and-back", "--laps", "3"], "--laps applies to the loop and the"),
+    (["--laps", "3", "--length-m", "500"], "the loop's --laps or its --length-m, not both"),
+    (["--style", "suburb"], "--style lines the out-and-back and figure-eight routes"),
+    (["--route", "out-and-back", "--length-m", "200"], "too short for an out-and-back here: "
+                                                       "at least"),
+    (["--route", "figure-eight", "--length-m", "600"], "a figure-eight lap of 300 m is too "
+                                                       "short"),
+    (["--route", "figure-eight", "--length-m", "1e6"], "--length-m 1e+06: at most"),
+    (["--length-m", "20000", "--spacing-m", "0.01"], "would be 2000000 scans"),
+    (["--rate-hz", "0"], "--rate-hz: '0': must be > 0"),
+    (["--sensor", "vlp17"], "--sensor: invalid choice: 'vlp17'"),
+])
+def test_bad_options_are_one_line_errors(tmp_path: Path, capsys, argv: list[str], message: str):
+    assert main(["generate", "--recording", "kitti", *argv, "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "r" / "sequences").exists()
+
+
+def test_the_command_offers_the_library_s_choices():
+    generate = build_parser()._subparsers._group_actions[0].choices["generate"]
+    choices = {a.dest: tuple(a.choices) for a in generate._actions if a.choices}
+    assert choices["route"] == ROUTES and choices["style"] == STYLES
+    assert choices["sensor"] == tuple(SENSOR_PRESETS)
