@@ -18,6 +18,7 @@ import re
 import stat
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 from ualpr.errors import ConfigError, DataFormatError
 
@@ -57,7 +58,8 @@ def file_mode() -> int:
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary sibling of `path`; rename it onto `path` only if the block succeeds.
 
-    A run killed mid-write leaves at most a `.tmp-*` file, never a truncated file that looks done.
+    A run killed mid-write leaves at most a `.tmp-*` file, never a truncated file that looks done;
+    a write the file system refuses (a full disk) leaves nothing, and its error names `path`.
     """
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
@@ -67,6 +69,11 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         if tmp.is_file():  # a writer may create it 0600 (safetensors); the final file is not
             os.chmod(tmp, file_mode())
         os.replace(tmp, final)
+    except OSError as exc:
+        if exc.filename is None:  # a failed write() names no file: say which one it was
+            raise OSError(exc.errno, f"cannot write it: {exc.strerror or exc}",
+                          str(final)) from exc
+        raise
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
@@ -150,7 +157,23 @@ def check_output_dir(path: str | os.PathLike, option: str = "--out") -> Path:
     base = _nearest_existing(path)
     if not os.access(base, os.W_OK | os.X_OK):
         raise ConfigError(f"{option} {path}: {base} is not writable")
+    _probe_write(base, path, option)
     return path
+
+
+def _probe_write(folder: Path, path: Path, option: str) -> None:
+    """Create and remove a file in `folder`: a read-only mount, a full disk or a quota refuse
+    it, which `os.access` cannot see (as root it says yes to everything)."""
+    probe = folder / f".tmp-{os.getpid()}-write-probe"
+    try:
+        os.close(os.open(probe, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
+    except FileExistsError:
+        return  # this process's own probe of a moment ago (another thread): writable
+    except OSError as exc:
+        raise ConfigError(f"{option} {path}: cannot write in {folder} "
+                          f"({exc.strerror or exc})") from None
+    with contextlib.suppress(OSError):
+        os.unlink(probe)
 
 
 def check_output_file(path: str | os.PathLike, option: str) -> Path:
@@ -255,3 +278,81 @@ def read_json(path: str | os.PathLike, what: str, max_bytes: int = MAX_CONFIG_BY
         raise DataFormatError(f"{path}: {what} must be a JSON object, found "
                               f"{type(record).__name__}")
     return record
+
+
+# --------------------------------------------------------------------------- one writer per folder
+LOCK_NAME = ".ualpr.lock"
+HOLDER_NAME = ".ualpr.lock.json"
+LOCK_FILES = (LOCK_NAME, HOLDER_NAME)  # not a run's contents: what a folder holds skips them
+
+
+def _holder(folder: Path) -> str:
+    """Who holds `folder`'s lock, as its holder wrote it."""
+    try:
+        record = read_json(folder / HOLDER_NAME, "lock holder")
+    except DataFormatError:
+        return "another process (it is starting, or wrote no record)"
+    return (f"`{record.get('command', 'ualpr')}`, process {record.get('pid', '?')} on "
+            f"{record.get('host', '?')}, started {record.get('started', '?')}")
+
+
+@contextlib.contextmanager
+def output_lock(folder: str | os.PathLike, command: str, option: str = "--out") -> Iterator[Path]:
+    """Hold output folder `folder` for this process while the block runs: a second `ualpr`
+    process on the same folder is refused at once, naming the holder (process id, host, start
+    time), so two runs never interleave their steps.
+
+    The lock is an OS file lock (`filelock`): it goes with the process however that ends (Ctrl-C,
+    SIGTERM, SIGKILL), so a dead holder never blocks a re-run. A folder the block created and
+    left with nothing in it but the lock is removed again."""
+    import datetime
+    import json
+    import socket
+
+    from filelock import FileLock, Timeout
+
+    folder = Path(folder)
+    created = not folder.exists()
+    folder.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(str(folder / LOCK_NAME), timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise ConfigError(f"{option} {folder}: in use by {_holder(folder)}; wait for it to end "
+                          "or stop it (two runs in one folder would interleave their steps)"
+                          ) from None
+    try:
+        write_text_atomic(folder / HOLDER_NAME, json.dumps({
+            "command": command, "pid": os.getpid(), "host": socket.gethostname(),
+            "started": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
+        }) + "\n")
+        yield folder
+    finally:
+        with contextlib.suppress(OSError):
+            (folder / HOLDER_NAME).unlink()
+        lock.release()
+        if created:
+            with contextlib.suppress(OSError):
+                if {p.name for p in folder.iterdir()} <= set(LOCK_FILES):
+                    (folder / LOCK_NAME).unlink(missing_ok=True)
+                    folder.rmdir()
+
+
+# --------------------------------------------------------------------------- records
+def relative_paths(value: Any, start: str | os.PathLike) -> Any:
+    """`value` with every path in it relative to the folder `start` (where the record that holds
+    it is written): `Path` objects (a relative one is relative to the working folder) and
+    absolute path strings, in dicts, lists and tuples alike, become POSIX strings; other strings
+    are left as they are. A record written so (a summary, a threshold) names no machine's
+    layout, and stays right when its folder moves together with what it names."""
+    if isinstance(value, dict):
+        return {k: relative_paths(v, start) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [relative_paths(v, start) for v in value]
+    if isinstance(value, os.PathLike) or (isinstance(value, str) and os.path.isabs(value)):
+        path = os.path.abspath(os.fspath(value))
+        try:
+            return Path(os.path.relpath(path, os.path.abspath(start))).as_posix()
+        except ValueError:  # another drive (Windows): the name is all that is portable
+            return Path(path).name
+    return value

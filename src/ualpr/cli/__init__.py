@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from collections.abc import Iterator
 from typing import NoReturn
 
 from ualpr import __version__
@@ -67,9 +68,36 @@ def one_line(text: str) -> str:
     return "".join(c if c.isprintable() else "?" for c in text)
 
 
+def os_error_line(exc: OSError) -> str:
+    """What the file system refused, and where: `DIR/x: No space left on device`."""
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    if exc.filename is None:
+        return reason
+    where = exc.filename if exc.filename2 is None else f"{exc.filename} -> {exc.filename2}"
+    return f"{where}: {reason}"
+
+
+def _sub_commands(parser: argparse.ArgumentParser) -> Iterator[argparse.ArgumentParser]:
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                yield sub
+                yield from _sub_commands(sub)
+
+
+def command_of(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str:
+    """The command a parsed line runs (`ualpr map build`): the prefix of its error lines."""
+    func = getattr(args, "func", None)
+    return next((sub.prog for sub in _sub_commands(parser) if sub.get_default("func") is func),
+                parser.prog)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; a `UalprError` or a bad command line becomes one line on stderr and exit
-    code 2, no traceback."""
+    """Run the CLI; a `UalprError`, a file system error or a bad command line becomes one line
+    on stderr, `ualpr COMMAND: error: ...`, and exit code 2, no traceback. SIGTERM stops a
+    command as Ctrl-C does (`ualpr.parallel.sigterm_interrupts`)."""
+    from ualpr.parallel import Terminated, sigterm_interrupts
+
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -80,14 +108,20 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    prog = command_of(parser, args)
     try:
-        return int(args.func(args) or 0)
+        with sigterm_interrupts():
+            return int(args.func(args) or 0)
     except UalprError as exc:
-        print(f"ualpr: error: {one_line(str(exc))}", file=sys.stderr)
+        print(f"{prog}: error: {one_line(str(exc))}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("ualpr: interrupted; finished outputs are kept, re-run to resume", file=sys.stderr)
-        return 130
+    except OSError as exc:
+        print(f"{prog}: error: {one_line(os_error_line(exc))}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt as exc:
+        how, code = ("terminated", 143) if isinstance(exc, Terminated) else ("interrupted", 130)
+        print(f"{prog}: {how}; finished outputs are kept, re-run to resume", file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":

@@ -6,25 +6,31 @@ help layout (every default shown, examples at the end)."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+DEFAULT = "default:"  # the one way a help states a default: "(default: X)"
+
 
 class HelpFormatter(argparse.HelpFormatter):
-    """Every option's default at the end of its help, and the examples kept as written.
+    """Every option's default at the end of its help, in one form, `(default: X)`, and the
+    examples kept as written.
 
-    The default is added unless the help already states one, the option is a flag or has no
-    default (None: "the config's", said in the help); a description or epilog with line breaks
-    (the examples, usage forms) is printed as laid out, a one-line one is wrapped."""
+    The default is added unless the help already states one in that form (an option whose
+    default is None says what None means: "(default: the config's)"), or the option is a flag;
+    a description or epilog with line breaks (the examples, usage forms) is printed as laid out,
+    a one-line one is wrapped."""
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
         text = action.help or ""
-        if ("default" in text or not action.option_strings or action.default is None
+        if (DEFAULT in text or not action.option_strings or action.default is None
                 or action.default is argparse.SUPPRESS or action.nargs == 0):
             return action.help
-        return f"{text} (default: %(default)s)"
+        return f"{text} ({DEFAULT} %(default)s)"
 
     def _fill_text(self, text: str, width: int, indent: str) -> str:
         if "\n" in text:
@@ -38,11 +44,18 @@ def examples(*lines: str) -> str:
 
 
 def add_quiet_option(parser: argparse.ArgumentParser, what: str = "progress bars") -> None:
-    """The one `-q/--quiet` of every command with a progress bar; `--no-progress`, the old
-    spelling of `generate` and `train`, stays as a hidden alias so existing scripts keep working."""
+    """The one `-q/--quiet` of every command; `--no-progress`, the old spelling of `generate`
+    and `train`, stays as a hidden alias so existing scripts keep working."""
     parser.add_argument("-q", "--quiet", action="store_true", help=f"no {what}")
     parser.add_argument("--no-progress", dest="quiet", action="store_true",
                         help=argparse.SUPPRESS)
+
+
+def add_out_option(parser: argparse.ArgumentParser, help: str, *, metavar: str = "DIR",
+                   required: bool = True, **kwargs: Any) -> None:
+    """The one `-o/--out` of every command that writes a folder."""
+    parser.add_argument("-o", "--out", required=required, type=Path, metavar=metavar,
+                        help=help, **kwargs)
 
 
 def config_file(kind: str) -> Callable[[str], Path]:
@@ -156,3 +169,13 @@ def add_device_option(parser: argparse.ArgumentParser, default: str | None = "au
     parser.add_argument("--device", type=device, default=default, metavar="DEVICE",
                         help=f"where {what} run: auto (CUDA when present), cpu, cuda or cuda:N "
                              f"(default: {shown})")
+
+
+def output_held(out: Path, command: str) -> contextlib.AbstractContextManager:
+    """`ualpr.fileio.output_lock` on `--out` for `command`; under torchrun only rank 0 takes it
+    (every rank of one training writes the same run folder)."""
+    from ualpr.fileio import output_lock
+
+    if os.environ.get("RANK", "0") != "0":
+        return contextlib.nullcontext(out)
+    return output_lock(out, command)
