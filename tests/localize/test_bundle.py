@@ -44,7 +44,7 @@ def test_a_moved_bundle_loads_and_answers_the_same(saved, tmp_path, monkeypatch)
     shutil.copytree(bundle, moved)
     text = (moved / "bundle.json").read_text()
     record = json.loads(text)
-    assert record["format"] == "ualpr-map" and record["version"] == 1
+    assert record["format"] == "ualpr-map" and record["version"] == 2
     assert record["runs"] == ["runs/run_0"] and record["source"] == {"recording": "toy"}
     assert str(bundle.parent) not in text and str(tmp_path) not in text
     assert (moved / "runs" / "run_0" / "model.safetensors").is_file()
@@ -76,13 +76,20 @@ def _edit(bundle: Path, tmp_path: Path, **changes) -> Path:
 
 
 @pytest.mark.parametrize("changes, why", [
-    ({"version": 2}, "version 2 was written by a newer ualpr"),
-    ({"version": "1"}, "version '1' is not known"),
+    ({"version": 3}, "version 3 was written by a newer ualpr"),
+    ({"version": "2"}, "version '2' is not known"),
+    ({"version": True}, "version True is not known"),
+    ({"version": 2.0}, "version 2.0 is not known"),
+    ({"version": 1}, "version 1 holds no content hashes"),
+    ({"dim": 7}, r"mean must be \(1, 5, 7\)"),
+    ({"members": 2}, r"mean must be \(2, 5, \d+\)"),
+    ({"dim": True}, "dim must be a positive integer"),
+    ({"files": {}}, "'files' must list every file"),
     ({"format": "other"}, "not a ualpr map bundle"),
     ({"runs": ["../../etc"]}, "points outside the bundle"),
     ({"runs": ["/abs/run"]}, "points outside the bundle"),
     ({"runs": []}, "'runs' must list"),
-    ({"entries": 4}, r"mean must be \(M, 4, L\)"),
+    ({"entries": 4}, r"mean must be \(1, 4, \d+\)"),
     ({"threshold": "x"}, "threshold must be a finite number"),
     ({"recipe": {"frame": "upside-down"}}, "not a valid input recipe"),
     ({"p_correct": {"knots": [1, 0], "values": [0.5, 0.5]}}, "p_correct"),
@@ -104,7 +111,7 @@ def test_old_maps_and_damaged_arrays(saved, tmp_path) -> None:
         ualpr.Localizer.load(tmp_path / "nowhere")
     damaged = _edit(saved[0], tmp_path)
     (damaged / "entries.npz").write_bytes(b"PK\x03\x04 truncated")
-    with pytest.raises(UalprError, match="entries.npz: cannot read"):
+    with pytest.raises(UalprError, match="entries.npz: .* bytes, the bundle recorded"):
         ualpr.Localizer.load(damaged, device="cpu")
 
 

@@ -185,9 +185,8 @@ def build_map(args: argparse.Namespace) -> int:
 
 
 def _arguments(args: argparse.Namespace) -> dict[str, Any]:
-    return {k: (str(v) if isinstance(v, Path) else
-                [str(x) for x in v] if isinstance(v, list) else v)
-            for k, v in vars(args).items() if k != "func"}
+    """The command's options as a session records them (its paths relative to --out)."""
+    return {k: v for k, v in vars(args).items() if k != "func"}
 
 
 def run_loop_closure(args: argparse.Namespace) -> int:

@@ -69,8 +69,8 @@ def check_informative(path: Path, emb: Embeddings) -> None:
     every cosine similarity ties and R@1 / AuROC come out as meaningless 50%."""
     mean = emb.mean.double()
     for member in mean:
-        norms = member.norm(dim=1)
-        nonzero = member[norms > 1e-12] / norms[norms > 1e-12, None]
+        norms = member.norm(dim=1)  # float64: no float32 descriptor over- or underflows it
+        nonzero = member[norms > 0] / norms[norms > 0, None]
         if len(nonzero) and (nonzero @ nonzero[0]).abs().min() < 1 - 1e-9:
             return
     zero = bool((mean == 0).all())

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from ualpr.data.sets import (
@@ -36,7 +35,7 @@ from ualpr.data.sets import (
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import UalprError
 from ualpr.evaluation import metrics
-from ualpr.evaluation.retrieval import stable_topk
+from ualpr.evaluation.retrieval import stable_topk, unit_rows
 from ualpr.evaluation.table import QueryTable, error_types
 
 Matcher = Callable[[Embeddings, Embeddings, int], Matches]
@@ -132,7 +131,7 @@ class _AllRunsCosine:
         members, n, length = mean.shape
         self.members = members
         # unit members side by side: a row product is the sum of member cosines
-        self.unit = F.normalize(mean, dim=-1).permute(1, 0, 2).reshape(n, members * length)
+        self.unit = unit_rows(mean).permute(1, 0, 2).reshape(n, members * length)
         self.num_runs = len(db_rows)
         self.width = max(len(r) for r in db_rows)
         self.k = min(k, self.width)

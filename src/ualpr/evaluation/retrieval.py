@@ -19,7 +19,8 @@ import torch.nn.functional as F
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.evaluation import faiss_backend
 
-__all__ = ["cosine_topk", "mean_cosine_match", "member_similarities", "stable_topk"]
+__all__ = ["cosine_topk", "mean_cosine_match", "member_similarities", "stable_topk",
+           "unit_rows"]
 
 Backend = Literal["exact", "faiss"]
 
@@ -43,6 +44,26 @@ def _check_pair(query: torch.Tensor, database: torch.Tensor) -> tuple[torch.Tens
     return q, d
 
 
+_EPS = 1e-12  # F.normalize's: a row with a smaller norm is not made unit length
+
+
+def unit_rows(x: torch.Tensor) -> torch.Tensor:
+    """`x / |x|` along the last axis, whatever the descriptors' scale.
+
+    `F.normalize` computes |x| in x's dtype: float32 rows of 1e20 or more overflow it (inf, and
+    every cosine becomes 0), rows of 1e-20 or less underflow it (below its 1e-12 floor, and the
+    row is not made unit length). Those rows alone are first divided by their largest absolute
+    value, which changes no direction; every other row is `F.normalize`'s, bit for bit.
+    """
+    unit = F.normalize(x, dim=-1)
+    norm = torch.linalg.vector_norm(x, dim=-1)
+    odd = ~torch.isfinite(norm) | ((norm < _EPS) & (x != 0).any(dim=-1))
+    if bool(odd.any()):
+        rows = x[odd]
+        unit[odd] = F.normalize(rows / rows.abs().amax(dim=-1, keepdim=True), dim=-1)
+    return unit
+
+
 def _concat_unit(x: torch.Tensor) -> torch.Tensor:
     """(M, N, L) -> (N, M L): unit-length members side by side.
 
@@ -51,7 +72,7 @@ def _concat_unit(x: torch.Tensor) -> torch.Tensor:
     descriptor stays zero (similarity 0 to everything) rather than becoming NaN.
     """
     m, n, length = x.shape
-    unit = F.normalize(x, dim=-1)
+    unit = unit_rows(x)
     return unit.permute(1, 0, 2).reshape(n, m * length)
 
 
@@ -174,7 +195,7 @@ def member_similarities(
             f"database_index must be ({q.shape[1]},), got {tuple(database_index.shape)}"
         )
     chosen = d.index_select(1, database_index)
-    return (F.normalize(q.float(), dim=-1) * F.normalize(chosen.float(), dim=-1)).sum(-1)
+    return (unit_rows(q.float()) * unit_rows(chosen.float())).sum(-1)
 
 
 def mean_cosine_match(

@@ -2,7 +2,8 @@
 
     MAP/bundle.json      format "ualpr-map", version, ualpr version, method and options, the
                          run folders (relative), the input recipe, threshold + calibration,
-                         P(correct | U), place radius, entry count, where the map came from
+                         P(correct | U), place radius, entry count, where the map came from,
+                         and the size and sha256 of every other file (`files`)
     MAP/runs/run_0/...   copies of the method's run folders (safetensors weights, config,
                          method.json, recipe.json) and of the runs they name, links relative
     MAP/descriptors.npz  mean (M, N, L) float32 [and variance]
@@ -11,12 +12,15 @@
 
 No path in it is absolute, so a bundle built on one machine loads after being copied anywhere.
 The folder is written beside its destination and renamed into place, so a killed build leaves
-no half map. A bundle of another format version is refused on one line.
+no half map. A bundle of another format version is refused on one line, and so is one whose
+files are not those it was built with: a flipped byte, a truncated copy, a file of another
+bundle or a file added to its runs (a robot's map is checked, not trusted).
 """
 
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
 import json
 import math
 import os
@@ -37,7 +41,7 @@ from ualpr.fileio import read_json
 
 BUNDLE_JSON = "bundle.json"
 FORMAT = "ualpr-map"
-VERSION = 1
+VERSION = 2  # 2: `files` holds every file's size and sha256; 1 had no hashes
 DESCRIPTORS = "descriptors.npz"
 ENTRIES = "entries.npz"
 LEGACY_JSON = "map.json"  # format 0: an earlier ualpr's map (absolute run paths, no weights)
@@ -76,6 +80,7 @@ def save_bundle(loc: Any, directory: str | Path,
                      yaw=loc.yaws, time_s=loc.times_s, poses=loc.poses)
         record = {
             "format": FORMAT, "version": VERSION, "ualpr_version": __version__,
+            "files": _inventory(tmp),
             "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             "method": loc.method.name, "options": loc.record.get("options", {}),
             "runs": [c.relative_to(tmp).as_posix() for c in copies],
@@ -95,6 +100,53 @@ def save_bundle(loc: Any, directory: str | Path,
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return directory
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _inventory(directory: Path) -> dict[str, dict[str, Any]]:
+    """{relative POSIX path: {bytes, sha256}} of every file in a bundle folder but bundle.json."""
+    return {p.relative_to(directory).as_posix(): {"bytes": p.stat().st_size, "sha256": _sha256(p)}
+            for p in sorted(directory.rglob("*")) if p.is_file() and p.name != BUNDLE_JSON}
+
+
+def verify_files(directory: str | Path, record: Mapping[str, Any]) -> None:
+    """Every file the bundle lists is there with its recorded size and sha256, and nothing was
+    added to its runs; else one line naming the first file that is not what was built."""
+    directory = Path(directory)
+    where = directory / BUNDLE_JSON
+    files = record.get("files")
+    if not isinstance(files, dict) or not {DESCRIPTORS, ENTRIES} <= set(files):
+        raise UalprError(f"{where}: 'files' must list every file of the bundle with its size "
+                         "and sha256")
+    for rel, entry in files.items():
+        path = _inside(directory, rel, "a file")
+        if not (isinstance(entry, dict) and isinstance(entry.get("sha256"), str)
+                and type(entry.get("bytes")) is int):
+            raise UalprError(f"{where}: files: {rel!r} needs its 'bytes' and 'sha256'")
+        if not path.is_file():
+            raise UalprError(f"{path}: missing from the map bundle (copy the whole folder)")
+        size = path.stat().st_size
+        if size != entry["bytes"]:
+            raise UalprError(f"{path}: {size} bytes, the bundle recorded {entry['bytes']} "
+                             "(truncated or replaced); copy the bundle again or rebuild it")
+        if _sha256(path) != entry["sha256"]:
+            raise UalprError(f"{path}: its content is not the bundle's (sha256 differs: a "
+                             "changed byte, or a file of another bundle); copy the bundle again "
+                             "or rebuild it")
+    runs = directory / "runs"
+    extra = sorted(p.relative_to(directory).as_posix() for p in runs.rglob("*")
+                   if p.is_file()) if runs.is_dir() else []
+    added = [rel for rel in extra if rel not in files]
+    if added:
+        raise UalprError(f"{directory / added[0]}: not a file of the map bundle (added after "
+                         "it was built); remove it or rebuild the bundle")
 
 
 def _portable(calibration: Mapping[str, Any] | None) -> dict[str, Any] | None:
@@ -120,11 +172,13 @@ def read_bundle_record(directory: str | Path) -> dict[str, Any]:
     if record.get("format") != FORMAT:
         raise UalprError(f"{path}: not a ualpr map bundle (format is not {FORMAT!r})")
     version = record.get("version")
-    if version != VERSION:
-        newer = isinstance(version, int) and not isinstance(version, bool) and version > VERSION
-        raise UalprError(f"{path}: map bundle format version {version!r}"
-                         + (" was written by a newer ualpr" if newer else " is not known")
-                         + f"; this ualpr ({__version__}) reads version {VERSION}")
+    if type(version) is not int or version != VERSION:  # not True, not 2.0
+        known = type(version) is int
+        why = (" was written by a newer ualpr" if known and version > VERSION else
+               " holds no content hashes to check its files by; rebuild it with `ualpr map "
+               "build`" if known and 1 <= version < VERSION else " is not known")
+        raise UalprError(f"{path}: map bundle format version {version!r}{why}; this ualpr "
+                         f"({__version__}) reads version {VERSION}")
     return record
 
 
@@ -146,6 +200,7 @@ def load_bundle(directory: str | Path, localizer: type, device: str = "auto") ->
 
     directory = Path(directory)
     record = read_bundle_record(directory)
+    verify_files(directory, record)
     where = directory / BUNDLE_JSON
     runs = record.get("runs")
     config = load_method_config(str(record.get("method")))
@@ -202,10 +257,16 @@ def _read_arrays(directory: Path, record: Mapping[str, Any],
     d = npz(DESCRIPTORS, ("mean",))
     e = npz(ENTRIES, ("names", "positions", "yaw", "time_s", "poses"))
     mean = d["mean"]
-    n = record.get("entries")
-    if mean.ndim != 3 or mean.dtype.kind != "f" or mean.shape[1] != n:
-        raise UalprError(f"{directory / DESCRIPTORS}: mean must be (M, {n}, L) floats, got "
-                         f"{mean.shape} {mean.dtype}")
+    stated = {key: record.get(key) for key in ("members", "entries", "dim")}
+    for key, value in stated.items():
+        if type(value) is not int or value < 1:
+            raise UalprError(f"{directory / BUNDLE_JSON}: {key} must be a positive integer, "
+                             f"got {value!r}")
+    m, n, length = stated["members"], stated["entries"], stated["dim"]
+    if mean.ndim != 3 or mean.dtype.kind != "f" or mean.shape != (m, n, length):
+        raise UalprError(f"{directory / DESCRIPTORS}: mean must be ({m}, {n}, {length}) floats "
+                         f"(members, entries, dim of {BUNDLE_JSON}), got {mean.shape} "
+                         f"{mean.dtype}")
     var = d.get("variance")
     if var is not None and (var.shape != mean.shape or var.dtype.kind != "f"):
         raise UalprError(f"{directory / DESCRIPTORS}: variance does not match mean")

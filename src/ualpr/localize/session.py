@@ -30,7 +30,7 @@ from ualpr.data.raw import Recording
 from ualpr.data.sets import CrossRunSet, InSessionSet, Submap, insession_database_sizes
 from ualpr.embeddings import Embeddings
 from ualpr.errors import UalprError
-from ualpr.fileio import write_text_atomic
+from ualpr.fileio import relative_paths, write_text_atomic
 from ualpr.localize.localizer import Localization, Localizer
 
 CLOSURES_CSV = "closures.csv"
@@ -244,6 +244,7 @@ def write_session(out: str | Path, result: SessionResult, loc: Localizer, *, rad
     from ualpr.localize.route import route_figure
 
     out = Path(out)
+    arguments = relative_paths(arguments, out)  # summary.json names no machine's layout
     out.mkdir(parents=True, exist_ok=True)
     write_closures_csv(out / CLOSURES_CSV, result, loc)
     quality = closure_quality(result, loc, radius_m)
