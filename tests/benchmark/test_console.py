@@ -20,8 +20,43 @@ def test_steps_say_which_of_how_many_and_estimate_the_rest(tmp_path: Path) -> No
     again = StepStore(tmp_path, total=3)
     again.run("a", {"x": 1}, lambda: None, lines.append)  # done: skipped, still counted
     assert lines[0].startswith("[run]  a (step 1 of 3, ") and "left" not in lines[0]
-    assert lines[1].startswith("[run]  b (step 2 of 3, ") and "about" in lines[1]
+    assert lines[1].startswith("[run]  b (step 2 of 3, ")
     assert lines[2].startswith("[skip] a (done, ") and "(step 1 of 3, " in lines[2]
+
+
+def test_the_time_left_comes_from_the_kinds_of_steps_left(tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 29: a demo-like run said 78 min at step 2 (one minute of world generation times
+    the steps left) for a 19-min run. Each kind of step is now timed by its own units (a
+    training by its network-epochs), a kind not run yet at the demo's ratios, and the estimate
+    says it is rough until a step of every kind left has run."""
+    from ualpr.benchmark import steps
+
+    now = [0.0]
+    monkeypatch.setattr(steps.time, "perf_counter", lambda: now[0])
+
+    def taking(seconds: float):
+        def fn() -> None:
+            now[0] += seconds
+        return fn
+
+    lines: list[str] = []
+    plan = {"generate": 1.0, "train": 180.0, "eval": 40.0}
+    store = StepStore(tmp_path, total=5, plan=plan)
+    store.run("generate", {}, taking(60.0), lines.append)
+    store.run("train/t/standard", {}, taking(16 * 3.0), lines.append, weight=16.0)
+    store.run("eval/t/standard", {}, taking(2.0), lines.append, weight=1.0)
+    store.run("train/t/ensemble", {}, taking(64 * 3.0), lines.append, weight=64.0)
+    store.run("eval/t/ensemble", {}, taking(10.0), lines.append, weight=5.0)
+    assert "left" not in lines[0]
+    # at step 2 only generation has run, as long as the demo's (58 s): the demo's rates
+    s = steps.PRIOR_SECONDS
+    demo_like = (180 * s["train"] + 40 * s["eval"]) * 60.0 / s["generate"]
+    assert f"about {demo_like / 60:.1f} min left (rough: no train or eval step" in lines[1]
+    assert "(rough: no eval step has run yet)" in lines[2]
+    # trainings at their 3 s per network-epoch, evaluations at their 2 s per network
+    left = (180 - 16) * 3.0 + (40 - 1) * 2.0
+    assert f"about {left / 60:.1f} min left)" in lines[3] and "rough" not in lines[3]
 
 
 def test_the_log_keeps_what_the_console_showed(tmp_path: Path, capsys) -> None:

@@ -130,6 +130,26 @@ class BenchmarkConfig(_Strict):
         return entry.options() if entry is not None else ProtocolOptions()
 
 
+def method_sections(cfg: BenchmarkConfig, name: str) -> tuple[dict, dict]:
+    """The (options, train) of a method: its config file's sections, then the overrides."""
+    from ualpr.methods import load_method_config
+
+    entry = cfg.methods[name]
+    base = load_method_config(cfg.path(entry.config) if entry.config else name)
+    return {**base.options, **entry.options}, {**base.train, **entry.train}
+
+
+def check_method_sections(cfg: BenchmarkConfig, name: str, where: str) -> None:
+    """A method's options and train options parsed now, so a typo in the last method is refused
+    before the first one trains for an hour."""
+    from ualpr.methods.base import method_class, parse_options
+
+    cls = method_class(name)
+    options, train = method_sections(cfg, name)
+    parse_options(cls.Options, options, f"{where}.options")
+    parse_options(cls.TrainOptions, train, f"{where}.train")
+
+
 def load_benchmark_config(path: str | Path,
                           overrides: Sequence[tuple[str, Any]] = ()) -> BenchmarkConfig:
     """Read and validate; check that every file it names exists and every method is known.

@@ -21,12 +21,14 @@ from typing import Any
 
 import yaml
 
-from ualpr.benchmark.config import BenchmarkConfig
+from ualpr.benchmark.config import BenchmarkConfig, method_sections
 from ualpr.benchmark.steps import StepStore, file_digest
 from ualpr.configfile import read_yaml
 from ualpr.data.sets import CrossRunSet, InSessionSet
 from ualpr.errors import ConfigError
 from ualpr.fileio import check_output_dir, remove_stale_temps, write_text_atomic
+
+CONFIG_NAME = "benchmark_config.yaml"  # the resolved configuration, beside the results
 
 
 @dataclass
@@ -35,18 +37,10 @@ class MethodRuns:
     runs: list[Path]
 
 
-def _method_config(cfg: BenchmarkConfig, name: str) -> tuple[dict, dict]:
-    """The (options, train) of a method: its config file's sections, then the overrides."""
-    from ualpr.methods import load_method_config
-
-    entry = cfg.methods[name]
-    base = load_method_config(cfg.path(entry.config) if entry.config else name)
-    return {**base.options, **entry.options}, {**base.train, **entry.train}
-
-
 class BenchmarkRunner:
     def __init__(self, cfg: BenchmarkConfig, out: str | Path,
-                 log: Callable[[str], None] = print, progress: bool = True) -> None:
+                 log: Callable[[str], None] = print, progress: bool = True,
+                 overwrite: bool = False) -> None:
         from ualpr.methods import method_with_role
 
         baseline = method_with_role(list(cfg.methods), "baseline")
@@ -64,27 +58,52 @@ class BenchmarkRunner:
         self.out = Path(out)
         self.log = log
         self.progress = progress
-        self.steps = StepStore(self.out, total=self.planned_step_count())
+        self.overwrite = overwrite
+        steps = self.planned_steps()
+        plan: dict[str, float] = {}
+        for kind, weight in steps:
+            plan[kind] = plan.get(kind, 0.0) + weight
+        self.steps = StepStore(self.out, total=len(steps), plan=plan)
         self.started = time.time()
 
-    def planned_step_count(self) -> int:
-        """How many steps `run` passes through (done or not), for "step k of N"."""
+    def train_weight(self, name: str, network: str | None = None) -> float:
+        """A training step's units of work: network-epochs (`Method.train_cost`)."""
+        from ualpr.methods import method_class
+        from ualpr.training import load_config
+
+        epochs = load_config(self.cfg.path(network or self.cfg.network)).train.epochs
+        return method_class(name).train_cost(method_sections(self.cfg, name)[1], epochs)
+
+    def eval_weight(self, name: str, size: int | None = None) -> float:
+        """An evaluation step's units of work: the networks it runs per query (`size`: an
+        ablation's members)."""
+        from ualpr.methods import method_class
+
+        return float(size or method_class(name).size(*method_sections(self.cfg, name)))
+
+    def planned_steps(self) -> list[tuple[str, float]]:
+        """(kind, units of work) of every step `run` passes through, done or not, in order:
+        for "step k of N" and the estimate of the time left (`StepStore`)."""
         cfg = self.cfg
-        methods = len(cfg.methods)
-        ablation = 0
+        steps = [("generate", 1.0)] if cfg.data.worlds is not None else []
+        sizes: list[int] = []
         if self.reference is not None and cfg.ablation.ensemble_sizes:
             from ualpr.methods import method_class
 
-            size = method_class(self.reference).size(*_method_config(cfg, self.reference))
-            ablation = sum(1 for m in cfg.ablation.ensemble_sizes if m <= size)
-        per_train = 2 * methods + ablation
-        arch = 0
+            size = method_class(self.reference).size(*method_sections(cfg, self.reference))
+            sizes = [m for m in cfg.ablation.ensemble_sizes if m <= size]
+        for _ in cfg.train_on:
+            for name in cfg.methods:
+                steps += [("train", self.train_weight(name)), ("eval", self.eval_weight(name))]
+            steps += [("eval", self.eval_weight(str(self.reference), m)) for m in sizes]
         if cfg.architectures is not None:
-            nets = len(cfg.architectures.networks)
-            trained = 1 + (self.reference is not None)
-            arch = len(cfg.architectures.train_on or cfg.train_on) * nets * 2 * trained
-        return ((cfg.data.worlds is not None) + len(cfg.train_on) * per_train + arch
-                + int(cfg.runtime.enabled))
+            trained = [self.baseline, *([self.reference] if self.reference else [])]
+            for _ in cfg.architectures.train_on or cfg.train_on:
+                for network in cfg.architectures.networks.values():
+                    for name in trained:
+                        steps += [("train", self.train_weight(name, network)),
+                                  ("eval", self.eval_weight(name))]
+        return steps + ([("runtime", 1.0)] if cfg.runtime.enabled else [])
 
     # ------------------------------------------------------------------ data
     @property
@@ -210,7 +229,7 @@ class BenchmarkRunner:
         result: dict[str, MethodRuns] = {}
         standard_run: Path | None = None
         for name in training_order(methods or list(self.cfg.methods), self.baseline):
-            _, train_opts = _method_config(self.cfg, name)
+            _, train_opts = method_sections(self.cfg, name)
             out = runs_dir / name
             step = f"train/{train_set}{tag}/{name}"
             cls = method_class(name)
@@ -236,7 +255,8 @@ class BenchmarkRunner:
                 holder["runs"] = cls.train_runs(request)
                 return {"runs": [str(p) for p in holder["runs"]]}
 
-            rec = self.steps.run(step, inputs, run, self.log)
+            rec = self.steps.run(step, inputs, run, self.log,
+                                 weight=self.train_weight(name, network))
             runs = holder.get("runs") or [Path(p) for p in rec.info["runs"]]
             result[name] = MethodRuns(name, runs)
             if name == self.baseline:
@@ -263,7 +283,7 @@ class BenchmarkRunner:
         from ualpr.methods.evaluate import evaluate_method_on_sets
 
         label = label or method
-        options, _ = _method_config(self.cfg, method)
+        options, _ = method_sections(self.cfg, method)
         out = self.out / "results" / train_set / label
         inputs = {"train": train_key, "runs": [str(r) for r in runs], "options": options,
                   "sets": {s.name: self._set_digest(s) for s in sets},
@@ -281,7 +301,8 @@ class BenchmarkRunner:
                                     protocols={s.name: self.cfg.protocol(s.name) for s in sets})
             return {}
 
-        self.steps.run(f"eval/{train_set}/{label}", inputs, run, self.log)
+        weight = self.eval_weight(method, len(runs) if label != method else None)
+        self.steps.run(f"eval/{train_set}/{label}", inputs, run, self.log, weight=weight)
         return {s.name: json.loads((out / s.name / "metrics.json").read_text()) for s in sets}
 
     def runtime(self) -> list[dict]:
@@ -295,7 +316,7 @@ class BenchmarkRunner:
 
         rows = []
         for name in self.cfg.methods:
-            options, train = _method_config(self.cfg, name)
+            options, train = method_sections(self.cfg, name)
             cls = method_class(name)
             size = cls.size(options, train)
             row = (name if size == 1 else f"{name}{size}", name, size)
@@ -354,7 +375,7 @@ class BenchmarkRunner:
                     m: self.evaluate(train_set, reference, cls.member_subset(runs, m), sets,
                                      label=f"{reference}_M{m}", train_key=key)
                     for m in self.cfg.ablation.ensemble_sizes
-                    if m <= cls.size(*_method_config(self.cfg, reference))
+                    if m <= cls.size(*method_sections(self.cfg, reference))
                 }
         architectures = self.architectures(sets)
         runtime = self.runtime()

@@ -277,6 +277,17 @@ class Method(ABC):
         return 1
 
     @classmethod
+    def train_cost(cls, train: Mapping[str, Any] | None, base_epochs: int) -> float:
+        """Network-epochs its training takes in a benchmark, for the estimate of the time left
+        (`base_epochs`: the base network's): its own `epochs` option where it has one, else one
+        base network; nothing for a method with nothing to train. Rough by design."""
+        if not cls.needs_runs:
+            return 0.0
+        epochs = getattr(parse_options(cls.TrainOptions, train, f"method {cls.name!r} train"),
+                         "epochs", None)
+        return float(epochs if type(epochs) is int else base_epochs)
+
+    @classmethod
     def network_overrides(cls, train: Mapping[str, Any] | None) -> dict[str, Any]:
         """Model kwargs in which this method's networks differ from the base network under
         these `train:` options (a packed ensemble's width), so run-time rows build the network

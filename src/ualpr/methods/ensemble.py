@@ -114,5 +114,10 @@ class Ensemble(Method):
         return parse_options(EnsembleTrainOptions, train, f"method {cls.name!r} train").members
 
     @classmethod
+    def train_cost(cls, train: Mapping[str, Any] | None, base_epochs: int) -> float:
+        """Its members but the first, the baseline's own network (`baseline_subrun`)."""
+        return float((cls.size(None, train) - 1) * base_epochs)
+
+    @classmethod
     def untrained(cls, make_network: NetworkFactory, size: int = 5) -> Ensemble:
         return cls([make_network(SEED_STRIDE * i) for i in range(size)])

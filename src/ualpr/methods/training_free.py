@@ -62,6 +62,11 @@ class TrainingFreeScore(Method):
                                    place_radius_m=self.place_radius_m)
 
     @classmethod
+    def train_cost(cls, train: Mapping[str, Any] | None, base_epochs: int) -> float:
+        """Nothing: a benchmark gives it the baseline's network (`train_runs`' teacher)."""
+        return 0.0
+
+    @classmethod
     def from_runs(
         cls, runs: Sequence[Path], options: Mapping[str, Any] | None = None,
         device: str | torch.device = "cpu",
