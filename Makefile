@@ -3,6 +3,8 @@ PYTHON ?= python3
 VENV ?= .venv
 TORCH_VERSION ?= 2.13.0
 BIN := $(VENV)/bin
+# ualpr lives in the venv, not on PATH: said after the targets that make it
+ON_PATH := ualpr is installed in $(VENV)/: run 'source $(VENV)/bin/activate' to type ualpr (or call $(BIN)/ualpr)
 
 .PHONY: venv test test-slow fuzz lint bench demo readme clean
 DEMO_OUT ?= runs/demo
@@ -20,6 +22,7 @@ venv:
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==$(TORCH_VERSION)
 	$(BIN)/pip install -q -e '.[test]'
+	@echo "$(ON_PATH)"
 
 test: venv
 	$(BIN)/ruff check src tests benchmarks tools
@@ -37,6 +40,7 @@ test-slow:
 # The main job: a fresh environment, then the demo benchmark on generated worlds (resumable).
 demo: $(BIN)/ualpr
 	$(BIN)/ualpr benchmark --config configs/benchmark/demo.yaml --out $(DEMO_OUT)
+	@echo "$(ON_PATH)"
 
 $(BIN)/ualpr:
 	$(MAKE) venv

@@ -140,7 +140,7 @@ def test_real_recordings_as_test_sets_beside_generated_ones(finished, tmp_path):
     join the smoke benchmark's test sets in one report; the trained networks are reused.
     Runs last in this module: it adds sets to the shared run."""
     real = tmp_path / "real"
-    prepare = [sys.executable, "-m", "ualpr", "prepare", "kitti", "--out", str(real),
+    prepare = [sys.executable, "-m", "ualpr", "prepare", "--format", "kitti", "--out", str(real),
                "--spacing-m", "0", "-q"]
     for name in ("HKU_1", "HKU_2"):
         subprocess.run(prepare + ["--input", str(REAL / name), "--name", name,

@@ -6,6 +6,7 @@ Nothing here trains or generates: configs are parsed and loaded only."""
 from __future__ import annotations
 
 import argparse
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -65,6 +66,26 @@ def test_every_help_shows_defaults_and_ends_with_examples(name: str,
     # required) have such options
     assert ("default" in text) == (name not in ("ualpr map", "ualpr combine")), name
     assert "--no-progress" not in text  # the old spelling works but is not advertised
+
+
+@pytest.mark.parametrize("name, parser", COMMANDS, ids=[c[0] for c in COMMANDS])
+def test_one_spelling_of_the_shared_options_and_of_defaults(name: str,
+                                                             parser: argparse.ArgumentParser
+                                                             ) -> None:
+    """Issue 29: `-o/-i/-q` wherever the option exists (`-o` was in four commands, `-q` missing
+    from runtime, calibrate and combine), `--format` for raw recordings, and one way of printing
+    a default, `(default: X)`."""
+    options = {o: a for a in parser._actions for o in a.option_strings}
+    pairs = [("--out", "-o"), ("--input", "-i"), ("--quiet", "-q")]
+    for long, short in pairs:
+        if long in options:
+            assert options.get(short) is options[long], (name, long)
+    if name not in ("ualpr", "ualpr map"):
+        assert "-q" in options, name
+    if "--input" in options and name != "ualpr evaluate":
+        assert "--format" in options, name
+    text = " ".join(parser.format_help().split())
+    assert not re.search(r"\(default [^:]", text), (name, re.findall(r"\(default [^)]*", text))
 
 
 def test_an_option_with_a_default_shows_it() -> None:

@@ -73,8 +73,8 @@ def test_runtime_defaults_time_50_queries_in_5_rounds() -> None:
 
 
 def _tiny_runtime(device: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> dict:
-    out = tmp_path / "runtime.json"
-    assert main([*TINY_RUNTIME, "--device", device, "--json", str(out)]) == 0
+    out = tmp_path / "timing" / "runtime.json"
+    assert main([*TINY_RUNTIME, "--device", device, "-o", str(out.parent)]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert "median and interquartile range of 2 x 2 queries" in lines[0]
     assert "IQR (p25-p75)" in lines[1]

@@ -34,7 +34,7 @@ def run_error(capsys, argv: list[str]) -> str:
     """Run the CLI expecting a user error: exit 2, one line on stderr, no traceback."""
     assert main(argv) == 2
     err = capsys.readouterr().err
-    assert err.startswith("ualpr: error: ") and err.count("\n") == 1
+    assert err.startswith("ualpr evaluate: error: ") and err.count("\n") == 1
     assert "Traceback" not in err
     return err
 

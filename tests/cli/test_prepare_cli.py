@@ -71,7 +71,7 @@ def test_bad_input_exit_2_naming_the_file(tmp_path, capsys, damage, message):
                "--min-points", "200"])
     err = capsys.readouterr().err
     assert rc == 2
-    assert err.startswith("ualpr: error: ") and len(err.strip().splitlines()) == 1
+    assert err.startswith("ualpr prepare: error: ") and len(err.strip().splitlines()) == 1
     assert re.search(message, err), err
     assert not list((tmp_path / "out").glob("*.pickle"))
 

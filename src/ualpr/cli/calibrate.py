@@ -29,12 +29,27 @@ from ualpr.calibration import (
     fit_correctness,
     min_accepted,
 )
-from ualpr.cli.options import HelpFormatter, examples, non_negative, probability, seed
+from ualpr.cli.options import (
+    HelpFormatter,
+    add_out_option,
+    add_quiet_option,
+    examples,
+    non_negative,
+    probability,
+    seed,
+)
 from ualpr.errors import DataFormatError, UalprError
 from ualpr.evaluation.table import QueryTable
-from ualpr.fileio import check_output_dir, read_json, remove_stale_temps, write_text_atomic
+from ualpr.fileio import (
+    check_output_dir,
+    read_json,
+    relative_paths,
+    remove_stale_temps,
+    write_text_atomic,
+)
 
 THRESHOLD_JSON = "threshold.json"
+QUERIES_CSV = "queries.csv"
 COLUMNS = {"native": "uncertainty", "similarity": "uncertainty_similarity"}
 
 
@@ -62,13 +77,54 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=seed, default=0, help="seed of the --holdout split")
     p.add_argument("--method", default=None,
                    help="method name to record (default: from config.json beside the table)")
-    p.add_argument("--out", type=Path, default=None, metavar="DIR",
-                   help="where threshold.json goes (default: the first table's folder)")
+    add_out_option(p, "where threshold.json goes (default: the first table's folder)",
+                   required=False)
+    add_quiet_option(p, "summary: only the path of threshold.json")
     p.set_defaults(func=handler)
 
 
 def _csv(path: Path) -> Path:
-    return path / "queries.csv" if path.is_dir() else path
+    """The per-query table a path names (a folder: its queries.csv); a metrics file or another
+    file is refused, naming the table calibration reads."""
+    csv = path / QUERIES_CSV if path.is_dir() else path
+    if csv.suffix.lower() != ".csv":
+        beside = csv.parent / QUERIES_CSV
+        raise UalprError(f"{path}: not a per-query table; calibrate reads the {QUERIES_CSV} "
+                         "`ualpr evaluate` writes"
+                         + (f" (here: {beside})" if beside.is_file() else ""))
+    return csv
+
+
+def _distinct(csvs: list[Path]) -> None:
+    """One table given twice (or a copy of it) would count each of its queries twice: a
+    guarantee over twice the queries, for the same data."""
+    import hashlib
+
+    seen: dict[Any, Path] = {}
+    for csv in csvs:
+        try:
+            key = hashlib.sha256(csv.read_bytes()).hexdigest() if csv.is_file() else csv
+        except OSError:
+            key = csv  # unreadable: its reader says why
+        if key in seen:
+            raise UalprError(f"{csv}: the same table as {seen[key]}; each query would count "
+                             "twice (give every table once)")
+        seen[key] = csv
+
+
+def _one_method(csvs: list[Path], given: str | None) -> str | None:
+    """The method the tables are of (config.json beside each), which must be one: a threshold
+    is a property of one method's uncertainty."""
+    methods = {csv: m for csv in csvs if (m := _method_of(csv)) is not None}
+    named = set(methods.values())
+    if len(named) > 1:
+        first, *rest = sorted(methods.items(), key=lambda kv: str(kv[0]))
+        other = next(kv for kv in rest if kv[1] != first[1])
+        raise UalprError(f"{other[0]}: a table of method {other[1]!r}, but {first[0]} is of "
+                         f"{first[1]!r}; calibrate each method on its own tables")
+    if given is not None and named and given not in named:
+        raise UalprError(f"--method {given}: the tables are of method {named.pop()!r}")
+    return given or (named.pop() if named else None)
 
 
 def _method_of(csv: Path) -> str | None:
@@ -118,20 +174,18 @@ def handler(args: argparse.Namespace) -> int:
     if not 0.0 <= args.holdout <= 0.9:
         raise UalprError(f"--holdout must be in [0, 0.9], got {args.holdout}")
     csvs = [_csv(p) for p in args.tables]
+    _distinct(csvs)
+    method = _one_method(csvs, args.method) or "unknown"
     out = args.out if args.out is not None else csvs[0].parent
     check_output_dir(out)
     remove_stale_temps(out, recursive=False, of=THRESHOLD_JSON)
     column = COLUMNS[args.score]
     correct, u, groups = [], [], []
-    methods: set[str] = set()
     for i, csv in enumerate(csvs):
         table = QueryTable.from_csv(csv)
         correct.append(table.correct)
         u.append(getattr(table, column))
         groups.append(_query_groups(table, i))
-        method = _method_of(csv)
-        if method:
-            methods.add(method)
     c, unc, g = np.concatenate(correct), np.concatenate(u), np.concatenate(groups)
     if len(c) == 0:
         raise UalprError(f"{csvs[0]}: the per-query table(s) hold no rows")
@@ -139,11 +193,10 @@ def handler(args: argparse.Namespace) -> int:
     cal = calibrate_threshold(c[~held], unc[~held], args.target, args.delta)
     if not cal.feasible:
         raise UalprError(refusal(cal))
-    method = args.method or (", ".join(sorted(methods)) if methods else "unknown")
     record: dict[str, Any] = {
         **{k: _finite(v) for k, v in cal.to_dict().items()},
         "accept": "uncertainty <= threshold", "score": args.score, "column": column,
-        "method": method, "tables": [str(p.resolve()) for p in csvs],
+        "method": method, "tables": relative_paths(csvs, out),
         # P(correct | U) on the same queries: the probability a deployed closure carries
         "p_correct": fit_correctness(c[~held], unc[~held]).to_dict(),
     }
@@ -153,6 +206,9 @@ def handler(args: argparse.Namespace) -> int:
                              "precision": _finite(precision), "coverage": coverage,
                              "seed": args.seed, "share": args.holdout}
     write_text_atomic(out / THRESHOLD_JSON, json.dumps(record, indent=2) + "\n")
+    if args.quiet:
+        print(out / THRESHOLD_JSON)
+        return 0
     print(f"{method} ({args.score} uncertainty): accept U <= {cal.threshold:.6g}")
     print(f"  calibration: {cal.num_accepted} of {cal.num_queries} queries accepted "
           f"(coverage {100 * cal.coverage:.1f}%), precision {100 * cal.precision:.2f}%; "

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ualpr.cli.options import HelpFormatter, examples
+from ualpr.cli.options import HelpFormatter, add_out_option, add_quiet_option, examples
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -22,17 +22,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "ualpr combine runs/demo_s0 runs/demo_s1 runs/demo_s2 --out runs/demo_seeds"))
     p.add_argument("runs", nargs="+", metavar="RUN_OUT",
                    help="benchmark output folders (one per seed)")
-    p.add_argument("--out", required=True, metavar="DIR", help="folder for the combined tables")
+    add_out_option(p, "folder for the combined tables")
+    add_quiet_option(p, "summary line")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from ualpr.benchmark.combine import combine_runs
+    from ualpr.errors import ConfigError
     from ualpr.fileio import check_output_dir, remove_stale_temps
 
     check_output_dir(args.out)
+    same = next((r for r in args.runs if Path(r).resolve() == args.out.resolve()), None)
+    if same is not None:
+        raise ConfigError(f"--out {args.out}: is {same}, one of the runs to combine (its files "
+                          "would be mixed with the combined ones); give another folder")
     remove_stale_temps(args.out)
     written = combine_runs(args.runs, args.out)
-    print(f"combined {len(written)} tables of {len(args.runs)} runs into {args.out} "
-          f"(summary: {args.out}/summary.md)")
+    if not args.quiet:
+        print(f"combined {len(written)} tables of {len(args.runs)} runs into {args.out} "
+              f"(summary: {args.out / 'summary.md'})")
     return 0

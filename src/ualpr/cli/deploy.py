@@ -34,7 +34,8 @@ _BUILD = "--method standard --runs runs/std --input raw/seq00 --format kitti --o
 
 def _recording_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--input", "-i", required=True, type=Path, metavar="RECORDING",
-                   help="one raw recording (a KITTI sequence, a MulRan run, a generic folder)")
+                   help="one raw recording (a KITTI sequence, a MulRan run, a generic folder), "
+                        "or a folder holding one (a KITTI root), as `ualpr prepare` takes it")
     p.add_argument("--format", required=True, choices=FORMATS, help="its layout")
     p.add_argument("--poses", type=Path, default=None,
                    help="pose file when not in its default place (KITTI poses.txt, generic CSV)")
@@ -63,8 +64,8 @@ def _session_args(p: argparse.ArgumentParser, radius: str, default_m: float) -> 
     p.add_argument("--k", type=count, default=K_DEFAULT,
                    help="candidates per scan in closures.csv")
     p.add_argument(f"--{radius}", type=positive, default=default_m, dest="radius_m",
-                   help=f"a closure is right within this distance of the poses (default "
-                        f"{default_m:g} m, as `ualpr evaluate`)")
+                   help="a closure is right within this distance of the poses, in metres (as "
+                        "`ualpr evaluate`)")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -97,8 +98,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     lc = subparsers.add_parser(
         "loop-closure", help="online loop closure on a raw recording",
         description="Online loop closure: each scan of a raw recording queries every earlier "
-                    "scan older than --exclude-seconds (default 30 s, a robot's window; "
-                    "`ualpr evaluate` defaults to the paper's 90 s), then joins the map. Writes "
+                    "scan older than --exclude-seconds (30 s by default, a robot's window; "
+                    "`ualpr evaluate` takes the paper's 90 s), then joins the map. Writes "
                     "closures.csv, route.png, summary.json and, from the poses, the benchmark's "
                     "metrics in evaluation/.",
         formatter_class=HelpFormatter,
@@ -111,7 +112,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _recording_args(lc)
     _session_args(lc, "revisit-m", 10.0)
     lc.add_argument("--exclude-seconds", type=non_negative, default=30.0,
-                    help="scans this recent are never candidates (default 30 s)")
+                    help="scans this recent (seconds) are never candidates")
     lc.add_argument("--threshold", type=Path, default=None, metavar="FILE",
                     help="threshold.json of `ualpr calibrate` (without it nothing is accepted)")
     _common(lc)
@@ -138,9 +139,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 # --------------------------------------------------------------------------- handlers
 def _recording(args: argparse.Namespace) -> Any:
-    from ualpr.data.raw import read_recording, read_transform
+    from ualpr.data.raw import discover_recordings, read_recording, read_transform
+    from ualpr.errors import DataFormatError, UalprError
 
-    rec = read_recording(args.format, args.input, args.poses)
+    try:
+        found = discover_recordings(args.format, [args.input])
+    except DataFormatError:
+        found = [args.input]  # no recording in it: its reader says what is wrong
+    if len(found) > 1:
+        shown = ", ".join(p.name for p in found[:8]) + (", ..." if len(found) > 8 else "")
+        raise UalprError(f"--input {args.input}: holds {len(found)} {args.format} recordings "
+                         f"({shown}); name one, e.g. --input {found[0]}")
+    rec = read_recording(args.format, found[0], args.poses)
     if args.transform is not None:
         rec.poses = read_transform(args.transform) @ rec.poses
     return rec

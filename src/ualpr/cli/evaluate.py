@@ -17,6 +17,7 @@ from pathlib import Path
 from ualpr.cli.options import (
     HelpFormatter,
     add_device_option,
+    add_out_option,
     add_quiet_option,
     examples,
     positive,
@@ -53,7 +54,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     src.add_argument("--method", default=None, metavar="NAME|YAML",
                      help="a method (standard, ppe, stun, dropout, ensemble, ... or a "
                           "configs/methods/*.yaml): with --runs, the trained method; with "
-                          "--descriptors, its matcher scores the file (default standard)")
+                          "--descriptors, its matcher scores the file (default: standard)")
     src.add_argument("--runs", nargs="+", type=Path, metavar="RUN_DIR",
                      help="the run folder(s) `ualpr train --method` wrote (ensemble: the "
                           "members, or their parent folder)")
@@ -61,12 +62,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                      help="descriptor cache (default: OUT/descriptor_cache)")
     add_device_option(src, what="the method's networks (with --runs)")
     proto = p.add_argument_group("protocol")
-    proto.add_argument("--k", type=int, default=25, help="largest K of Recall@K (default 25)")
+    proto.add_argument("--k", type=int, default=25, help="largest K of Recall@K")
     proto.add_argument("--exclude-seconds", type=float, default=90.0,
                        help="in-session: scans this recent are neither queries nor database "
-                            "(default 90, the paper's)")
+                            "(the paper's 90 s)")
     proto.add_argument("--revisit-m", type=float, default=10.0,
-                       help="in-session: revisit / correct-match radius in metres (default 10)")
+                       help="in-session: revisit / correct-match radius in metres")
     proto.add_argument("--boundary", choices=("paper", "released"), default="paper",
                        help="in-session database: 'paper' (scans more than 90 s older) or "
                             "'released' (plus the released code's one boundary scan)")
@@ -75,15 +76,31 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                             "pickles' own, 25 m in the benchmarks)")
     ci = p.add_argument_group("confidence intervals (paired bootstrap over queries)")
     ci.add_argument("--bootstrap", type=int, default=1000, metavar="N",
-                    help="bootstrap resamples for the 95%% intervals; 0: none (default 1000)")
+                    help="bootstrap resamples for the 95%% intervals; 0: none")
     ci.add_argument("--bootstrap-seed", type=seed, default=0, metavar="S",
-                    help="seed of the resamples (default 0)")
+                    help="seed of the resamples")
     ci.add_argument("--block-seconds", type=float, default=30.0, metavar="S",
                     help="in-session: resample blocks of this many seconds of scans, since "
-                         "neighbouring scans are correlated (default 30)")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+                         "neighbouring scans are correlated")
+    add_out_option(p, "output folder")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the results an --out folder already holds")
     add_quiet_option(p, "progress bar over the embedding")
     p.set_defaults(func=handler)
+
+
+RESULT_FILES = ("metrics.json", "*/metrics.json", "summary.json")
+
+
+def refuse_results(out: Path) -> None:
+    """An --out that holds an evaluation's results is not overwritten silently (another
+    method's numbers replaced, or mixed with them in `--data`'s sets)."""
+    from ualpr.errors import ConfigError
+
+    held = next((p for pattern in RESULT_FILES for p in sorted(out.glob(pattern))), None)
+    if held is not None:
+        raise ConfigError(f"--out {out}: holds results ({held}); give a new folder, or "
+                          "--overwrite to replace them")
 
 
 def handler(args: argparse.Namespace) -> int:

@@ -7,14 +7,15 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 from ualpr.cli.options import (
     HelpFormatter,
+    add_out_option,
     add_quiet_option,
     config_file,
     count,
     examples,
+    output_held,
     positive,
     seed,
 )
@@ -40,7 +41,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--laps", type=positive, default=2.0,
                    help="with --recording: laps of the loop road")
     p.add_argument("--seed", type=seed, default=0, help="with --recording: its seed")
-    p.add_argument("--out", required=True, type=Path, help="output folder")
+    add_out_option(p, "output folder")
     p.add_argument("--preview", action="store_true",
                    help="also write PNG maps and submap views to DIR/preview/")
     p.add_argument("--workers", type=count, default=2, help="processes")
@@ -49,11 +50,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ualpr.data.synthetic.config import load_config
-    from ualpr.data.synthetic.generate import generate
     from ualpr.fileio import check_output_dir
 
     check_output_dir(args.out)
+    if args.recording is None and args.config is None:
+        from ualpr.errors import UalprError
+
+        raise UalprError("give --config NAME|WORLDS.yaml (or --recording FORMAT)")
+    with output_held(args.out, "ualpr generate"):
+        return _generate(args)
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from ualpr.data.synthetic.config import load_config
+    from ualpr.data.synthetic.generate import generate
+
     if args.recording is not None:
         from ualpr.data.synthetic.recordings import DriveConfig, write_recording
 
@@ -62,10 +73,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"{folder}: a simulated {args.recording} recording (read it with "
               f"`ualpr prepare {args.recording} --input {folder}`)")
         return 0
-    if args.config is None:
-        from ualpr.errors import UalprError
-
-        raise UalprError("give --config NAME|WORLDS.yaml (or --recording FORMAT)")
     config = load_config(args.config)
     start = time.perf_counter()
     summary = generate(config, args.out, workers=args.workers,

@@ -7,7 +7,14 @@ import os
 import sys
 from pathlib import Path
 
-from ualpr.cli.options import HelpFormatter, add_quiet_option, count, examples, seed
+from ualpr.cli.options import (
+    HelpFormatter,
+    add_out_option,
+    add_quiet_option,
+    count,
+    examples,
+    seed,
+)
 from ualpr.data.raw import FORMATS
 
 
@@ -20,15 +27,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "recordings of one area (PointNetVLAD style). Re-running resumes.",
         formatter_class=HelpFormatter,
         epilog=examples(
-            "ualpr prepare kitti --input /data/kitti/sequences/00 --out bench/kitti00",
-            "ualpr prepare mulran --input /data/mulran/DCC --out bench/dcc --workers 4",
-            "ualpr prepare generic --input rec/a rec/b --protocol cross-run --name campus "
-            "--out bench/x"),
+            "ualpr prepare --format kitti --input /data/kitti/sequences/00 --out bench/kitti00",
+            "ualpr prepare --format mulran -i /data/mulran/DCC -o bench/dcc --workers 4",
+            "ualpr prepare --format generic -i rec/a rec/b --protocol cross-run --name campus "
+            "-o bench/x"),
     )
-    p.add_argument("format", choices=FORMATS, help="layout of the raw recordings")
+    p.add_argument("--format", choices=FORMATS, default=None,
+                   help="layout of the raw recordings (as loop-closure and localize take it)")
+    # the earlier spelling, `ualpr prepare kitti ...`, stays as a hidden alias
+    p.add_argument("positional_format", nargs="?", choices=FORMATS, metavar="FORMAT",
+                   help=argparse.SUPPRESS)
     p.add_argument("--input", "-i", dest="inputs", action="extend", nargs="+", required=True,
                    metavar="PATH", help="a recording, or a folder of recordings (repeatable)")
-    p.add_argument("--out", "-o", required=True, type=Path, help="output benchmark folder")
+    add_out_option(p, "output benchmark folder")
     p.add_argument("--protocol", choices=("in-session", "cross-run"), default="in-session",
                    help="in-session: one recording revisits itself; cross-run: several "
                         "recordings of one area")
@@ -71,7 +82,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--min-points", type=count, default=1024,
                    help="skip a submap with fewer points after ground removal and crop")
     s.add_argument("--scale", choices=("pointnetvlad", "mulran"),
-                   help="in-session .npy scale (default mulran); cross-run is always pointnetvlad")
+                   help="in-session .npy scale; cross-run is always pointnetvlad "
+                        "(default: mulran)")
     s.add_argument("--pose-tolerance-s", type=float, default=0.05,
                    help="MulRan: the largest scan-to-pose time gap matched, in seconds")
     s.add_argument("--on-bad-scan", choices=("error", "skip"), default="error",
@@ -81,10 +93,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def raw_format(args: argparse.Namespace) -> str:
+    """`--format`, or the positional spelling of earlier versions; one of them, not two."""
+    from ualpr.errors import ConfigError
+
+    given = {f for f in (args.format, args.positional_format) if f is not None}
+    if not given:
+        raise ConfigError(f"--format is required ({', '.join(FORMATS)})")
+    if len(given) > 1:
+        raise ConfigError(f"--format {args.format} and the positional format "
+                          f"{args.positional_format} disagree; give --format alone")
+    return given.pop()
+
+
 def run(args: argparse.Namespace) -> int:
     from ualpr.data.prepare import PrepareOptions, prepare
     from ualpr.fileio import check_output_dir
 
+    fmt = raw_format(args)
     check_output_dir(args.out)
     name = args.name or Path(os.path.normpath(args.inputs[0])).name
     options = PrepareOptions(
@@ -97,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
         sensor_height_m=args.sensor_height_m, min_points=args.min_points, scale=args.scale,
         pose_tolerance_s=args.pose_tolerance_s, on_bad_scan=args.on_bad_scan, seed=args.seed,
     )
-    summary = prepare(args.format, args.inputs, args.out, options, workers=args.workers,
+    summary = prepare(fmt, args.inputs, args.out, options, workers=args.workers,
                       poses_path=args.poses, progress=not args.quiet and sys.stderr.isatty(),
                       transforms=None if args.transform is None else
                       [None if t == "-" else Path(t) for t in args.transform])

@@ -4,16 +4,26 @@ Everything is timed on this machine and `--device` in one run, at batch 1, inclu
 against a database of `--database-size` entries on that device; each row is the median over
 `--queries` x `--rounds` queries with their interquartile range. The last line is JSON with
 `ratio_<method>` relative to Standard (e.g. `ratio_ensemble5`, `ratio_dropout5`, `ratio_ppe`,
-`ratio_stun`).
+`ratio_stun`); `--out DIR` also writes the rows to `DIR/runtime.json`.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ualpr.cli.options import HelpFormatter, add_device_option, count, examples
+from ualpr.cli.options import (
+    HelpFormatter,
+    add_device_option,
+    add_out_option,
+    add_quiet_option,
+    count,
+    examples,
+)
+
+RUNTIME_JSON = "runtime.json"
 
 if TYPE_CHECKING:
     import torch
@@ -52,7 +62,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=HelpFormatter,
         epilog=examples(
             "ualpr runtime",
-            "ualpr runtime --device cuda --methods standard ensemble:10 dropout:5 --json t.json",
+            "ualpr runtime --device cuda --methods standard ensemble:10 dropout:5 --out timing",
             "ualpr runtime --device cpu --threads 2 --queries 20 --rounds 3"),
     )
     p.add_argument("--methods", nargs="+", type=_row, metavar="NAME[:SIZE]",
@@ -68,13 +78,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--points", type=count, default=4096, help="points per synthetic cloud")
     p.add_argument("--threads", type=count, default=None, help="torch intra-op threads")
     add_device_option(p, what="the networks, the database and the matching")
-    p.add_argument("--json", default=None, metavar="FILE", help="also write the rows as JSON")
+    add_out_option(p, f"also write the rows to DIR/{RUNTIME_JSON}", required=False)
+    # the earlier spelling: --json FILE names the file itself
+    p.add_argument("--json", default=None, metavar="FILE", help=argparse.SUPPRESS)
+    add_quiet_option(p, "table: only the JSON line")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     import torch
 
     from ualpr.devices import resolve_device
@@ -89,9 +100,10 @@ def _run(args: argparse.Namespace) -> int:
     )
 
     device = resolve_device(args.device)  # a missing GPU is refused before any work
-    if args.json:  # before the minutes of timing, not after them
-        check_output_file(args.json, "--json")
-        remove_stale_temps(Path(args.json).parent, recursive=False, of=Path(args.json).name)
+    target = _target(args)
+    if target is not None:  # before the minutes of timing, not after them
+        check_output_file(target, "--json" if args.json else "--out")
+        remove_stale_temps(target.parent, recursive=False, of=target.name)
     if args.threads:
         torch.set_num_threads(args.threads)
     rows = with_baseline(args.methods or DEFAULT_ROWS)
@@ -99,18 +111,32 @@ def _run(args: argparse.Namespace) -> int:
     result = measure_runtime(rows, model=args.model, clouds=clouds,
                              database_size=args.database_size, queries=args.queries,
                              rounds=args.rounds, device=device)
-    print(f"batch 1, database {args.database_size}, {torch.get_num_threads()} threads, "
-          f"{_device_name(device)}; median and interquartile range of "
-          f"{args.queries} x {args.rounds} queries")
-    print(format_table(result))
+    if not args.quiet:
+        print(f"batch 1, database {args.database_size}, {torch.get_num_threads()} threads, "
+              f"{_device_name(device)}; median and interquartile range of "
+              f"{args.queries} x {args.rounds} queries")
+        print(format_table(result))
     summary = ratios(result)
-    if args.json:
+    if target is not None:
         payload = {"device": str(device),
                    "rows": [{**r.__dict__, "queries_per_second": r.queries_per_second}
                             for r in result], **summary}
-        write_text_atomic(args.json, json.dumps(payload, indent=2) + "\n")
+        write_text_atomic(target, json.dumps(payload, indent=2) + "\n")
     print(json.dumps(summary))
     return 0
+
+
+def _target(args: argparse.Namespace) -> Path | None:
+    """The JSON file to write: `--out DIR`'s runtime.json, or the file `--json` names."""
+    from ualpr.errors import ConfigError
+
+    if args.out is not None and args.json is not None:
+        raise ConfigError("give --out DIR (or the older --json FILE), not both")
+    if args.out is not None:
+        from ualpr.fileio import check_output_dir
+
+        return check_output_dir(args.out) / RUNTIME_JSON
+    return None if args.json is None else Path(args.json)
 
 
 def _device_name(device: torch.device) -> str:

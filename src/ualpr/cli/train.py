@@ -8,14 +8,18 @@ by name, or a YAML path). Several processes (DDP): `torchrun --nproc-per-node 2 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 from ualpr.cli.options import (
     HelpFormatter,
     add_device_option,
+    add_out_option,
     add_quiet_option,
     config_file,
     examples,
     index,
+    output_held,
     seed,
 )
 
@@ -39,7 +43,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "required unless --method needs none (ppe, stun)")
     p.add_argument("--data", required=True, metavar="DIR",
                    help="benchmark folder holding training_queries_<name>.pickle")
-    p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder to write")
+    add_out_option(p, "run folder to write", metavar="RUN_DIR")
     p.add_argument("--seed", type=seed, default=None, help="override the config's seed")
     add_device_option(p, default=None, what="training and its networks")
     p.add_argument("--resume", action="store_true",
@@ -60,14 +64,31 @@ def _run(args: argparse.Namespace) -> int:
     from ualpr.devices import resolve_device
     from ualpr.errors import ConfigError
     from ualpr.fileio import check_output_dir
-    from ualpr.training.trainer import train_from_files
 
     if args.device is not None:  # a missing GPU is refused before any work (else: the config's,
         resolve_device(args.device)  # resolved with the process's rank when training starts)
     check_output_dir(args.out)
-    if args.method is not None:
-        from pathlib import Path
+    if args.method is None and args.config is None:
+        raise ConfigError("--config is required (a training config: a shipped name or a YAML "
+                          "file, configs/train/*.yaml)")
+    if args.resume and not _started(args.out):
+        print(f"ualpr train: --resume: {args.out} holds no checkpoint to resume; training from "
+              "scratch", file=sys.stderr)
+    with output_held(args.out, "ualpr train"):
+        return _train(args)
 
+
+def _started(out: Path) -> bool:
+    """Whether a run folder (or one of its members) holds a checkpoint or trained weights."""
+    return out.is_dir() and any(True for pattern in ("checkpoints/epoch_*.json",
+                                                     "model.safetensors", "model.pt")
+                                for _ in out.rglob(pattern))
+
+
+def _train(args: argparse.Namespace) -> int:
+    from ualpr.training.trainer import train_from_files
+
+    if args.method is not None:
         from ualpr.methods.base import TrainRequest
         from ualpr.methods.train import train_method
 
@@ -80,9 +101,6 @@ def _run(args: argparse.Namespace) -> int:
         for run in train_method(args.method, request):
             print(f"trained run: {run}")
         return 0
-    if args.config is None:
-        raise ConfigError("--config is required (a training config: a shipped name or a YAML "
-                          "file, configs/train/*.yaml)")
     final = train_from_files(args.config, args.data, args.out, seed=args.seed,
                              device=args.device, resume=args.resume,
                              progress=not args.quiet)

@@ -2,9 +2,9 @@
 # real handheld Livox Avia recordings of one place, beside the generated test sets, in one
 # report. The recordings are not shipped: prepare them, then point --extra-data at the folder
 # (docs/benchmark.md, "Real lidar"):
-#   ualpr prepare kitti --input hku_pair/HKU_1 --out real/hku --name HKU_1 --exclude-seconds 30
-#   ualpr prepare kitti --input hku_pair/HKU_2 --out real/hku --name HKU_2 --exclude-seconds 30
-#   ualpr prepare kitti --input hku_pair/HKU_1 hku_pair/HKU_2 --protocol cross-run \
+#   ualpr prepare --format kitti --input hku_pair/HKU_1 --out real/hku --name HKU_1 --exclude-seconds 30
+#   ualpr prepare --format kitti --input hku_pair/HKU_2 --out real/hku --name HKU_2 --exclude-seconds 30
+#   ualpr prepare --format kitti --input hku_pair/HKU_1 hku_pair/HKU_2 --protocol cross-run \
 #       --transform - hku_pair/T_HKU1world_from_HKU2world.txt --positive-m 5 \
 #       --spacing-m 0 --out real/hku --name HKU_cross
 #   ualpr benchmark --config hku --extra-data real/hku --out runs/hku

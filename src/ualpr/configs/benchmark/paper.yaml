@@ -7,7 +7,7 @@
 #   university_/residential_/business_evaluation_{database,query}.pickle             (NUS Inhouse)
 #   DCC_03_evaluation_database.pickle, Riverside_02_evaluation_database.pickle       (MulRan)
 #   training_queries_DCC.pickle, training_queries_Riverside.pickle                   (MulRan 1+2 / 1+3)
-# (`ualpr prepare mulran ...` makes the MulRan ones from raw scans.) Then set data.root below.
+# (`ualpr prepare --format mulran ...` makes the MulRan ones from raw scans.) Then set data.root below.
 name: paper
 description: >
   Mason et al. (IROS 2023): train on Oxford, DCC or Riverside, test on all; M = 5.
