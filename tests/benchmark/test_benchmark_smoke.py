@@ -151,8 +151,8 @@ def test_real_recordings_as_test_sets_beside_generated_ones(finished, tmp_path):
                    check=True, env=_env(), timeout=600)
     sets = "[" + ", ".join(TEST_SETS) + ", HKU_1, HKU_2, HKU_cross]"
     protocols = "{HKU_1: {exclude_seconds: 30}, HKU_2: {exclude_seconds: 30}}"
-    done = subprocess.run(_command(finished) + [
-        "--extra-data", str(real), "--set", f"test_on={sets}",
+    done = subprocess.run(_command(finished) + [  # another config: --overwrite reuses the run
+        "--overwrite", "--extra-data", str(real), "--set", f"test_on={sets}",
         "--set", f"protocols={protocols}"], env=_env(), timeout=1800,
         capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-3000:]

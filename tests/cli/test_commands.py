@@ -200,7 +200,7 @@ def test_set_changes_the_saved_config(tmp_path: Path, monkeypatch: pytest.Monkey
     def stop(self: BenchmarkRunner) -> None:
         raise _Stop
 
-    monkeypatch.setattr(BenchmarkRunner, "check_sets", stop)
+    monkeypatch.setattr(BenchmarkRunner, "generate", stop)  # the config is saved just before
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "out"
     with pytest.raises(_Stop):

@@ -182,6 +182,7 @@ def load_benchmark_config(path: str | Path,
             method_class(name)
         except ConfigError as exc:
             raise ConfigError(f"{path}: methods: {exc}") from None
+        check_method_sections(cfg, name, f"{path}: methods.{name}")
     if cfg.architectures is not None:
         if method_with_role(list(cfg.methods), "reference") is None:
             raise ConfigError(f"{path}: architectures: needs a reference ensemble (role "

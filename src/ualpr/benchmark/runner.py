@@ -10,6 +10,7 @@ declares it, a sub-run of another method (the ensemble's member 0), so it is tra
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -135,11 +136,20 @@ class BenchmarkRunner:
 
     def extra_sets(self) -> dict[str, Path]:
         """The evaluation sets of `data.extra`'s folders: {name: folder} (the first folder
-        holding a name wins)."""
+        holding a name wins). A folder that holds no set, or is the data root itself, is a
+        mistake (a typo, a folder not prepared yet) and refused."""
         found: dict[str, Path] = {}
-        for extra in self.cfg.data.extra:
+        for k, extra in enumerate(self.cfg.data.extra):
             folder = self.cfg.path(extra)
-            for p in sorted(folder.glob("*_evaluation_database.pickle")):
+            if folder.resolve() == self.data_dir.resolve():
+                raise ConfigError(f"data.extra.{k} (--extra-data): {folder} is the data root "
+                                  "itself, whose sets are tested already")
+            held = sorted(folder.glob("*_evaluation_database.pickle"))
+            if not held:
+                raise ConfigError(f"data.extra.{k} (--extra-data): {folder} holds no "
+                                  "evaluation set (*_evaluation_database.pickle; `ualpr "
+                                  "prepare` writes them)")
+            for p in held:
                 found.setdefault(p.name.removesuffix("_evaluation_database.pickle"), folder)
         return found
 
@@ -161,6 +171,11 @@ class BenchmarkRunner:
         """Unknown training or test sets are an error before any work starts."""
         planned = self.planned_sets()
         evaluation, training = planned if planned is not None else self.existing_sets()
+        if planned is None and not evaluation | training:
+            raise ConfigError(f"data.root (--data-root): {self.data_dir} is not a benchmark "
+                              "folder (no training_queries_*.pickle, no "
+                              "*_evaluation_database.pickle): name the folder `ualpr generate` "
+                              "or `ualpr prepare` wrote")
         evaluation = evaluation | set(self.extra_sets())
         arch = self.cfg.architectures
         for name in self.cfg.train_on + (arch.train_on if arch else []):
@@ -343,15 +358,22 @@ class BenchmarkRunner:
         return json.loads(path.read_text())
 
     # ------------------------------------------------------------------ everything
+    def preflight(self) -> None:
+        """Every check that needs no work, before the output folder is touched: its place, the
+        run it may hold (`check_same_benchmark`), the sets the config names."""
+        check_output_dir(self.out)
+        check_same_benchmark(self.out, self.cfg, self.overwrite)
+        self.check_sets()
+
     def run(self) -> Path:
         from ualpr.benchmark.report import build_report
         from ualpr.reproducibility import prepare_cpu_math
 
         prepare_cpu_math()
+        self.preflight()
+        remove_stale_temps(self.out)  # what a killed run was writing when it died
         self.out.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(self.out / "benchmark_config.yaml",
-                          yaml.safe_dump(self.cfg.model_dump(mode="json"), sort_keys=False))
-        self.check_sets()
+        write_text_atomic(self.out / CONFIG_NAME, config_text(self.cfg))
         self.generate()
         self.check_sets()
         sets = self.load_test_sets()
@@ -446,13 +468,10 @@ def _share_run(link: Path, standard_run: Path) -> None:
     os.symlink(os.path.relpath(standard_run, link.parent), link)
 
 
-def run_benchmark(config_path: str | Path, out: str | Path, progress: bool = True,
-                  log: Callable[[str], None] = print, seed: int | None = None,
-                  device: str | None = None,
-                  overrides: Sequence[tuple[str, Any]] = ()) -> Path:
-    """Run the benchmark of `config_path` into `out`; `overrides` (`(dotted.key, value)`, as
-    `--set`) change the file's values before validation, then `seed` and `device` (auto, cpu,
-    cuda or cuda:N) replace the config's. OUT/benchmark_config.yaml holds the result."""
+def resolve_config(config_path: str | Path, overrides: Sequence[tuple[str, Any]] = (),
+                   seed: int | None = None, device: str | None = None) -> BenchmarkConfig:
+    """The configuration a run uses: the file, `overrides` (`(dotted.key, value)`, as `--set`)
+    applied before validation, then `seed` and `device` (auto, cpu, cuda or cuda:N)."""
     from ualpr.benchmark.config import load_benchmark_config
     from ualpr.devices import check_device
 
@@ -461,15 +480,62 @@ def run_benchmark(config_path: str | Path, out: str | Path, progress: bool = Tru
         cfg = cfg.model_copy(update={"seed": seed})
     if device is not None:
         cfg = cfg.model_copy(update={"device": check_device(device)})
+    return cfg
+
+
+def config_text(cfg: BenchmarkConfig) -> str:
+    """The resolved configuration as OUT/benchmark_config.yaml (and --print-config) shows it."""
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+
+
+def _flat(value: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(value, dict) and value:
+        return {k: v for key, item in value.items()
+                for k, v in _flat(item, f"{prefix}{key}.").items()}
+    return {prefix.removesuffix("."): value}
+
+
+def differing_keys(saved: Any, cfg: BenchmarkConfig) -> list[str]:
+    """The dotted keys in which a saved configuration differs from `cfg`, `device` aside (where
+    a run computes does not change what it computes). The saved one is completed with the
+    defaults of keys it does not name, so a run of an earlier ualpr resumes."""
+    if isinstance(saved, dict):
+        with contextlib.suppress(ValueError):  # else compared as written: every key differs
+            saved = type(cfg).model_validate(saved).model_dump(mode="json")
+    old, new = _flat(saved if isinstance(saved, dict) else {}), _flat(cfg.model_dump(mode="json"))
+    return sorted(k for k in set(old) | set(new)
+                  if k != "device" and old.get(k, ...) != new.get(k, ...))
+
+
+def check_same_benchmark(out: str | Path, cfg: BenchmarkConfig, overwrite: bool = False) -> None:
+    """Refuse an output folder that holds the run of another configuration: its steps would mix
+    with this one's and its saved config would be replaced. Another seed is always refused (one
+    folder per seed is what `ualpr combine` reads); `overwrite` lets another configuration reuse
+    the folder, its steps redone where their inputs changed."""
+    saved = Path(out) / CONFIG_NAME
+    if not saved.is_file():
+        return
+    old = read_yaml(saved, "saved benchmark config")
+    keys = differing_keys(old, cfg)
+    if "seed" in keys:
+        seed = old.get("seed") if isinstance(old, dict) else None
+        raise ConfigError(f"--out {out}: holds the run of seed {seed}, not {cfg.seed}; give "
+                          "each seed its own folder (`ualpr combine` averages them)")
+    if keys and not overwrite:
+        shown = ", ".join(keys[:6]) + (f" and {len(keys) - 6} more" if len(keys) > 6 else "")
+        raise ConfigError(f"--out {out}: holds the run of another configuration ({saved} "
+                          f"differs in {shown}); give this one a new folder, or --overwrite to "
+                          "redo the steps whose inputs changed")
+
+
+def run_benchmark(config_path: str | Path, out: str | Path, progress: bool = True,
+                  log: Callable[[str], None] = print, seed: int | None = None,
+                  device: str | None = None,
+                  overrides: Sequence[tuple[str, Any]] = (), overwrite: bool = False) -> Path:
+    """Run the benchmark of `config_path` (as `resolve_config` resolves it) into `out`, which
+    must not hold another configuration's run unless `overwrite` (`check_same_benchmark`).
+    OUT/benchmark_config.yaml holds the configuration."""
+    cfg = resolve_config(config_path, overrides, seed, device)
     check_output_dir(out)
-    remove_stale_temps(out)  # what a killed run was writing when it died
-    saved = Path(out) / "benchmark_config.yaml"
-    if saved.is_file():
-        old = read_yaml(saved, "saved benchmark config")
-        old = old.get("seed") if isinstance(old, dict) else None
-        if old is not None and old != cfg.seed:
-            raise ConfigError(f"--out {out}: holds the run of seed {old}, not {cfg.seed}; give "
-                              "each seed its own folder (`ualpr combine` averages them)")
-    runner = BenchmarkRunner(cfg, out, log=log, progress=progress)
-    return runner.run()
+    return BenchmarkRunner(cfg, out, log=log, progress=progress, overwrite=overwrite).run()
 

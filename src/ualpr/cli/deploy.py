@@ -176,11 +176,13 @@ def build_map(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ualpr.errors import UalprError
+    from ualpr.fileio import check_output_dir
     from ualpr.localize.bundle import BUNDLE_JSON
     from ualpr.localize.session import add_recording
 
     if (args.out / BUNDLE_JSON).exists() or (args.out.exists() and not args.out.is_dir()):
         raise UalprError(f"--out {args.out}: already holds a map or a file; choose another")
+    check_output_dir(args.out)  # before the embedding of every scan, not after it
     loc = _localizer(args)
     rec = _recording(args)
     add_recording(loc, rec, progress=not args.quiet and sys.stderr.isatty())

@@ -126,6 +126,8 @@ def handler(args: argparse.Namespace) -> int:
     check_output_dir(args.out)
     if args.cache is not None:
         check_output_dir(args.cache, "--cache")
+    if not args.overwrite:
+        refuse_results(args.out)
     remove_stale_temps(args.out)
 
     def show(evaluation) -> None:  # noqa: ANN001

@@ -363,6 +363,19 @@ def _check_place(entry: Any, path: Path, where: str, timestamp: bool = False) ->
                 f"{_clip(repr(entry['timestamp']))}")
 
 
+def _looks_insession(obj: Any) -> bool:
+    """A dict of scans with timestamps: what an in-session pickle is (a mistaken option)."""
+    return isinstance(obj, dict) and bool(obj) and all(
+        isinstance(e, dict) and "timestamp" in e for e in list(obj.values())[:5])
+
+
+def _looks_cross_run(obj: Any) -> bool:
+    """A list of runs of submaps: what a cross-run pickle is (a mistaken option)."""
+    return isinstance(obj, list) and bool(obj) and all(
+        isinstance(run, dict) and all(isinstance(e, dict) and "query" in e
+                                      for e in list(run.values())[:5]) for run in obj[:3])
+
+
 def read_cross_run_pickles(
     database_path: str | Path, query_path: str | Path
 ) -> tuple[list[dict[int, dict]], list[dict[int, dict]]]:
@@ -370,6 +383,9 @@ def read_cross_run_pickles(
     database_path, query_path = Path(database_path), Path(query_path)
     database, queries = safe_load(database_path), safe_load(query_path)
     for path, obj in ((database_path, database), (query_path, queries)):
+        _expect(not _looks_insession(obj), path,
+                "an in-session (MulRan-style) pickle, a dict of scans, not a cross-run set's "
+                "list of runs: evaluate it with --insession-pickle")
         _expect(isinstance(obj, list) and bool(obj), path,
                 "expected a non-empty list with one dict per run")
         for r, run in enumerate(obj):
@@ -408,6 +424,9 @@ def read_insession_pickle(path: str | Path) -> dict[int, dict]:
     adds an optional `yaw` (the heading, radians), which other tools ignore."""
     path = Path(path)
     obj = safe_load(path)
+    _expect(not _looks_cross_run(obj), path,
+            "a cross-run (PointNetVLAD-style) pickle, a list of runs, not an in-session dict "
+            "of scans: evaluate it with --database-pickle and its _query pickle")
     _expect(isinstance(obj, dict) and obj, path, "expected a non-empty dict of scans")
     _index_keys(obj, path, "the scans", contiguous=False)
     for i, entry in obj.items():

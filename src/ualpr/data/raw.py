@@ -320,6 +320,9 @@ def checked_pose(path: Path, line_no: int, pose: np.ndarray, what: str = "pose")
     return pose
 
 
+RIGID_TOLERANCE = 1e-3
+
+
 def read_transform(path: str | Path) -> np.ndarray:
     """A 4 x 4 rigid transform from a text file (16 numbers, or the top 12 of 3 x 4; lines
     starting with '#' are comments), checked like a pose."""
@@ -337,7 +340,17 @@ def read_transform(path: str | Path) -> np.ndarray:
     pose = pose_from_3x4(values[:12])
     if len(values) == 16 and not np.allclose(values[12:], [0, 0, 0, 1]):
         raise DataFormatError(f"{path}: the last row of a rigid transform is 0 0 0 1")
-    return checked_pose(path, 1, pose, "transform")
+    pose = checked_pose(path, 1, pose, "transform")
+    rot = pose[:3, :3]
+    # a rotation's columns are orthonormal; 1e-3 leaves room for a matrix printed to 4 decimals
+    if np.abs(rot.T @ rot - np.eye(3)).max() > RIGID_TOLERANCE or np.linalg.det(rot) < 0:
+        scales = np.linalg.svd(rot, compute_uv=False)
+        raise DataFormatError(f"{path}: not a rigid transform: its 3 x 3 block scales by "
+                              f"{scales.max():.4g}..{scales.min():.4g}"
+                              + (" and mirrors" if np.linalg.det(rot) < 0 else "")
+                              + "; every pose would be rescaled (expected a rotation and a "
+                                "translation, e.g. from ICP)")
+    return pose
 
 
 def pose_from_3x4(values: np.ndarray) -> np.ndarray:

@@ -241,6 +241,12 @@ def load_cross_run_set(
              for m in range(len(raw_db)) if m != n and m in run[i]}
             for i in keys
         ])
+    if not any(len(p) for run in positives for query in run for p in query.values()):
+        swapped = any(isinstance(k, int) for run in raw_db for e in run.values() for k in e)
+        raise DataFormatError(
+            f"{query_pickle}: no query has a true match in another run, so there is nothing to "
+            "evaluate" + (f"; {database_pickle} holds the positives: are --database-pickle and "
+                          "--query-pickle swapped?" if swapped else ""))
     first = database[0][0].path
     root_path = resolve_root(database_pickle, first, Path(root) if root else None, require_files)
     if name is None:
@@ -324,7 +330,13 @@ def find_evaluation_sets(
     if not data.is_dir():
         raise UalprError(f"--data {data}: not a folder")
     found: dict[str, EvaluationSet] = {}
-    for db in sorted(data.glob(f"*{DB_SUFFIX}")):
+    held = sorted(data.glob(f"*{DB_SUFFIX}"))
+    missing = sorted(set(names or ()) - {db.name.removesuffix(DB_SUFFIX) for db in held})
+    if missing:  # before any set is read
+        available = ", ".join(db.name.removesuffix(DB_SUFFIX) for db in held) or "none"
+        raise UalprError(f"--data {data}: no evaluation set {missing[0]!r} (its sets: "
+                         f"{available})")
+    for db in held:
         name = db.name.removesuffix(DB_SUFFIX)
         if names is not None and name not in names:
             continue
@@ -332,9 +344,6 @@ def find_evaluation_sets(
         found[name] = (load_cross_run_set(db, query, name=name) if query.is_file()
                        else load_insession_set(db, name=name))
     if names is not None:
-        missing = [n for n in names if n not in found]
-        if missing:
-            raise UalprError(f"--data {data}: no evaluation set {missing[0]!r}")
         return [found[n] for n in names]
     if not found:
         raise UalprError(f"--data {data}: no *{DB_SUFFIX} evaluation sets found")

@@ -150,13 +150,11 @@ class Localizer:
         `database_paths` under `database_root` at `positions` (N, 2)."""
         from ualpr.devices import resolve_device
         from ualpr.methods import load_method_config
-        from ualpr.methods.runs import run_recipe
+        from ualpr.methods.runs import checked_runs, run_recipe
 
         config = load_method_config(method)
         merged = {**config.options, **dict(options or {})}
-        paths = [Path(r).resolve() for r in runs]
-        if not paths and config.cls.needs_runs:
-            raise UalprError(f"method {config.name!r}: no run folders given")
+        paths = [p.resolve() for p in checked_runs(config.cls, runs)]
         built = config.cls.from_runs(paths, merged, device=resolve_device(device))
         record = {"method": config.name, "options": merged, "runs": [str(p) for p in paths]}
         recipe = built.raw_scan_recipe() if not paths else run_recipe(paths[0])

@@ -8,6 +8,7 @@ test time the members share one quantisation and kernel maps per batch.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,6 +55,20 @@ def member_runs(runs: Sequence[Path]) -> list[Path]:
     return found
 
 
+def ensemble_runs(runs: Sequence[Path]) -> list[Path]:
+    """The member runs of an ensemble: `member_runs`, refusing one network given alone (a
+    standard run would evaluate as a "one-member ensemble", Standard under another name); a
+    single member chosen by name (`.../member_0`, the size ablation's M = 1) is allowed."""
+    paths = member_runs(runs)
+    if not paths:
+        raise UalprError("ensemble: no member run folders given")
+    if len(paths) == 1 and not re.fullmatch(r"member_\d+", paths[0].name):
+        raise UalprError(f"{paths[0]}: one network, not an ensemble (no member_* folders in "
+                         "it); give the folder `ualpr train --method ensemble` wrote, or two or "
+                         "more runs as its members")
+    return paths
+
+
 class Ensemble(Method):
     """M networks, one pass each."""
 
@@ -80,9 +95,7 @@ class Ensemble(Method):
         device: str | torch.device = "cpu",
     ) -> Ensemble:
         opts = parse_options(EnsembleOptions, options, f"method {cls.name!r} options")
-        paths = member_runs(runs)
-        if not paths:
-            raise UalprError("ensemble: no member run folders given")
+        paths = ensemble_runs(runs)
         return cls([load_network(p) for p in paths], uncertainty=opts.uncertainty,
                    batch_size=opts.batch_size, device=device)
 

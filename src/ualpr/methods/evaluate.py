@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ualpr.data.sets import EvaluationSet, find_evaluation_sets
-from ualpr.errors import DataFormatError, UalprError
+from ualpr.errors import DataFormatError
 from ualpr.evaluation.bootstrap import BootstrapOptions
 from ualpr.evaluation.descriptor_file import (
     align_to_paths,
@@ -28,6 +28,7 @@ from ualpr.evaluation.protocols import ProtocolOptions
 from ualpr.fileio import write_text_atomic
 from ualpr.methods import load_method_config
 from ualpr.methods.base import Method
+from ualpr.methods.runs import checked_runs
 
 Show = Callable[[Evaluation], None]
 
@@ -37,10 +38,8 @@ def load_method(spec: str | Path, runs: Sequence[str | Path], device: str = "cpu
     """Method `spec` (a name or a method YAML, whose `options:` `options` override) built from
     its run folders."""
     config = load_method_config(spec)
-    if not runs and config.cls.needs_runs:
-        raise UalprError("--method needs --runs RUN_DIR... (what `ualpr train --method` wrote)")
-    return config.cls.from_runs([Path(r) for r in runs], {**config.options, **(options or {})},
-                                device=device)
+    return config.cls.from_runs(checked_runs(config.cls, runs),
+                                {**config.options, **(options or {})}, device=device)
 
 
 def evaluate_method(method: Method, s: EvaluationSet, *, cache_dir: str | Path | None = None,

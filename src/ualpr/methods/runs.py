@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from ualpr.errors import ConfigError, DataFormatError, UalprError
-from ualpr.fileio import read_json, write_text_atomic
+from ualpr.fileio import LOCK_FILES, read_json, write_text_atomic
 
 METHOD_JSON = "method.json"
 LINK_FIELDS = ("teacher", "members")  # method.json fields that name other run folders
@@ -35,6 +35,18 @@ class NoTrainOptions:
     """The `train:` section of a method that trains a plain network (no options of its own)."""
 
 
+def checked_runs(cls: type, runs: Sequence[str | Path]) -> list[Path]:
+    """The run folders given for method `cls`: some where it needs them, none where it needs
+    none (a handcrafted method: given folders would be silently ignored)."""
+    if not runs and cls.needs_runs:
+        raise UalprError(f"method {cls.name!r}: no run folders given; it needs --runs "
+                         f"RUN_DIR... (what `ualpr train --method {cls.name}` wrote)")
+    if runs and not cls.needs_runs:
+        raise UalprError(f"--runs {runs[0]}: method {cls.name!r} takes no run folders "
+                         "(nothing of it is trained); leave --runs out")
+    return [Path(r) for r in runs]
+
+
 def single_run(name: str, runs: Sequence[Path]) -> Path:
     if len(runs) != 1:
         raise ConfigError(f"method {name!r} takes exactly one run folder, got {len(runs)}")
@@ -42,12 +54,23 @@ def single_run(name: str, runs: Sequence[Path]) -> Path:
 
 
 def load_network(run: str | Path) -> nn.Module:
-    """The trained network of a standard training run, in eval mode, on the CPU."""
+    """The trained network of a standard training run, in eval mode, on the CPU; a method's
+    run or an ensemble's folder given instead is named as what it is."""
     from ualpr.training import load_trained_model
+    from ualpr.training.checkpoints import CONFIG_NAME
 
     run = Path(run)
     if not run.is_dir():
         raise UalprError(f"{run}: run folder not found")
+    if not (run / CONFIG_NAME).is_file():
+        if (run / METHOD_JSON).is_file():
+            method = read_json(run / METHOD_JSON, "method record").get("method")
+            raise UalprError(f"{run}: a {_shown(method)} run, not a trained network (the run "
+                             f"of a standard, dropout or ensemble-member training); evaluate it "
+                             f"with --method {method}")
+        if any(p.is_dir() for p in run.glob("member_*")):
+            raise UalprError(f"{run}: an ensemble's folder (member_0, member_1, ...), not one "
+                             "network; evaluate it with --method ensemble, or name one member")
     return load_trained_model(run, device="cpu").eval()
 
 
@@ -145,7 +168,8 @@ def refuse_to_overwrite(out: Path, resume: bool) -> None:
     """A method run folder that holds results is continued only with --resume."""
     if resume or not Path(out).is_dir():
         return
-    held = [p.name for p in Path(out).iterdir() if p.name != "descriptor_cache"]
+    held = [p.name for p in Path(out).iterdir()
+            if p.name not in ("descriptor_cache", *LOCK_FILES)]
     if held:
         raise ConfigError(f"--out {out}: already holds a run ({', '.join(sorted(held)[:3])}); "
                           "pass --resume to continue it or choose another folder")
