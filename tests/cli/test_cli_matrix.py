@@ -1115,6 +1115,22 @@ def test_a_second_train_on_a_held_run_folder_is_refused_at_once(bench, tmp_path,
     assert not run.exists()  # the holder made it for nothing: removed with the lock
 
 
+def test_ensemble_member_jobs_share_their_out_but_not_a_member(bench, tmp_path, capsys):
+    """A cluster trains an ensemble's members as separate jobs on one --out (`--member I`):
+    each holds its member's folder, so they run side by side, and a second job of one member
+    is refused."""
+    from ualpr.fileio import output_lock
+
+    out = tmp_path / "ens"
+    argv = ["train", "--method", "ensemble", "--config", str(bench["config"]), "--data",
+            str(bench["data"]), "-o", str(out), "-q", "--member"]
+    with output_lock(out / "member_1", "ualpr train"):
+        assert main([*argv, "1"]) == 2
+        assert "in use by `ualpr train`" in capsys.readouterr().err
+        assert main([*argv, "0"]) == 0
+    assert (out / "member_0" / "model.safetensors").is_file()
+
+
 def test_ctrl_c_releases_the_folder_and_says_what_is_kept(tmp_path, capsys, monkeypatch):
     from ualpr.data.synthetic import generate
     from ualpr.fileio import HOLDER_NAME, output_lock

@@ -80,6 +80,7 @@ def _edit(bundle: Path, tmp_path: Path, **changes) -> Path:
     ({"version": "2"}, "version '2' is not known"),
     ({"version": True}, "version True is not known"),
     ({"version": 2.0}, "version 2.0 is not known"),
+    ({"version": 1.0}, "version 1.0 is not known"),
     ({"version": 1}, "version 1 holds no content hashes"),
     ({"dim": 7}, r"mean must be \(1, 5, 7\)"),
     ({"members": 2}, r"mean must be \(2, 5, \d+\)"),

@@ -74,8 +74,18 @@ def _run(args: argparse.Namespace) -> int:
     if args.resume and not _started(args.out):
         print(f"ualpr train: --resume: {args.out} holds no checkpoint to resume; training from "
               "scratch", file=sys.stderr)
-    with output_held(args.out, "ualpr train"):
+    with output_held(_written(args), "ualpr train"):
         return _train(args)
+
+
+def _written(args: argparse.Namespace) -> Path:
+    """The folder this process trains into: one member's with --member, so a cluster's member
+    jobs share their ensemble's --out while two jobs of one member do not."""
+    if args.member is None:
+        return args.out
+    from ualpr.methods.ensemble import member_dir
+
+    return member_dir(args.out, args.member)
 
 
 def _started(out: Path) -> bool:
