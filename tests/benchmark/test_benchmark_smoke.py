@@ -140,7 +140,7 @@ def test_real_recordings_as_test_sets_beside_generated_ones(finished, tmp_path):
     join the smoke benchmark's test sets in one report; the trained networks are reused.
     Runs last in this module: it adds sets to the shared run."""
     real = tmp_path / "real"
-    prepare = [sys.executable, "-m", "ualpr", "prepare", "kitti", "--out", str(real),
+    prepare = [sys.executable, "-m", "ualpr", "prepare", "--format", "kitti", "--out", str(real),
                "--spacing-m", "0", "-q"]
     for name in ("HKU_1", "HKU_2"):
         subprocess.run(prepare + ["--input", str(REAL / name), "--name", name,
@@ -151,8 +151,8 @@ def test_real_recordings_as_test_sets_beside_generated_ones(finished, tmp_path):
                    check=True, env=_env(), timeout=600)
     sets = "[" + ", ".join(TEST_SETS) + ", HKU_1, HKU_2, HKU_cross]"
     protocols = "{HKU_1: {exclude_seconds: 30}, HKU_2: {exclude_seconds: 30}}"
-    done = subprocess.run(_command(finished) + [
-        "--extra-data", str(real), "--set", f"test_on={sets}",
+    done = subprocess.run(_command(finished) + [  # another config: --overwrite reuses the run
+        "--overwrite", "--extra-data", str(real), "--set", f"test_on={sets}",
         "--set", f"protocols={protocols}"], env=_env(), timeout=1800,
         capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-3000:]

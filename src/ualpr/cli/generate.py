@@ -7,14 +7,15 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 from ualpr.cli.options import (
     HelpFormatter,
+    add_out_option,
     add_quiet_option,
     config_file,
     count,
     examples,
+    output_held,
     positive,
     seed,
 )
@@ -63,7 +64,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                      help="a lidar preset (default: 32 beams, 512 columns)")
     rec.add_argument("--seed", type=seed, default=0, help="the sensor noise and the parked cars "
                      "(the place stays the same)")
-    p.add_argument("--out", required=True, type=Path, help="output folder")
+    add_out_option(p, "output folder")
     p.add_argument("--preview", action="store_true",
                    help="also write PNG maps and submap views to DIR/preview/")
     p.add_argument("--workers", type=count, default=2, help="processes")
@@ -72,11 +73,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ualpr.data.synthetic.config import load_config
-    from ualpr.data.synthetic.generate import generate
     from ualpr.fileio import check_output_dir
 
     check_output_dir(args.out)
+    if args.recording is None and args.config is None:
+        from ualpr.errors import UalprError
+
+        raise UalprError("give --config NAME|WORLDS.yaml (or --recording FORMAT)")
+    with output_held(args.out, "ualpr generate"):
+        return _generate(args)
+
+
+def _generate(args: argparse.Namespace) -> int:
+    from ualpr.data.synthetic.config import load_config
+    from ualpr.data.synthetic.generate import generate
+
     if args.recording is not None:
         from ualpr.data.synthetic.recordings import drive_options, write_recording
 
@@ -86,10 +97,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"{folder}: a simulated {args.recording} recording (read it with "
               f"`ualpr prepare {args.recording} --input {folder}`)")
         return 0
-    if args.config is None:
-        from ualpr.errors import UalprError
-
-        raise UalprError("give --config NAME|WORLDS.yaml (or --recording FORMAT)")
     config = load_config(args.config)
     start = time.perf_counter()
     summary = generate(config, args.out, workers=args.workers,
