@@ -255,3 +255,19 @@ def test_cross_run_recordings_in_separate_frames_meet_through_a_transform(tmp_pa
     with pytest.raises(UalprError, match="one file \\(or '-'\\) per --input recording"):
         prepare("generic", inputs, tmp_path / "bad", opts, workers=1, progress=False,
                 transforms=[None])
+
+
+def test_sets_prepared_into_one_folder_each_keep_their_radius(kitti_seq, tmp_path):
+    """Several sets share a folder (two recordings and their cross-run pair, say): the prepare
+    summary states every set's place radius, not only the last one's."""
+    from ualpr.data.sets import find_evaluation_sets
+
+    out = tmp_path / "out"
+    prepare("kitti", [kitti_seq], out, OPTS, workers=1, progress=False)
+    other = PrepareOptions(name="loop_7m", exclude_s=20.0, min_points=200, revisit_m=7.0)
+    prepare("kitti", [kitti_seq], out, other, workers=1, progress=False)
+    sets = {s.name: s for s in find_evaluation_sets(out)}
+    assert sets["loop"].place_radius_m == 10.0 and sets["loop_7m"].place_radius_m == 7.0
+    summary = json.loads((out / "prepare_summary.json").read_text())
+    assert summary["sets"] == {"loop": {"protocol": "in-session", "place_radius_m": 10.0},
+                               "loop_7m": {"protocol": "in-session", "place_radius_m": 7.0}}

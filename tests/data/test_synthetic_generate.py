@@ -114,7 +114,8 @@ def test_insession_has_revisits_and_no_match_queries(small: Path) -> None:
 
 def test_insession_scans_carry_their_headings(small: Path) -> None:
     """Each scan's `yaw` is the heading of the pose it was rendered from, and the summary's
-    reverse count is the revisits whose nearest earlier scan heads more than 90 degrees away."""
+    reverse count is the revisits that no earlier scan within the radius heads within 90
+    degrees of."""
     from ualpr.data.sets import heading_changes, insession_database_sizes
     from ualpr.data.synthetic.plan import plan_environment
 

@@ -61,7 +61,11 @@ def test_submap_preview_labels_units_and_colours(plan, kept_figures, monkeypatch
     unit = "(m)" if plan.runs()[0].suffix == ".npy" else "(normalised)"
     assert all(a.get_xlabel().endswith(unit) and a.get_ylabel().endswith(unit) for a in grid)
     top, side = _colorbar_labels(fig)
-    assert top == f"z, height {unit}" and side == f"y, left {unit}"
+    # .npy scans are stored in the sensor frame, .bin submaps map-aligned (as Oxford's)
+    sensor = plan.runs()[0].suffix == ".npy"
+    assert top == f"z, height {unit}" and side == f"{'y, left' if sensor else 'y, north'} {unit}"
+    assert grid[0].get_xlabel().startswith("x, forward" if sensor else "x, east")
+    assert ("sensor frame" if sensor else "map-aligned") in fig.get_suptitle()
     assert fig.get_suptitle().startswith(plan.world.name)
     # one colour scale per row: the bar is right for all three submaps
     assert len({c.get_clim() for a in grid[:3] for c in a.collections}) == 1

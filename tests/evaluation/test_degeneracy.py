@@ -32,13 +32,19 @@ def test_a_function_of_the_norm_is_flagged_a_norm_input_is_not():
     assert fine.checked and not fine.degenerate and abs(fine.spearman_l1) < 0.9
 
 
-def test_a_nearly_constant_uncertainty_is_flagged():
+def test_a_nearly_constant_uncertainty_is_flagged_whatever_its_offset_or_scale():
+    """"Nearly constant" is about ties, not about the spread relative to the mean: an
+    informative U plus 1000 (or times 1000) ranks the queries exactly as U does."""
     rng = np.random.default_rng(1)
     norm = rng.uniform(5, 10, 100)
-    u = 0.5 + rng.normal(0, 1e-5, 100)
-    out = check_uncertainty(_table(u, norm))
-    assert out.degenerate and "constant" in out.reason and out.relative_spread < 1e-3
-    assert check_uncertainty(_table(np.full(100, 2.0), norm)).degenerate
+    u = rng.normal(size=100)
+    for shifted in (u + 1000.0, 1000.0 * u, 1e-9 * u):
+        assert not check_uncertainty(_table(shifted, norm)).degenerate
+    out = check_uncertainty(_table(np.full(100, 2.0), norm))
+    assert out.degenerate and "constant" in out.reason and out.largest_tie == 1.0
+    half = np.where(np.arange(100) < 50, 0.25, u)  # one value holds half of the queries
+    assert check_uncertainty(_table(half, norm)).degenerate
+    assert not check_uncertainty(_table(np.where(np.arange(100) < 49, 0.25, u), norm)).degenerate
 
 
 def test_similarity_uncertainties_and_old_tables_are_not_judged():

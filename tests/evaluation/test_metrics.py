@@ -261,3 +261,28 @@ def test_expected_calibration_error_against_a_loop_over_equal_mass_bins() -> Non
     assert np.isnan(expected_calibration_error([], []))
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         expected_calibration_error([1], [1.5])
+
+
+def test_the_calibrated_ece_band_is_where_a_calibrated_model_scores() -> None:
+    """Labels drawn from the predictions themselves (a calibrated model) score inside the band
+    about 95% of the time; the band is well above 0 on a few hundred queries (ECE's bias);
+    a confidently wrong model scores far above it."""
+    from ualpr.evaluation.metrics import (
+        calibrated_ece_band,
+        expected_calibration_error,
+        reliability_bins,
+    )
+
+    rng = np.random.default_rng(0)
+    p = rng.beta(4, 2, 300)
+    lo, hi = calibrated_ece_band(p)
+    assert 0 < lo < hi < 20
+    inside = [lo <= expected_calibration_error(rng.random(300) < p, p) <= hi
+              for _ in range(200)]
+    assert 0.88 < np.mean(inside) <= 1.0
+    overconfident = np.clip(p + 0.3, 0, 1)
+    assert expected_calibration_error(rng.random(300) < p, overconfident) > hi
+    assert calibrated_ece_band(p) == (lo, hi)  # seeded
+    mean_p, share, counts = reliability_bins(rng.random(300) < p, p)
+    assert counts.sum() == 300 and len(counts) == 15
+    assert np.all(np.diff(mean_p) >= 0) and np.all((share >= 0) & (share <= 1))

@@ -315,12 +315,22 @@ def test_fast_path_chunking_is_invisible():
 
 
 def test_insession_heading_changes_and_direction_split_match_brute_force():
-    """Each revisit's heading change is to its nearest database scan within the radius, and the
-    summary's same-direction / reverse R@1 and AuROC are those of the revisits in each group."""
+    """Each revisit's heading change is the smallest to any database scan within the radius
+    (reverse: no earlier visit was driven within 90 degrees of its heading), and the summary's
+    same-direction / reverse R@1 and AuROC are those of the revisits in each group."""
     s, paths, emb = make_insession()
     rng = np.random.default_rng(5)
+    # headings along the loop, with noise; on the second lap every other stretch of ten scans
+    # is driven the other way round
+    index = {e.path: i for i, e in enumerate(sorted(s.scans, key=lambda e: e.timestamp))}
+    yaw = {}
+    for e in s.scans:
+        i = index[e.path]
+        turned = i >= 100 and (i // 10) % 2
+        yaw[e.path] = (np.arctan2(e.easting, e.northing) + np.pi / 2 + np.pi * turned
+                       + rng.normal(0, 0.3))
     s = InSessionSet(s.name, s.root, [Submap(e.path, e.northing, e.easting, e.timestamp,
-                                             float(rng.uniform(-np.pi, np.pi))) for e in s.scans])
+                                             float(yaw[e.path])) for e in s.scans])
     table = evaluate_insession(s, emb, paths, numpy_matcher)
     by_path = {e.path: e for e in s.scans}
     want = []
@@ -333,14 +343,13 @@ def test_insession_heading_changes_and_direction_split_match_brute_force():
             assert not near
             want.append(np.nan)
             continue
-        e = min(near, key=lambda de: de[0])[1]
-        diff = abs((q.yaw - e.yaw + np.pi) % (2 * np.pi) - np.pi)
-        want.append(np.degrees(diff))
+        diffs = [abs((q.yaw - e.yaw + np.pi) % (2 * np.pi) - np.pi) for _, e in near]
+        want.append(np.degrees(min(diffs)))
     np.testing.assert_allclose(table.heading_change_deg, want, atol=1e-9)
     summary = summarize(table)
     h = table.heading_change_deg
     for name, rows in (("same_direction", h <= 90), ("reverse", h > 90)):
-        assert summary[f"num_{name}"] == rows.sum() > 10
+        assert summary[f"num_{name}"] == rows.sum() > 5
         assert summary[f"recall@1_{name}"] == pytest.approx(100 * table.correct[rows].mean())
         assert summary[f"auroc_{name}"] == pytest.approx(
             100 * roc_auc_score(table.correct[rows], -table.uncertainty[rows]), abs=1e-6)

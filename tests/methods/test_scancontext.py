@@ -162,3 +162,43 @@ def test_loop_closure_and_a_map_bundle_with_scan_context(tmp_path: Path) -> None
     back = Localizer.load(bundle)
     assert back.record["runs"] == [] and len(back) == len(loc)
     np.testing.assert_array_equal(back.database.mean.numpy(), loc.database.mean.numpy())
+
+
+def _street(seed: int) -> np.ndarray:
+    """A benchmark-style submap of a street: in each of 24 directions three objects (the same
+    layout, 5-25 m from the sensor, for every seed) of random heights (1-15 m), ground removed,
+    then centred and rescaled to [-1, 1] as the benchmark does."""
+    rng = np.random.default_rng(seed)
+    layout = np.random.default_rng(99).uniform(5, 25, (24, 3))
+    angle = rng.uniform(0, 2 * math.pi, 4096)
+    sector = (angle / (2 * math.pi) * 24).astype(int)
+    which = rng.integers(0, 3, 4096)
+    height = rng.uniform(1, 15, (24, 3))[sector, which]
+    radius = layout[sector, which]
+    z = rng.uniform(0.0, 1.0, 4096) * height
+    xyz = np.stack([radius * np.cos(angle), radius * np.sin(angle), z], axis=1)
+    xyz -= xyz.mean(axis=0)
+    return xyz / np.abs(xyz).max()
+
+
+def test_benchmark_submaps_are_imaged_by_height_above_their_lowest_point(tmp_path) -> None:
+    """Measured from the scale's -1, the bins of a centred submap all sit near 1 and two
+    unrelated streets look alike; measured from the submap's lowest point they do not."""
+    from ualpr.data.formats import write_pointnetvlad_bin
+
+    streets = [_street(s) for s in range(2)]
+    for i, xyz in enumerate(streets):
+        write_pointnetvlad_bin(tmp_path / f"{i}.bin", xyz)
+    method = ScanContext()
+    got = method.embed_paths(tmp_path, ["0.bin", "1.bin"]).mean[0]
+    clouds = torch.tensor(np.stack(streets), dtype=torch.float32)
+    lowest = scan_context(clouds, floor="lowest").reshape(2, -1)
+    assert torch.allclose(got, lowest, atol=1e-5)
+    assert float(got.view(2, -1).min()) >= 0.0
+    scale = scan_context(clouds, floor="scale")
+    images = got.view(2, 20, 60)
+    unrelated = float(scan_context_distance(images[:1], images[1:][None])[0, 0])
+    flat = float(scan_context_distance(scale[:1], scale[1:][None])[0, 0])
+    assert unrelated > 2 * flat
+    # raw scans through the recipe keep z + 1, the recipe's ground plane
+    assert torch.equal(method.embed(clouds).mean[0], scale.reshape(2, -1))

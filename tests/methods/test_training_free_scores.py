@@ -174,7 +174,7 @@ def test_insession_matches_each_query_against_its_exact_database() -> None:
     emb = Embeddings(torch.from_numpy(desc).float())
     paths = [sc.path for sc in scans]
     method = method_class("standard+margin").untrained(lambda seed, **kw: TinyNet(seed=seed))
-    assert method.needs_exact_database  # its margin reads the second place, not the top-1 only
+    assert not method.block_safe  # its margin reads the second place, not the top-1 only
     table = evaluate_insession(InSessionSet("S", Path("."), scans), emb, paths, method.match,
                                exclude_s=60.0, revisit_m=10.0, exact_database=True)
     sizes = np.searchsorted(t, t - 60.0, side="left")

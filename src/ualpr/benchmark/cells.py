@@ -47,16 +47,19 @@ def read_metrics(out: Path, train_set: str, method: str, test_set: str) -> dict[
 def load_cells(
     out: Path, methods: Mapping[str, Sequence[str]], test_sets: Sequence[str],
     novel: Callable[[str, str], bool], options: BootstrapOptions, baseline: str,
+    per_set: Mapping[str, BootstrapOptions] | None = None,
 ) -> tuple[list[CellResult], Checks]:
     """The cells of `methods[train_set]` on `test_sets`, with replicates from one paired
-    resampler per (training set, test set), built on the baseline's table (else the first)."""
+    resampler per (training set, test set), built on the baseline's table (else the first),
+    with `options` or a set's own (`per_set`)."""
     cells: list[CellResult] = []
     checks: Checks = {}
     for train_set, names in methods.items():
         for test_set in test_sets:
             tables = {m: read_query_table(out, train_set, m, test_set) for m in names}
             reference = tables.get(baseline, next(iter(tables.values())))
-            resampler = Resampler(reference, options) if options.resamples else None
+            own = (per_set or {}).get(test_set, options)
+            resampler = Resampler(reference, own) if own.resamples else None
             for method, table in tables.items():
                 reps = replicates(table, resampler) if resampler is not None else {}
                 cells.append(CellResult(train_set, method, test_set, novel(train_set, test_set),

@@ -17,6 +17,7 @@ seed into its own folder; `combine_runs` checks that the folders come from the s
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -162,7 +163,10 @@ def pooled_cells(runs: Sequence[Path], docs: Sequence[dict],
     def novel(train: str, test_set: str) -> bool:
         return bool(first["cells"][train][layout[train][0]][test_set]["novel"])
 
-    per_run = [load_cells(run, layout, sets, novel, options, first["baseline"])[0]
+    per_set = {name: dataclasses.replace(options, block_s=entry["bootstrap_block_s"])
+               for name, entry in first.get("sets", {}).items()
+               if isinstance(entry, dict) and entry.get("bootstrap_block_s")}
+    per_run = [load_cells(run, layout, sets, novel, options, first["baseline"], per_set)[0]
                for run in runs]
     pooled = []
     for group in zip(*per_run, strict=True):

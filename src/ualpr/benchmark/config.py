@@ -7,6 +7,7 @@ errors naming the key or the file.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -45,9 +46,22 @@ class ProtocolSection(_Strict):
     flags): short real recordings need a shorter in-session exclusion window than 90 s."""
 
     exclude_seconds: float = Field(90.0, ge=0, description="in-session exclusion window")
-    revisit_m: float = Field(10.0, gt=0, description="in-session revisit radius")
+    revisit_m: float | None = Field(None, gt=0, description="in-session revisit radius "
+                                    "(default: the set's, else the paper's 10 m)")
     boundary: Literal["paper", "released"] = "paper"
-    positive_m: float | None = Field(None, gt=0, description="cross-run positives radius")
+    positive_m: float | None = Field(None, gt=0, description="cross-run positives radius "
+                                     "(default: the set's positives and radius)")
+    block_s: float | None = Field(None, gt=0, description="in-session resampling blocks of "
+                                  "this set, seconds (default: intervals.block_s)")
+    reason: str = Field("", description="why this set's protocol differs (required with "
+                        "block_s: a shorter block makes more, more correlated units)")
+
+    @model_validator(mode="after")
+    def _block_needs_a_reason(self) -> ProtocolSection:
+        if self.block_s is not None and not self.reason.strip():
+            raise ValueError("block_s needs a reason: say why this set resamples in blocks "
+                             "other than the benchmark's")
+        return self
 
     def options(self) -> ProtocolOptions:
         return ProtocolOptions(exclude_seconds=self.exclude_seconds, revisit_m=self.revisit_m,
@@ -128,6 +142,15 @@ class BenchmarkConfig(_Strict):
         """The protocol settings of `test_set`: its `protocols` entry, else the paper's."""
         entry = self.protocols.get(test_set)
         return entry.options() if entry is not None else ProtocolOptions()
+
+    def bootstrap(self, test_set: str) -> BootstrapOptions:
+        """The intervals of `test_set`: the benchmark's, with the set's own block length where
+        its `protocols` entry gives one."""
+        entry = self.protocols.get(test_set)
+        options = self.intervals.options()
+        if entry is not None and entry.block_s is not None:
+            options = dataclasses.replace(options, block_s=entry.block_s)
+        return options
 
 
 def load_benchmark_config(path: str | Path,

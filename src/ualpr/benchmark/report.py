@@ -13,13 +13,14 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from ualpr.benchmark.cells import load_cells, read_query_table, set_summaries
+from ualpr.benchmark.cells import load_cells, read_metrics, read_query_table, set_summaries
 from ualpr.benchmark.config import BenchmarkConfig
 from ualpr.benchmark.results import results_document, write_results
 from ualpr.benchmark.steps import StepStore
 from ualpr.data.sets import CrossRunSet, InSessionSet
 from ualpr.evaluation.metrics import error_rejection_curve
 from ualpr.evaluation.table import QueryTable
+from ualpr.methods import method_class
 from ualpr.provenance import code_hash, environment_info, machine_name
 from ualpr.report import figures
 from ualpr.report.document import Report, write_report
@@ -27,6 +28,7 @@ from ualpr.report.tables import (
     TABLE1_METRICS,
     CellIndex,
     CellResult,
+    calibration_table,
     cost_benefit_table,
     degeneracy_table,
     difference_table,
@@ -66,14 +68,22 @@ def _cells(runner: BenchmarkRunner, results: dict, sets: list,
 
     methods = {train: list(by_method) for train, by_method in results.items()}
     return load_cells(runner.out, methods, [s.name for s in sets], novel,
-                      runner.cfg.intervals.options(), runner.baseline)
+                      runner.cfg.intervals.options(), runner.baseline,
+                      {s.name: runner.cfg.bootstrap(s.name) for s in sets})
 
 
 def _set_summaries(runner: BenchmarkRunner, results: dict, sets: list) -> dict[str, dict]:
     train_set = next(iter(results))
     base = runner.baseline
     method = base if base in results[train_set] else next(iter(results[train_set]))
-    return set_summaries(runner.out, train_set, method, [s.name for s in sets])
+    summaries = set_summaries(runner.out, train_set, method, [s.name for s in sets])
+    for s in sets:
+        metrics = read_metrics(runner.out, train_set, method, s.name)
+        summaries[s.name].update(
+            place_radius_m=runner.cfg.protocol(s.name).place_radius(s),
+            bootstrap_units=metrics.get("bootstrap_units"),
+            bootstrap_block_s=metrics.get("bootstrap_block_s"))
+    return summaries
 
 
 def _step_seconds(runner: BenchmarkRunner) -> dict[str, float]:
@@ -138,6 +148,14 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict)
                     figures.precision_recall_curves(pr, fig_dir / f"pr_{train_set}.png")))
         out.append((f"Error vs rejection (native uncertainty), trained on {train_set}",
                     figures.error_rejection_curves(er, fig_dir / f"er_{train_set}.png")))
+        probabilistic = [m for m in by_method if method_class(m).uncertainty_is_error_probability]
+        if probabilistic:
+            reliability = {ts: {m: (pr[ts][m][0], 1.0 - pr[ts][m][1]) for m in probabilistic}
+                           for ts in names}
+            out.append((f"Reliability of P(correct) = 1 - U, trained on {train_set}",
+                        figures.reliability_diagrams(
+                            reliability, fig_dir / f"reliability_{train_set}.png",
+                            title=f"Reliability of P(correct) (trained on {train_set})")))
         if train_set in ablation and ablation[train_set]:
             sizes = sorted(ablation[train_set])
             base = by_method[runner.baseline]
@@ -248,6 +266,9 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
         directions = direction_table(cells, insession)
         if directions is not None:
             tables.append(("directions", directions))
+    calibration = calibration_table(cells, names)
+    if calibration is not None:
+        tables.append(("calibration", calibration))
     tables.append(("degeneracy", degeneracy_table(checks, names)))
     if runtime:
         tables.append(("table3_runtime", runtime_table(runtime, machine_name(str(runner.device)))))

@@ -8,7 +8,9 @@ Layout (format 1):
      "sets": {TEST_SET: {"protocol": ..., "num_queries": n, "num_no_match": n, ...}},
      "cells": {TRAIN_SET: {METHOD: {TEST_SET: {
          "novel": bool, "recall@1": x, "auroc": x, "auer": x, ... every Table I / II metric,
-         "recall@1_ci": [lo, hi], ..., "auroc_vs_standard_ci": [lo, hi], "auroc_verdict": +1|0|-1,
+         "recall@1_ci": [lo, hi], ..., "auroc_vs_standard_ci": [lo, hi],
+         "auroc_verdict": +1|0|-1|null (null: fewer than 20 resampling units, no verdict),
+         "bootstrap_units": n,
          "degeneracy": {"checked": bool, "degenerate": bool, "reason": str, ...}}}}},
      "averages": {TRAIN_SET: {METHOD: {"all" | "novel": {"recall@1": x, "recall@1_ci": ...}}}},
      "runtime_ms": {METHOD: ms per query}, "machine": "...",
@@ -65,12 +67,14 @@ def _interval_keys(suffix: str) -> Iterator[tuple[str, int]]:
 
 
 def _intervals(e: Estimate, key: str, compared: bool, baseline: str) -> dict[str, Any]:
+    """A cell's interval, and against the baseline the paired interval and the verdict: +1,
+    0, -1, or null where the units are too few to rest a verdict on (`tables.MIN_UNITS`)."""
     if not e.has_interval:
         return {}
     out: dict[str, Any] = {f"{key}_ci": [e.lo, e.hi]}
     if compared:
         out[f"{key}_vs_{baseline}_ci"] = [e.diff_lo, e.diff_hi]
-        out[f"{key}_verdict"] = e.verdict
+        out[f"{key}_verdict"] = None if e.few_units else e.verdict
     return out
 
 
@@ -92,7 +96,7 @@ def _cell_entry(index: CellIndex, cell: CellResult, baseline: str | None,
 
 def _averages(index: CellIndex, train: str, method: str, sets: Sequence[str],
               baseline: str | None, level: float) -> dict[str, Any]:
-    out: dict[str, Any] = {"sets": list(sets)}
+    out: dict[str, Any] = {"sets": list(sets), "bootstrap_units": index.units(sets)}
     if not sets:
         return out
     compared = baseline is not None and method != baseline

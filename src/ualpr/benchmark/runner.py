@@ -267,6 +267,7 @@ class BenchmarkRunner:
         out = self.out / "results" / train_set / label
         inputs = {"train": train_key, "runs": [str(r) for r in runs], "options": options,
                   "sets": {s.name: self._set_digest(s) for s in sets},
+                  "radii": {s.name: self.cfg.protocol(s.name).place_radius(s) for s in sets},
                   **({"protocols": {s.name: self.cfg.protocols[s.name].model_dump()
                                     for s in sets if s.name in self.cfg.protocols}}
                      if self.cfg.protocols else {}),
@@ -276,7 +277,8 @@ class BenchmarkRunner:
         def run() -> dict:
             m = method_class(method).from_runs(runs, options, device=self.device)
             evaluate_method_on_sets(m, sets, out, cache_dir=self.out / "cache",
-                                    bootstrap=self.cfg.intervals.options(),
+                                    bootstraps={s.name: self.cfg.bootstrap(s.name)
+                                                for s in sets},
                                     progress=self.progress,
                                     protocols={s.name: self.cfg.protocol(s.name) for s in sets})
             return {}

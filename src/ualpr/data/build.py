@@ -18,6 +18,7 @@ from scipy.spatial import cKDTree
 from ualpr.data.formats import read_locations_csv, write_cross_run_pickles, write_insession_pickle
 from ualpr.data.safe_pickle import TrainingTuple
 from ualpr.data.sets import (
+    PAPER_POSITIVE_M,
     CrossRunSet,
     InSessionSet,
     Submap,
@@ -81,7 +82,7 @@ def build_cross_run_set(
     name: str,
     root: str | Path,
     runs: list[list[Submap]],
-    positive_m: float = 25.0,
+    positive_m: float = PAPER_POSITIVE_M,
     query_filter: Callable[[Submap], bool] | None = None,
     database_filter: Callable[[Submap], bool] | None = None,
 ) -> CrossRunSet:
@@ -108,7 +109,7 @@ def build_cross_run_set(
             hits = tree.query_ball_point(q_xy, r=positive_m) if len(q_xy) else []
             per_run[m] = [np.sort(np.asarray(h, np.int64)) for h in hits]
         positives.append([{m: per_run[m][i] for m in per_run} for i in range(len(run))])
-    return CrossRunSet(name, Path(root), database, queries, positives)
+    return CrossRunSet(name, Path(root), database, queries, positives, positive_m)
 
 
 def cross_run_pickle_objects(s: CrossRunSet) -> tuple[list[dict[int, dict]], list[dict[int, dict]]]:

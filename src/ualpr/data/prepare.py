@@ -189,6 +189,9 @@ class PrepareSummary:
     training_tuples: int = 0
     training_tuples_with_positives: int = 0
     outputs: dict[str, str] = field(default_factory=dict)
+    # every set prepared into this folder so far, by name: its protocol and place radius (the
+    # radius belongs to the set: `ualpr.data.sets.stated_radius` reads it back)
+    sets: dict[str, dict] = field(default_factory=dict)
     seconds: float = 0.0
     scans_per_s: float = 0.0
     warnings: list[str] = field(default_factory=list)
@@ -507,6 +510,10 @@ def prepare(
                                   f"(skipped: {runs[r].skipped})")
     summary.submaps = sum(len(s) for s in submaps)
     _write_sets(out, options, names, submaps, summary)
+    summary.sets = {**_sets_prepared_before(out / "prepare_summary.json"), options.name: {
+        "protocol": options.protocol,
+        "place_radius_m": options.revisit_m if options.protocol == "in-session"
+        else options.positive_m}}
     summary.seconds = time.perf_counter() - start
     loaded = sum(r.scans_loaded for r in runs)
     summary.scans_per_s = loaded / summary.seconds if summary.seconds > 0 else 0.0
@@ -514,6 +521,29 @@ def prepare(
     summary.outputs["summary"] = str(summary_path)
     write_text_atomic(summary_path, json.dumps(summary.to_dict(), indent=2) + "\n")
     return summary
+
+
+def _sets_prepared_before(path: Path) -> dict[str, dict]:
+    """The `sets` of an earlier preparation into the same folder (several sets may share one),
+    so that each keeps its place radius; nothing when there is none or it is unreadable."""
+    from ualpr.data.sets import stated_radius
+
+    try:
+        before = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return {}
+    if not isinstance(before, dict):
+        return {}
+    sets = before.get("sets")
+    if isinstance(sets, dict):
+        return {str(k): v for k, v in sets.items() if isinstance(v, dict)}
+    name = before.get("name")  # a summary written before `sets` existed: its one set
+    try:
+        radius = stated_radius(path.parent, name) if isinstance(name, str) else None
+    except DataFormatError:
+        radius = None
+    return {} if radius is None else {name: {"protocol": before.get("protocol"),
+                                             "place_radius_m": radius}}
 
 
 def _run_tasks(tasks: list[_Task], options: PrepareOptions, workers: int, progress: bool,

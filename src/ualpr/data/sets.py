@@ -37,11 +37,19 @@ class Submap:
     yaw: float = float("nan")
 
 
+# The paper's place radii (REFERENCE.md): cross-run positives within 25 m, in-session revisits
+# within 10 m. A set made with other radii says so in its folder's metadata (`stated_radius`).
+PAPER_POSITIVE_M = 25.0
+PAPER_REVISIT_M = 10.0
+
+
 @dataclass
 class CrossRunSet:
     """Oxford / NUS style: runs of the same area; each run's queries against every other run.
 
-    `positives[n][i][m]` lists the database indices of run m within 25 m of query i of run n.
+    `positives[n][i][m]` lists the database indices of run m within `place_radius_m` of query i
+    of run n. The radius belongs to the set: the protocol hands it to every matcher, whose
+    "other place" is anything farther away (None: not stated, the paper's 25 m).
     """
 
     name: str
@@ -49,6 +57,7 @@ class CrossRunSet:
     database: list[list[Submap]]
     queries: list[list[Submap]]
     positives: list[list[dict[int, np.ndarray]]]
+    place_radius_m: float | None = None
 
     @property
     def num_runs(self) -> int:
@@ -66,11 +75,15 @@ class CrossRunSet:
 
 @dataclass
 class InSessionSet:
-    """MulRan style: one sequence in time order, evaluated against its own past."""
+    """MulRan style: one sequence in time order, evaluated against its own past.
+
+    `place_radius_m`: the revisit radius the set was made with (None: not stated, the paper's
+    10 m), the protocol's default radius for it."""
 
     name: str
     root: Path
     scans: list[Submap]
+    place_radius_m: float | None = None
 
     def paths(self) -> list[str]:
         return [s.path for s in self.scans]
@@ -131,10 +144,11 @@ REVERSE_DEG = 90.0  # a revisit whose heading differs by more than this is drive
 
 def heading_changes(positions: np.ndarray, yaws: np.ndarray, sizes: np.ndarray,
                     radius_m: float) -> np.ndarray:
-    """Per scan (time-sorted), the heading difference in degrees [0, 180] between the scan and
-    the nearest scan of its database (the first `sizes[i]`) within `radius_m`: about 0 for a
-    revisit driven the same way, about 180 for one driven in reverse. NaN for a scan that is no
-    revisit or whose headings are unknown."""
+    """Per scan (time-sorted), the smallest heading difference in degrees [0, 180] between the
+    scan and any scan of its database (the first `sizes[i]`) within `radius_m`: about 0 when
+    the place was driven the same way before, above `REVERSE_DEG` only when no earlier visit
+    within the radius was driven within 90 degrees of this heading (a revisit in reverse).
+    NaN for a scan that is no revisit or whose headings are unknown."""
     positions = np.asarray(positions, np.float64).reshape(-1, 2)
     yaws, sizes = np.asarray(yaws, np.float64), np.asarray(sizes, np.int64)
     out = np.full(len(sizes), np.nan)
@@ -142,10 +156,60 @@ def heading_changes(positions: np.ndarray, yaws: np.ndarray, sizes: np.ndarray,
     for i in np.flatnonzero(revisits(positions, sizes, radius_m)):
         hits = np.asarray(tree.query_ball_point(positions[i], r=radius_m), np.int64)
         hits = hits[hits < sizes[i]]
-        d = np.hypot(*(positions[hits] - positions[i]).T)
-        j = hits[np.lexsort((hits, d))[0]]  # the nearest; ties: the earliest
-        out[i] = np.degrees(abs(np.angle(np.exp(1j * (yaws[i] - yaws[j])))))
+        out[i] = np.degrees(np.abs(np.angle(np.exp(1j * (yaws[i] - yaws[hits]))))).min()
     return out
+
+
+BENCHMARK_JSON = "benchmark.json"  # `ualpr generate`'s description of the sets it wrote
+PREPARE_JSON = "prepare_summary.json"  # `ualpr prepare`'s
+
+
+def stated_radius(folder: Path, name: str) -> float | None:
+    """The place radius that set `name` in `folder` was made with, as its folder's metadata
+    states it (`benchmark.json` of `ualpr generate`, `prepare_summary.json` of `ualpr prepare`),
+    else None (a dataset made elsewhere: the paper's radius applies)."""
+    import json
+
+    for file in (BENCHMARK_JSON, PREPARE_JSON):
+        path = Path(folder) / file
+        if not path.is_file():
+            continue
+        try:
+            meta = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise DataFormatError(f"{path}: not readable JSON ({exc})") from None
+        radius = _radius_entry(meta, name)
+        if radius is not None:
+            if not (isinstance(radius, (int, float)) and not isinstance(radius, bool)
+                    and np.isfinite(radius) and radius > 0):
+                raise DataFormatError(f"{path}: set {name!r}: place_radius_m must be a "
+                                      f"positive number, got {radius!r}")
+            return float(radius)
+    return None
+
+
+def _radius_entry(meta: object, name: str) -> object:
+    """Set `name`'s radius in a metadata document: an entry of its `sets` (a list of entries
+    with a name, or a mapping by name) holding `place_radius_m`, else the protocol's own key
+    (`positive_m` cross-run, `revisit_m` in-session); an older prepare summary states only its
+    last set's options."""
+    if not isinstance(meta, dict):
+        return None
+    sets = meta.get("sets")
+    entries = (sets.items() if isinstance(sets, dict) else
+               ((e.get("name"), e) for e in sets if isinstance(e, dict))
+               if isinstance(sets, list) else ())
+    for key, entry in entries:
+        if key == name and isinstance(entry, dict) and entry.get("protocol") != "training":
+            if "place_radius_m" in entry:
+                return entry["place_radius_m"]
+            return entry.get("positive_m" if entry.get("protocol") == "cross-run"
+                             else "revisit_m")
+    options = meta.get("options")
+    if meta.get("name") == name and isinstance(options, dict):
+        return options.get("positive_m" if meta.get("protocol") == "cross-run"
+                           else "revisit_m")
+    return None
 
 
 def _submap(entry: dict) -> Submap:
@@ -245,7 +309,8 @@ def load_cross_run_set(
     root_path = resolve_root(database_pickle, first, Path(root) if root else None, require_files)
     if name is None:
         name = database_pickle.name.removesuffix(".pickle").removesuffix("_evaluation_database")
-    return CrossRunSet(name, root_path, database, queries, positives)
+    return CrossRunSet(name, root_path, database, queries, positives,
+                       stated_radius(database_pickle.parent, name))
 
 
 def load_insession_set(
@@ -264,7 +329,7 @@ def load_insession_set(
                              require_files)
     if name is None:
         name = pickle_path.name.removesuffix(".pickle").removesuffix("_evaluation_database")
-    return InSessionSet(name, root_path, scans)
+    return InSessionSet(name, root_path, scans, stated_radius(pickle_path.parent, name))
 
 
 @dataclass

@@ -4,7 +4,9 @@ A method can score well on AuROC for the wrong reason: STUN's variance head, tra
 a student that starts as its teacher, turns into a function of the descriptor's norm. A native
 uncertainty is flagged as degenerate on a set when it is
 
-* **nearly constant**: its standard deviation below 1e-3 of its mean's magnitude, or
+* **nearly constant**: one value (a group of exactly tied values) holds at least half of the
+  queries, so at most half can be ranked at all (a test on the spread relative to the mean
+  would flag an informative U plus 1000 and pass a constant U times a tiny scale), or
 * **a near-monotone function of the L1 norm** of the method's (member-mean) query descriptor:
   |Spearman rank correlation| above 0.9.
 
@@ -22,20 +24,21 @@ from scipy.stats import spearmanr
 
 from ualpr.evaluation.table import QueryTable
 
-CONSTANT_RELATIVE_SPREAD = 1e-3
+LARGEST_TIE_SHARE = 0.5
 NORM_SPEARMAN = 0.9
 
 
 @dataclass(frozen=True)
 class DegeneracyCheck:
     """The outcome on one set. `checked`: False where the native uncertainty is the similarity
-    (nothing to check) or the table has no rows; `spearman_l1`: NaN where the table has no
-    descriptor norms (written before they were recorded) or either column is constant."""
+    (nothing to check) or the table has no rows; `largest_tie`: the share of the queries
+    holding the most common value of U; `spearman_l1`: NaN where the table has no descriptor
+    norms (written before they were recorded) or either column is constant."""
 
     checked: bool
     degenerate: bool = False
     reason: str = ""
-    relative_spread: float = math.nan
+    largest_tie: float = math.nan
     spearman_l1: float = math.nan
 
     def as_dict(self) -> dict[str, object]:
@@ -48,17 +51,15 @@ def check_uncertainty(table: QueryTable) -> DegeneracyCheck:
     u = table.uncertainty
     if len(table) == 0 or np.array_equal(u, table.uncertainty_similarity):
         return DegeneracyCheck(checked=False)
-    mean = abs(float(np.mean(u)))
-    spread = float(np.std(u))
-    relative = spread / mean if mean > 0 else (0.0 if spread == 0 else math.inf)
-    if spread == 0 or relative < CONSTANT_RELATIVE_SPREAD:
-        return DegeneracyCheck(True, True, f"nearly constant, std {relative:.1e} of its mean",
-                               relative)
+    tie = float(np.unique(u, return_counts=True)[1].max() / len(u))
+    if tie >= LARGEST_TIE_SHARE:
+        return DegeneracyCheck(True, True, f"nearly constant: one value holds {100 * tie:.0f}% "
+                               "of the queries", tie)
     norm = table.query_descriptor_l1
     rho = math.nan
     if np.isfinite(norm).all() and np.ptp(norm) > 0:
         rho = float(spearmanr(u, norm).statistic)
     if math.isfinite(rho) and abs(rho) > NORM_SPEARMAN:
         return DegeneracyCheck(True, True, f"a near-monotone function of the descriptor's L1 norm, "
-                               f"Spearman {rho:+.2f}", relative, rho)
-    return DegeneracyCheck(True, False, "", relative, rho)
+                               f"Spearman {rho:+.2f}", tie, rho)
+    return DegeneracyCheck(True, False, "", tie, rho)

@@ -149,7 +149,9 @@ def fpr_at_95tpr(correct: ArrayLike, uncertainty: ArrayLike, target_tpr: float =
     Accept the queries with U <= lambda for the smallest lambda at which
     TPR = |U_C <= lambda| / |U_C| reaches `target_tpr`; return FPR = |U_I <= lambda| / |U_I| (the
     standard FPR: the paper's printed FPR equation is the error rate). Same as taking, in
-    sklearn's `roc_curve(correct, -U)`, `fpr[np.searchsorted(tpr, target_tpr, side="left")]`.
+    sklearn's `roc_curve(correct, -U, drop_intermediate=False)` (the default drops the
+    collinear thresholds that the search may land on),
+    `fpr[np.searchsorted(tpr, target_tpr, side="left")]`.
     Lower is better. NaN when all predictions are correct or all are wrong.
     """
     return _fpr_at_tpr(_groups(*_validate(correct, uncertainty)), target_tpr)
@@ -416,3 +418,49 @@ def expected_calibration_error(correct: ArrayLike, p_correct: ArrayLike, bins: i
     for part in np.array_split(order, min(bins, c.size)):
         total += len(part) * abs(float(c[part].mean()) - float(p[part].mean()))
     return 100.0 * total / c.size
+
+
+def calibrated_ece_band(p_correct: ArrayLike, bins: int = 15, draws: int = 1000,
+                        level: float = 0.95, seed: int = 0) -> tuple[float, float]:
+    """The central `level` band (%) of the ECE that a perfectly calibrated model with these
+    same predictions scores: labels drawn as Bernoulli(p), `draws` times.
+
+    ECE is biased upwards on finite sets (every bin's mean is noisy), so a calibrated model
+    scores several points on a few hundred queries; an ECE means "miscalibrated" only above
+    this band. The bins are those of `expected_calibration_error` (the sort by p does not
+    depend on the labels), so the simulation is one matrix product."""
+    p = np.asarray(p_correct, np.float64).reshape(-1)
+    if ((p < 0) | (p > 1)).any() or not np.isfinite(p).all():
+        raise ValueError("p_correct must lie in [0, 1]")
+    if p.size == 0:
+        return float("nan"), float("nan")
+    order = np.argsort(p, kind="stable")
+    parts = np.array_split(order, min(bins, p.size))
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), p.size]))
+    ece = np.zeros(draws)
+    chunk = max(1, (1 << 22) // p.size)  # draws at a time: a few MB of labels
+    for start in range(0, draws, chunk):
+        labels = rng.random((min(chunk, draws - start), p.size)) < p
+        for part in parts:
+            ece[start:start + len(labels)] += len(part) * np.abs(
+                labels[:, part].mean(axis=1) - p[part].mean())
+    ece *= 100.0 / p.size
+    tail = 50.0 * (1.0 - level)
+    lo, hi = np.percentile(ece, [tail, 100.0 - tail])
+    return float(lo), float(hi)
+
+
+def reliability_bins(correct: ArrayLike, p_correct: ArrayLike, bins: int = 15,
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The reliability diagram of `expected_calibration_error`'s equal-mass bins: per bin the
+    mean predicted P(correct), the observed share correct, and the number of queries."""
+    c, p = _validate(correct, p_correct)
+    if c.size == 0:
+        empty = np.zeros(0)
+        return empty, empty, empty.astype(np.int64)
+    order = np.argsort(p, kind="stable")
+    parts = np.array_split(order, min(bins, c.size))
+    return (np.array([p[part].mean() for part in parts]),
+            np.array([c[part].mean() for part in parts]),
+            np.array([len(part) for part in parts], np.int64))
+

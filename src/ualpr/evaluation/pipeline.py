@@ -24,7 +24,7 @@ from ualpr import __version__
 from ualpr.data.sets import CrossRunSet, EvaluationSet
 from ualpr.embeddings import Embeddings
 from ualpr.evaluation.bootstrap import BootstrapOptions, summary_intervals
-from ualpr.evaluation.metrics import expected_calibration_error
+from ualpr.evaluation.metrics import calibrated_ece_band, expected_calibration_error
 from ualpr.evaluation.protocols import Matcher, ProtocolOptions, summarize
 from ualpr.evaluation.table import QueryTable
 from ualpr.fileio import write_text_atomic
@@ -53,12 +53,17 @@ def evaluate(
     """The set's protocol on embeddings of `paths`, ranked and scored by `matcher` (None: mean
     cosine); `exact_database`: the matcher's uncertainty reads more than its top-1;
     `error_probability`: the uncertainty is P(top-1 wrong), so its calibration is measured too
-    (`ece`: expected calibration error of 1 - U, 15 equal-mass bins, in %)."""
+    (`ece`: expected calibration error of 1 - U, 15 equal-mass bins, in %; `ece_calibrated_lo`
+    / `_hi`: the 95% band a calibrated model with the same predictions would score)."""
     table = protocol.run(s, embeddings, paths, matcher, exact_database=exact_database)
-    summary = {**summarize(table), **summary_intervals(table, bootstrap)}
+    summary = {"place_radius_m": protocol.place_radius(s), **summarize(table),
+               **summary_intervals(table, bootstrap)}
     if error_probability:
-        summary["ece"] = (expected_calibration_error(table.correct, 1.0 - table.uncertainty)
+        p_correct = 1.0 - table.uncertainty
+        summary["ece"] = (expected_calibration_error(table.correct, p_correct)
                           if len(table) else float("nan"))
+        lo, hi = calibrated_ece_band(p_correct)
+        summary.update(ece_calibrated_lo=lo, ece_calibrated_hi=hi)
     return Evaluation(s, table, summary)
 
 

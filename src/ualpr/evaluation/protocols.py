@@ -9,10 +9,9 @@ into the numbers of metrics.json.
 
 Database embeddings reach the matcher with their positions and the protocol's place radius
 (`Embeddings.positions`, `place_radius_m`), for scores computed from where the retrieved places
-are; queries never carry positions. For a matcher whose uncertainty depends on more than its
-top-1 (the whole top-K, the second-best place; `Method.needs_exact_database`), the caller says
-`exact_database=True`, and the in-session protocol matches each query against exactly its own
-database.
+are; queries never carry positions. Unless a matcher's answer depends on the query and its
+top-1 alone (`Method.block_safe`), the caller says `exact_database=True`, and the in-session
+protocol matches each query against exactly its own database.
 """
 
 from __future__ import annotations
@@ -26,6 +25,8 @@ import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from ualpr.data.sets import (
+    PAPER_POSITIVE_M,
+    PAPER_REVISIT_M,
     Boundary,
     CrossRunSet,
     InSessionSet,
@@ -41,7 +42,6 @@ from ualpr.evaluation.table import QueryTable, error_types
 
 Matcher = Callable[[Embeddings, Embeddings, int], Matches]
 RECALL_KS = tuple(range(1, 26))
-CROSS_RUN_PLACE_RADIUS_M = 25.0  # the positives' radius of Oxford / NUS and the generated sets
 
 
 def _default_matcher() -> Matcher:
@@ -102,7 +102,7 @@ def with_positives(s: CrossRunSet, radius: float) -> CrossRunSet:
                 for m, tree in enumerate(trees) if m != n}
         positives.append([{m: np.sort(np.asarray(h[i], np.int64)) for m, h in hits.items()}
                           for i in range(len(run))])
-    return CrossRunSet(s.name, s.root, s.database, s.queries, positives)
+    return CrossRunSet(s.name, s.root, s.database, s.queries, positives, radius)
 
 
 def _is_default(matcher: Matcher | None) -> bool:
@@ -165,14 +165,17 @@ def evaluate_cross_run(
     paths: list[str],
     matcher: Matcher | None = None,
     k: int = 25,
-    place_radius_m: float = CROSS_RUN_PLACE_RADIUS_M,
+    place_radius_m: float | None = None,
 ) -> QueryTable:
     """The cross-run protocol: one table row per (query, database run) with a true match.
 
     `embeddings` hold one row per entry of `paths` (normally `s.paths()`). The top-1 is correct
     when it is among the query's positives; `first_correct_rank` is read from the top
-    max(k, Recall@1% K) list. `place_radius_m` goes to the matcher with the database positions.
+    max(k, Recall@1% K) list. `place_radius_m` (None: the set's, else the paper's 25 m) goes
+    to the matcher with the database positions.
     """
+    if place_radius_m is None:
+        place_radius_m = s.place_radius_m or PAPER_POSITIVE_M
     fast = _is_default(matcher)
     matcher = matcher or _default_matcher()
     index = _row_index(embeddings, paths)
@@ -262,7 +265,7 @@ def evaluate_insession(
     paths: list[str],
     matcher: Matcher | None = None,
     exclude_s: float = 90.0,
-    revisit_m: float = 10.0,
+    revisit_m: float | None = None,
     boundary: Boundary = "paper",
     k: int = 25,
     block: int = 32,
@@ -279,6 +282,8 @@ def evaluate_insession(
     whole top-K or the second place) each query is matched against exactly its own database.
     """
     matcher = matcher or _default_matcher()
+    if revisit_m is None:
+        revisit_m = s.place_radius_m or PAPER_REVISIT_M
     if exact_database:
         block = 1
     index = _row_index(embeddings, paths)
@@ -409,11 +414,11 @@ def summarize(table: QueryTable, ks: tuple[int, ...] = RECALL_KS) -> dict[str, f
 class ProtocolOptions:
     """The protocol settings of one evaluation (`ualpr evaluate`'s protocol flags): the largest
     K of Recall@K for both protocols, and the in-session exclusion window, revisit radius and
-    database boundary."""
+    database boundary. The radii default to the set's own (`place_radius`)."""
 
     k: int = 25
     exclude_seconds: float = 90.0
-    revisit_m: float = 10.0
+    revisit_m: float | None = None  # in-session: None = the set's radius, else the paper's
     boundary: Boundary = "paper"
     positive_m: float | None = None  # cross-run: recompute positives within this radius
 
@@ -425,7 +430,8 @@ class ProtocolOptions:
                 and np.isfinite(self.exclude_seconds) and self.exclude_seconds >= 0):
             raise UalprError(f"--exclude-seconds must be a finite number >= 0, got "
                              f"{self.exclude_seconds!r}")
-        if not (isinstance(self.revisit_m, (int, float)) and np.isfinite(self.revisit_m)
+        if self.revisit_m is not None and not (
+                isinstance(self.revisit_m, (int, float)) and np.isfinite(self.revisit_m)
                 and self.revisit_m > 0):
             raise UalprError(f"--revisit-m must be a finite number > 0, got {self.revisit_m!r}")
         if self.boundary not in ("paper", "released"):
@@ -436,16 +442,27 @@ class ProtocolOptions:
             raise UalprError(f"--positive-m must be a finite number > 0, got "
                              f"{self.positive_m!r}")
 
+    def place_radius(self, s: CrossRunSet | InSessionSet) -> float:
+        """The place radius of this evaluation of `s`: the option where given (`positive_m`
+        cross-run, `revisit_m` in-session), else the set's own, else the paper's."""
+        if isinstance(s, CrossRunSet):
+            given, paper = self.positive_m, PAPER_POSITIVE_M
+        else:
+            given, paper = self.revisit_m, PAPER_REVISIT_M
+        return float(given if given is not None else s.place_radius_m or paper)
+
     def run(self, s: CrossRunSet | InSessionSet, embeddings: Embeddings, paths: list[str],
             matcher: Matcher | None = None, *, exact_database: bool = False) -> QueryTable:
-        """The set's protocol (cross-run or in-session) with these settings; `exact_database`:
-        the matcher's uncertainty reads more than its top-1 (see `evaluate_insession`)."""
+        """The set's protocol (cross-run or in-session) with these settings and the set's place
+        radius (`place_radius`), which every matcher gets with the database positions;
+        `exact_database`: match each query against exactly its own database (see
+        `evaluate_insession`)."""
+        radius = self.place_radius(s)
         if isinstance(s, CrossRunSet):
-            radius = CROSS_RUN_PLACE_RADIUS_M
             if self.positive_m is not None:
-                s, radius = with_positives(s, self.positive_m), self.positive_m
+                s = with_positives(s, radius)
             return evaluate_cross_run(s, embeddings, paths, matcher, k=self.k,
                                       place_radius_m=radius)
         return evaluate_insession(s, embeddings, paths, matcher, exclude_s=self.exclude_seconds,
-                                  revisit_m=self.revisit_m, boundary=self.boundary, k=self.k,
+                                  revisit_m=radius, boundary=self.boundary, k=self.k,
                                   exact_database=exact_database)

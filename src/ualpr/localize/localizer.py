@@ -15,8 +15,8 @@ A prediction is accepted when its uncertainty is at most the calibrated threshol
 nothing is accepted, since an uncalibrated score says nothing about how often a match is wrong.
 Above `exact_limit` eligible entries, `ualpr.evaluation.index.SearchIndex` (unit rows kept
 normalised; faiss IVF past `FAISS_ABOVE` when installed) hands the top cosine candidates to the
-method's exact scoring; methods that rank otherwise (PPE) or whose uncertainty reads beyond
-the top-K (`needs_exact_database`) are always matched against every eligible entry.
+method's exact scoring; methods that rank otherwise (PPE) or whose answer depends on more than
+the query and its top-1 (not `block_safe`) are always matched against every eligible entry.
 """
 
 from __future__ import annotations
@@ -368,7 +368,7 @@ class Localizer:
             return [NOTHING] * len(embeddings)
         rows = None if isinstance(allowed, int) else allowed
         if (size > self.exact_limit and rows is None and self.method.ranks_by_cosine
-                and not self.method.needs_exact_database):
+                and self.method.block_safe):
             return [self._query_indexed(embeddings.select([i]), k, size)
                     for i in range(len(embeddings))]
         database = self._database(size if rows is None else len(self), rows)

@@ -222,7 +222,7 @@ def protocol_evaluation(result: SessionResult, loc: Localizer, radius_m: float) 
         protocol = ProtocolOptions(exclude_seconds=float(result.exclude_s or 0.0),
                                    revisit_m=radius_m)
         return evaluate(s, result.queries, result.names, loc.method.match, protocol,
-                        exact_database=loc.method.needs_exact_database)
+                        exact_database=not loc.method.block_safe)
     map_xy = loc.positions
     database = [Submap(f"map/{n}", float(p[0]), float(p[1])) for n, p in
                 zip(loc.names, map_xy, strict=True)]

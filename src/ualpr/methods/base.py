@@ -148,9 +148,14 @@ class Method(ABC):
     # A sub-run folder that is the baseline's own network (same config and seed): a benchmark
     # links it instead of training it again (an ensemble's member_0).
     baseline_subrun: ClassVar[str | None] = None
-    # The uncertainty reads more than the top-1 (the top-K, the second place): the in-session
-    # protocol must match each query against exactly its own database.
-    needs_exact_database: ClassVar[bool] = False
+    # Whether the answer (top-1 and U) for a query is the same for any database that holds
+    # its own: the in-session protocol may then match a block of queries against the longest
+    # database of the block and drop the too-recent entries, and a large map may be
+    # preselected by cosine. False (the safe default): every query is matched against exactly
+    # its own database. Declared True only by methods whose U reads the query and its top-1
+    # alone; an uncertainty that reads the top-K or a second place, or a preselection among
+    # the entries shown (Scan Context's ring keys), is not block-safe.
+    block_safe: ClassVar[bool] = False
     # Whether `from_runs` needs trained run folders (a handcrafted descriptor needs none, so
     # `ualpr evaluate --method NAME` works without `--runs`).
     needs_runs: ClassVar[bool] = True

@@ -58,6 +58,7 @@ class Ensemble(Method):
     """M networks, one pass each."""
 
     name = "ensemble"
+    block_safe = True  # U reads the query and its top-1 alone
     Options = EnsembleOptions
     TrainOptions = EnsembleTrainOptions
     role = "reference"

@@ -22,7 +22,7 @@ import numpy as np
 from ualpr.errors import DataFormatError, UalprError
 from ualpr.fileio import read_json, write_text_atomic
 
-__all__ = ["ERROR_MODEL_JSON", "ErrorModel", "fit_error_model"]
+__all__ = ["ERROR_MODEL_JSON", "ErrorModel", "fit_error_model", "redundant_native"]
 
 ERROR_MODEL_JSON = "error_model.json"
 FORMAT = "ualpr-error-model"
@@ -98,6 +98,17 @@ class ErrorModel:
         return cls.from_dict(read_json(path, "error model"), str(path))
 
 
+def redundant_native(evidence: np.ndarray, names: Sequence[str],
+                     chosen: Sequence[str]) -> tuple[str, ...]:
+    """("native",) when the base method's native uncertainty is minus the top-1 similarity on
+    every row (Standard's): a second copy of `s1` only halves the regulariser's hold on it."""
+    if "native" not in chosen or "s1" not in chosen:
+        return ()
+    cols = list(names)
+    native, s1 = evidence[:, cols.index("native")], evidence[:, cols.index("s1")]
+    return ("native",) if np.array_equal(native, -s1) else ()
+
+
 def fit_error_model(evidence: np.ndarray, wrong: np.ndarray, names: Sequence[str],
                     features: Sequence[str] | None = None, c: float = 1.0,
                     info: dict[str, Any] | None = None) -> ErrorModel:
@@ -117,12 +128,15 @@ def fit_error_model(evidence: np.ndarray, wrong: np.ndarray, names: Sequence[str
         raise UalprError(f"the error model needs both right and wrong top-1s to learn from; "
                          f"got {int(y.sum())} wrong of {len(y)}")
     chosen = tuple(features or names)
+    dropped = redundant_native(x_all, names, chosen)
+    chosen = tuple(f for f in chosen if f not in dropped)
     x = x_all[:, [list(names).index(f) for f in chosen]]
     mean = x.mean(axis=0)
     std = x.std(axis=0)
     scale = np.where(std > 1e-12, std, 1.0)
     model = LogisticRegression(C=c, max_iter=1000)
     model.fit((x - mean) / scale, y)
-    record = {"rows": int(len(y)), "wrong": int(y.sum()), "c": c, **(info or {})}
+    record = {"rows": int(len(y)), "wrong": int(y.sum()), "c": c,
+              **({"dropped": list(dropped)} if dropped else {}), **(info or {})}
     return ErrorModel(chosen, tuple(map(float, mean)), tuple(map(float, scale)),
                       tuple(map(float, model.coef_[0])), float(model.intercept_[0]), record)

@@ -53,7 +53,7 @@ def evaluate_method(method: Method, s: EvaluationSet, *, cache_dir: str | Path |
     embeddings = method.embed_paths(s.root, paths, cache_dir=cache_dir,
                                     desc=f"{method.name} embeds {s.name}" if progress else None)
     return evaluate(s, embeddings, paths, method.match, protocol, bootstrap,
-                    exact_database=method.needs_exact_database,
+                    exact_database=not method.block_safe,
                     error_probability=method.uncertainty_is_error_probability)
 
 
@@ -72,22 +72,24 @@ def evaluate_method_on_sets(
     cache_dir: str | Path | None = None, bootstrap: BootstrapOptions = BootstrapOptions(),
     arguments: Mapping[str, Any] | None = None, show: Show | None = None,
     progress: bool = False, protocols: Mapping[str, ProtocolOptions] | None = None,
-    **protocol: Any,
+    bootstraps: Mapping[str, BootstrapOptions] | None = None, **protocol: Any,
 ) -> dict[str, dict[str, Any]]:
     """Evaluate a built method on each set; writes `out/<set>/{metrics.json, queries.csv,
     config.json}` and returns {set name: metrics}. `protocol`: the `ProtocolOptions` fields
     (k, exclude_seconds, revisit_m, boundary, positive_m) of every set, or `protocols` per set
-    name; `show` sees every evaluation."""
+    name; `bootstraps`: a set's own intervals instead of `bootstrap`; `show` sees every
+    evaluation."""
     out = Path(out)
     default = ProtocolOptions(**protocol)
     cache = Path(cache_dir) if cache_dir else out / "descriptor_cache"
     results = {}
     for s in sets:
         options = (protocols or {}).get(s.name, default)
-        record = _record(options, bootstrap, **(arguments or {"method": method.name,
-                                                              "out": str(out)}))
+        intervals = (bootstraps or {}).get(s.name, bootstrap)
+        record = _record(options, intervals, **(arguments or {"method": method.name,
+                                                               "out": str(out)}))
         evaluation = evaluate_method(method, s, cache_dir=cache, protocol=options,
-                                     bootstrap=bootstrap, progress=progress)
+                                     bootstrap=intervals, progress=progress)
         results[s.name] = write_evaluation(out / s.name, evaluation, record)
         if show is not None:
             show(evaluation)
@@ -154,4 +156,4 @@ def evaluate_descriptor_file(
     embeddings = align_to_paths(path, file_paths, embeddings, wanted)
     check_informative(path, embeddings)
     return evaluate(s, embeddings, wanted, method.match, protocol, bootstrap,
-                    exact_database=method.needs_exact_database)
+                    exact_database=not method.block_safe)

@@ -36,7 +36,15 @@ import numpy as np
 import torch
 
 from ualpr.data.safe_pickle import TrainingTuple
-from ualpr.data.sets import CrossRunSet, InSessionSet, Submap, TrainingSet
+from ualpr.data.sets import (
+    PAPER_POSITIVE_M,
+    PAPER_REVISIT_M,
+    CrossRunSet,
+    InSessionSet,
+    Submap,
+    TrainingSet,
+    stated_radius,
+)
 from ualpr.embeddings import Embeddings, Matches
 from ualpr.errors import ConfigError, UalprError
 from ualpr.methods.base import Method, NetworkFactory, TrainRequest, method_class, parse_options
@@ -50,7 +58,6 @@ from ualpr.methods.runs import (
 )
 
 EVIDENCE_NPZ = "evidence.npz"
-CROSS_RUN_RADIUS_M = 25.0  # the cross-run positives' radius (REFERENCE.md)
 
 
 @dataclass
@@ -63,10 +70,12 @@ class LearnedOptions:
 @dataclass
 class LearnedTrainOptions:
     folds: int = 2  # spatial folds (base method retrained per fold); 0: none
-    buffer_m: float = 25.0  # training submaps this close to a held-out strip are left out too
+    # training submaps this close to a held-out strip are left out too: twice the submaps'
+    # 25 m crop radius, so no kept submap shares a point with a held-out one
+    buffer_m: float = 50.0
     insession: bool = True  # the training world's in-session sequence, if the data have one
     exclude_seconds: float = 90.0  # its in-session protocol (the paper's)
-    revisit_m: float = 10.0
+    revisit_m: float = PAPER_REVISIT_M
     clock_hz: float = 1e9  # its timestamps' clock (MulRan layout: nanoseconds)
     c: float = 0.01  # inverse L2 strength of the logistic regression
     features: list[str] = field(default_factory=lambda: list(DEFAULT_FEATURES))
@@ -93,7 +102,6 @@ class LearnedError(Method):
     teacher_method = "standard"
     Options = LearnedOptions
     TrainOptions = LearnedTrainOptions
-    needs_exact_database = True  # the evidence reads the second place and the top-K
     uncertainty_is_error_probability = True
     base_options: ClassVar[dict[str, Any]] = {}  # the base's options (its native U: a feature)
 
@@ -179,6 +187,7 @@ class LearnedError(Method):
         teacher = Path(request.teacher).resolve()
         base_cls = method_class(cls.base_method)
         training = _training_set(request, teacher)
+        radius = training_place_radius(request.data, training)
         parts: list[tuple[str, np.ndarray, np.ndarray]] = []
         fold_runs: list[str] = []
         for f, (held, kept) in enumerate(spatial_folds(training, opts.folds, opts.buffer_m)):
@@ -188,7 +197,7 @@ class LearnedError(Method):
             fold = cls(base_cls.from_runs(runs, cls.base_options, device=_device(request)), None,
                        top_k=opts.top_k, density_k=opts.density_k)
             parts += fold_evidence(fold, training, held, opts.seed + f, name=f"fold_{f}",
-                                   progress=request.progress)
+                                   place_radius_m=radius, progress=request.progress)
         if opts.insession:
             session = _insession_set(request.data, training.name, opts.clock_hz)
             if session is not None:
@@ -337,39 +346,37 @@ def _run_of(path: str) -> str:
     return "/".join(parts[:-2]) if len(parts) > 2 else "/".join(parts[:-1])
 
 
-def held_out_set(training: TrainingSet, held: np.ndarray, name: str) -> CrossRunSet:
-    """The held-out tuples as a cross-run set: one run per recording, positives within 25 m."""
-    from scipy.spatial import cKDTree
+def held_out_set(training: TrainingSet, held: np.ndarray, name: str,
+                 place_radius_m: float) -> CrossRunSet:
+    """The held-out tuples as a cross-run set: one run per recording, positives within
+    `place_radius_m` (the training world's own cross-run radius)."""
+    from ualpr.data.build import build_cross_run_set
 
     by_run: dict[str, list[Submap]] = {}
     for i in held:
         t = training.tuples[int(i)]
         by_run.setdefault(_run_of(t.rel_scan_filepath), []).append(
             Submap(t.rel_scan_filepath, float(t.position[0]), float(t.position[1])))
-    runs = [by_run[r] for r in sorted(by_run)]
-    trees = [cKDTree(np.array([[s.northing, s.easting] for s in run])) for run in runs]
-    positives = []
-    for n, run in enumerate(runs):
-        xy = np.array([[s.northing, s.easting] for s in run])
-        per_query: list[dict[int, np.ndarray]] = [{} for _ in run]
-        for m, tree in enumerate(trees):
-            if m == n:
-                continue
-            for i, hits in enumerate(tree.query_ball_point(xy, r=CROSS_RUN_RADIUS_M)):
-                if hits:
-                    per_query[i][m] = np.array(sorted(hits), np.int64)
-        positives.append(per_query)
-    return CrossRunSet(name, Path(training.root), runs, runs, positives)
+    return build_cross_run_set(name, training.root, [by_run[r] for r in sorted(by_run)],
+                               positive_m=place_radius_m)
+
+
+def training_place_radius(data: str | Path, training: TrainingSet) -> float:
+    """The cross-run place radius of the training world: its test set's, as the benchmark
+    folder states it, else the paper's."""
+    return stated_radius(Path(data), training.name) or PAPER_POSITIVE_M
 
 
 def fold_evidence(method: LearnedError, training: TrainingSet, held: np.ndarray, seed: int,
-                  name: str, progress: bool = False,
+                  name: str, place_radius_m: float, progress: bool = False,
                   ) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """Evidence of a fold's held-out strip: the cross-run protocol among its runs, and each
-    query once against another run without the query's true places (always wrong)."""
+    query once against another run without the query's true places (always wrong); places
+    are `place_radius_m` wide."""
     from ualpr.evaluation.protocols import evaluate_cross_run
 
-    s = held_out_set(training, held, name)
+    radius = place_radius_m
+    s = held_out_set(training, held, name, radius)
     if s.num_runs < 2:
         return []
     paths = s.paths()
@@ -387,11 +394,11 @@ def fold_evidence(method: LearnedError, training: TrainingSet, held: np.ndarray,
         db_xy = [np.array([[e.northing, e.easting] for e in r]) for r in s.database]
         for q in run:
             m = int(rng.choice(others))
-            far = np.hypot(*(db_xy[m] - [q.northing, q.easting]).T) > CROSS_RUN_RADIUS_M
+            far = np.hypot(*(db_xy[m] - [q.northing, q.easting]).T) > radius
             if far.sum() < 2:
                 continue
             db_rows = [row[s.database[m][j].path] for j in np.flatnonzero(far)]
-            database = emb.select(db_rows).with_positions(db_xy[m][far], CROSS_RUN_RADIUS_M)
+            database = emb.select(db_rows).with_positions(db_xy[m][far], radius)
             no_match(emb.select([row[q.path]]), database, 1)
     if no_match.rows:
         rows = torch.cat(no_match.rows).numpy()

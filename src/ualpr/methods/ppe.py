@@ -189,6 +189,7 @@ class PPE(Method):
     """MLS ranking over Gaussian embeddings from a frozen network and a variance head."""
 
     name = "ppe"
+    block_safe = True  # U reads the query and its top-1 alone
     Options = PPEOptions
     TrainOptions = PPETrainOptions
     descriptor_arrays = ("variance",)

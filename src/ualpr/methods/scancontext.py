@@ -11,9 +11,13 @@ uncertainty is the top-1's distance. Ring keys (the share of occupied bins per r
 invariant) preselect `candidates` entries per query before the exact comparison, as the paper
 does for large maps; `candidates: 0` compares every entry.
 
-Benchmark submaps are ground-removed, cropped and rescaled to [-1, 1] (the PointNetVLAD scale),
-so `max_radius` is 1 (points farther out fall in the outer ring) and heights are z + 1; the
-paper's 80 m and metres apply to raw scans. Nothing is trained: `from_runs` takes no run, and
+Benchmark submaps (`embed_paths`) are ground-removed, centred and rescaled to [-1, 1] (the
+PointNetVLAD scale), so `max_radius` is 1 (points farther out fall in the outer ring) and a
+bin's height is measured from the submap's lowest point, the nearest it has to the removed
+ground: measured from the scale's -1 instead, every bin of a centred submap would sit near
+1 +- 0.2 and the column cosines would hardly vary. Raw scans (`embed`, through
+`raw_scan_recipe`: the paper's 80 m, metres, the ground kept) have their ground at z = -1, so
+there the height is z + 1. Nothing is trained: `from_runs` takes no run, and
 `ualpr evaluate --method scancontext` needs no `--runs`.
 
 All shifts of all candidate pairs are computed at once by circular cross-correlation along the
@@ -26,7 +30,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -58,10 +62,15 @@ class ScanContextOptions:
                              "<= 1000000 are needed")
 
 
+Floor = Literal["scale", "lowest"]
+
+
 def scan_context(clouds: torch.Tensor, rings: int = 20, sectors: int = 60,
-                 max_radius: float = 1.0) -> torch.Tensor:
+                 max_radius: float = 1.0, floor: Floor = "scale") -> torch.Tensor:
     """The Scan Context images (N, rings, sectors) of clouds (N, P, 3): per polar bin the
-    maximum height above -1 (the bottom of the [-1, 1] scale), 0 where the bin is empty."""
+    maximum height above the floor, 0 where the bin is empty. `floor`: "scale", z = -1 (the
+    ground of a raw scan on the [-1, 1] scale); "lowest", each cloud's lowest finite point (a
+    ground-removed, centred benchmark submap)."""
     clouds = torch.as_tensor(clouds, dtype=torch.float32)
     if clouds.ndim == 2:
         clouds = clouds[None]
@@ -71,8 +80,13 @@ def scan_context(clouds: torch.Tensor, rings: int = 20, sectors: int = 60,
     ring = (r / max_radius * rings).long().clamp(max=rings - 1)
     angle = torch.atan2(y, x) % (2 * math.pi)
     sector = (angle / (2 * math.pi) * sectors).long().clamp(max=sectors - 1)
-    height = (z + 1.0).clamp(min=1e-6)  # an occupied bin is never 0
-    finite = torch.isfinite(height) & torch.isfinite(r)
+    finite = torch.isfinite(z) & torch.isfinite(r)
+    if floor == "lowest":
+        lowest = torch.where(finite, z, torch.inf).amin(dim=1, keepdim=True)
+        height = (z - torch.where(torch.isfinite(lowest), lowest, 0.0)).clamp(min=1e-6)
+    else:
+        height = (z + 1.0).clamp(min=1e-6)  # an occupied bin is never 0
+    finite = finite & torch.isfinite(height)
     flat = torch.arange(n)[:, None] * (rings * sectors) + ring * sectors + sector
     image = torch.zeros(n * rings * sectors)
     image.scatter_reduce_(0, flat[finite], height[finite], reduce="amax", include_self=True)
@@ -110,7 +124,10 @@ def scan_context_distance(query: torch.Tensor, database: torch.Tensor) -> torch.
 
 
 class ScanContext(Method):
-    """Scan Context images, ranked by the best-shift column distance; U = that distance."""
+    """Scan Context images, ranked by the best-shift column distance; U = that distance.
+
+    Not `block_safe`: the ring-key preselection picks its candidates among the entries it is
+    shown, so a larger database can change a query's top-1."""
 
     name = "scancontext"
     Options = ScanContextOptions
@@ -137,9 +154,11 @@ class ScanContext(Method):
         return InputRecipe(submap, "sensor", normalisation="sensor-origin",
                            source="Scan Context on raw scans (Kim and Kim, 2018)")
 
-    def embed(self, clouds: torch.Tensor) -> Embeddings:
+    def embed(self, clouds: torch.Tensor, floor: Floor = "scale") -> Embeddings:
+        """Images of clouds in memory: raw scans through `raw_scan_recipe` (their ground at
+        z = -1); `floor="lowest"` for ground-removed submaps (what `embed_paths` reads)."""
         o = self.options
-        images = scan_context(clouds, o.rings, o.sectors, o.max_radius)
+        images = scan_context(clouds, o.rings, o.sectors, o.max_radius, floor)
         return Embeddings(images.reshape(len(images), -1))
 
     def embed_paths(self, root: str | Path, paths: Sequence[str],
@@ -152,7 +171,8 @@ class ScanContext(Method):
 
             starts = tqdm(starts, desc=desc, leave=False)
         parts = [self.embed(torch.from_numpy(np.stack(
-                     [load_cloud(root, p) for p in paths[s:s + self.batch_size]]))).mean[0]
+                     [load_cloud(root, p) for p in paths[s:s + self.batch_size]])),
+                     floor="lowest").mean[0]
                  for s in starts]
         dim = self.options.rings * self.options.sectors
         return Embeddings(torch.cat(parts) if parts else torch.zeros(0, dim))

@@ -47,7 +47,6 @@ class TrainingFreeScore(Method):
     TrainOptions = NoTrainOptions
     # The uncertainty reads the whole top-K / the second place, not just the top-1: the
     # in-session protocol must match each query against exactly its own database.
-    needs_exact_database = True
 
     def __init__(self, members: Sequence[nn.Module], *, k: int = 10,
                  place_radius_m: float | None = None, **kwargs: Any) -> None:

@@ -51,27 +51,43 @@ class Estimate:
     verdict: int = 0
     spread: float = math.nan
     signed: bool = False  # a difference: shown with its sign
+    few_units: bool = False  # fewer than MIN_UNITS resampling units: no verdict at all
 
     @property
     def has_interval(self) -> bool:
         return math.isfinite(self.lo) and math.isfinite(self.hi)
 
 
+# A bootstrap over fewer resampling units than this (a two-minute recording cut into 30-s
+# blocks has 4) gives intervals, but they are too coarse to rest a verdict on: no ▲ / ▼.
+MIN_UNITS = 20
+
+
+def _verdict(dlo: float, dhi: float, direction: int, units: int | None) -> tuple[int, bool]:
+    """The verdict of a paired difference interval, and whether it was withheld for having
+    fewer than `MIN_UNITS` resampling units."""
+    if units is not None and units < MIN_UNITS:
+        return 0, True
+    if dlo > 0 or dhi < 0:
+        return (direction if dlo > 0 else -direction), False
+    return 0, False
+
+
 def estimate(value: float, reps: np.ndarray | None = None, base: np.ndarray | None = None,
-             direction: int = +1, level: float = 0.95, spread: float = math.nan) -> Estimate:
+             direction: int = +1, level: float = 0.95, spread: float = math.nan,
+             units: int | None = None) -> Estimate:
     """The cell of `value` with the percentile interval of its replicates and, given the
     baseline's paired replicates `base`, of the difference; `direction` +1 when higher is
-    better."""
+    better; `units`: how many resampling units the replicates drew from (no verdict below
+    `MIN_UNITS`)."""
     if reps is None or len(reps) == 0:
         return Estimate(float(value), spread=spread)
     lo, hi = percentile_interval(reps, level)
     if base is None or len(base) == 0:
         return Estimate(float(value), lo, hi, spread=spread)
     dlo, dhi = difference_interval(reps, base, level)
-    verdict = 0
-    if dlo > 0 or dhi < 0:
-        verdict = direction if dlo > 0 else -direction
-    return Estimate(float(value), lo, hi, dlo, dhi, verdict, spread)
+    verdict, few = _verdict(dlo, dhi, direction, units)
+    return Estimate(float(value), lo, hi, dlo, dhi, verdict, spread, few_units=few)
 
 
 def _std(values: np.ndarray | None) -> float:
@@ -110,6 +126,9 @@ TABLE1_METRICS = (("recall@1", "R@1", +1), ("auroc", "AuROC", +1), ("auer", "AuE
 VERDICT_NOTE = ("[lo, hi]: 95% paired-bootstrap interval over queries (cross-run: query "
                 "submaps; in-session: blocks of scans). ▲ / ▼: better / worse than {baseline}, "
                 "the 95% interval of the paired difference excluding 0.")
+UNITS_NOTE = (" [n] after a set's name: the resampling units its intervals draw from; with "
+              f"fewer than {MIN_UNITS} (a short recording in long blocks) an interval is too "
+              "coarse to rest a verdict on, so those cells carry no ▲ / ▼.")
 
 
 def _fmt(value: object, digits: int = 1) -> str:
@@ -175,13 +194,31 @@ class CellIndex:
         cell = self.get(env, method, test_set)
         return None if cell is None else cell.seed_values.get(key)
 
+    def units(self, test_sets: Sequence[str]) -> int | None:
+        """The resampling units of the sets' intervals (the same for every method of a set),
+        summed over `test_sets`; None where a set's are not recorded."""
+        total = 0
+        for ts in test_sets:
+            found = [c.metrics.get("bootstrap_units") for c in self.cells.values()
+                     if c.test_set == ts]
+            value = next((v for v in found if v is not None and math.isfinite(v)), None)
+            if value is None:
+                return None
+            total += int(value)
+        return total
+
+    def set_label(self, test_set: str) -> str:
+        """A set's name with its resampling units, `oldtown [170]`, where they are known."""
+        units = self.units([test_set])
+        return test_set if units is None else f"{test_set} [{units}]"
+
     def cell(self, env: str, method: str, test_set: str, key: str, direction: int,
              baseline: str | None, level: float) -> Estimate:
         base = (self.reps(env, baseline, test_set, key)
                 if baseline is not None and method != baseline else None)
         return estimate(self.value(env, method, test_set, key),
                         self.reps(env, method, test_set, key), base, direction, level,
-                        _std(self.seeds(env, method, test_set, key)))
+                        _std(self.seeds(env, method, test_set, key)), self.units([test_set]))
 
     def average(self, env: str, method: str, test_sets: Sequence[str], key: str) -> float:
         return _mean([self.value(env, method, ts, key) for ts in test_sets])
@@ -205,7 +242,7 @@ class CellIndex:
                 spread = _std(np.nanmean(np.stack(per_seed), axis=0))
         return estimate(self.average(env, method, test_sets, key),
                         self.average_reps(env, method, test_sets, key), base, direction, level,
-                        spread)
+                        spread, self.units(test_sets))
 
 
 def main_table(
@@ -220,9 +257,10 @@ def main_table(
     block is bold."""
     index = CellIndex(cells)
     header = ["trained on", "method"]
-    for name in [*test_sets, "average"]:
+    labels = [*(index.set_label(ts) for ts in test_sets), "average"]
+    for name in labels:
         header += [f"{name} {label}" for _, label, _ in TABLE1_METRICS]
-    table = Table(title, header, [], groups=_metric_groups([*test_sets, "average"]),
+    table = Table(title, header, [], groups=_metric_groups(labels),
                   subheader=["trained on", "method"]
                   + [label for _ in [*test_sets, "average"] for _, label, _ in TABLE1_METRICS])
     compare = baseline if baseline in index.methods else None
@@ -250,8 +288,8 @@ def main_table(
     table.note = ("† marks a novel environment (trained elsewhere). Bold: best per column within a "
                   "training environment. Uncertainty: "
                   + ("similarity-based (−cosine)." if suffix else "each method's native one.")
-                  + (" " + VERDICT_NOTE.format(baseline=baseline) if _has_intervals(table)
-                     else ""))
+                  + (" " + VERDICT_NOTE.format(baseline=baseline) + UNITS_NOTE
+                     if _has_intervals(table) else ""))
     if table.footnotes:
         table.note += (f" {SAME_AS_SIMILARITY.strip()}: the method's native AuROC and AuER "
                        "equal its similarity-based ones on every test set, i.e. its native "
@@ -328,12 +366,14 @@ def error_type_table(
                          - index.average(env, baseline, test_sets, key + suffix))
                 reps = index.average_reps(env, method, test_sets, key + suffix)
                 base = index.average_reps(env, baseline, test_sets, key + suffix)
-                row.append(_difference(value, reps, base, direction, level))
+                row.append(_difference(value, reps, base, direction, level,
+                                       index.units(test_sets)))
             table.rows.append(row)
         block = range(start + 1, len(table.rows))
         for col, (_, _, direction) in enumerate(ERROR_TYPE_METRICS, start=2):
             _bold_best(table, block, col, direction, better_than=0.0)
-    table.note = (f"Averaged over {', '.join(test_sets)}. Δ rows: method minus {baseline} "
+    table.note = (f"Averaged over {', '.join(map(index.set_label, test_sets))}. Δ rows: method "
+                  f"minus {baseline} "
                   "(higher AuROC and lower AuER are better); bold: the best improvement, where "
                   "a method improves on the baseline at all.")
     if _has_intervals(table):
@@ -366,10 +406,11 @@ def direction_table(cells: Sequence[CellResult], test_sets: Sequence[str],
     sets = [ts for ts in test_sets if ts in counts]
     if not sets:
         return None
-    header = ["trained on", "method"] + [f"{ts} {label}" for ts in sets
+    labels = [index.set_label(ts) for ts in sets]
+    header = ["trained on", "method"] + [f"{ts} {label}" for ts in labels
                                          for _, label, _ in DIRECTION_METRICS]
     table = Table("In-session revisits by direction: driven the same way or in reverse",
-                  header, [], groups=_metric_groups(sets, per=len(DIRECTION_METRICS)),
+                  header, [], groups=_metric_groups(labels, per=len(DIRECTION_METRICS)),
                   subheader=["trained on", "method"] + [
                       label for _ in sets for _, label, _ in DIRECTION_METRICS])
     for env in index.train_envs:
@@ -387,23 +428,25 @@ def direction_table(cells: Sequence[CellResult], test_sets: Sequence[str],
         for col in range(2, len(header)):
             _bold_best(table, range(start, len(table.rows)), col, +1)
     table.note = (
-        "A revisit is driven in reverse when its heading differs by more than 90° from the "
-        "nearest earlier scan within the revisit radius. R@1 over that group's revisits; AuROC "
+        "A revisit is driven in reverse when no earlier scan within the revisit radius was "
+        "driven within 90° of its heading. R@1 over that group's revisits; AuROC "
         "of the " + ("similarity-based" if suffix else "native") + " uncertainty telling its "
         "correct top-1s from its wrong ones (no-match queries are in neither group). Revisits "
         "same / reverse: " + ", ".join(f"{ts} {a} / {b}" for ts, (a, b) in counts.items())
-        + ". † marks a novel environment; bold: best per column.")
+        + ". † marks a novel environment; bold: best per column. [n]: the set's resampling "
+        "units.")
     return table
 
 
 def _difference(value: float, reps: np.ndarray | None, base: np.ndarray | None,
-                direction: int, level: float) -> Estimate:
-    """A cell that shows a difference to the baseline: its interval is the paired one."""
+                direction: int, level: float, units: int | None = None) -> Estimate:
+    """A cell that shows a difference to the baseline: its interval is the paired one (no
+    verdict from fewer than `MIN_UNITS` resampling units)."""
     if reps is None or base is None or len(reps) == 0:
         return Estimate(value, signed=True)
     lo, hi = difference_interval(reps, base, level)
-    verdict = 0 if not (lo > 0 or hi < 0) else (direction if lo > 0 else -direction)
-    return Estimate(value, lo, hi, lo, hi, verdict, signed=True)
+    verdict, few = _verdict(lo, hi, direction, units)
+    return Estimate(value, lo, hi, lo, hi, verdict, signed=True, few_units=few)
 
 
 def difference_table(
@@ -436,14 +479,48 @@ def difference_table(
                              - index.average(env, baseline, sets, key)) if sets else math.nan
                     row.append(_difference(value, index.average_reps(env, method, sets, key),
                                            index.average_reps(env, baseline, sets, key),
-                                           direction, level) if sets
+                                           direction, level, index.units(sets)) if sets
                                else Estimate(math.nan, signed=True))
             table.rows.append(row)
     table.note = (f"Each cell: method minus {baseline}, [lo, hi] the 95% paired-bootstrap "
                   f"interval of the difference; ▲ / ▼: significantly better / worse (higher R@1 "
                   "and AuROC, lower AuER, are better); no mark: this benchmark cannot separate "
-                  f"the method from {baseline} on that metric.")
+                  f"the method from {baseline} on that metric, or the sets hold fewer than "
+                  f"{MIN_UNITS} resampling units in all. Sets [resampling units]: "
+                  + ", ".join(map(index.set_label, test_sets)) + ".")
     return table
+
+
+def calibration_table(cells: Sequence[CellResult], test_sets: Sequence[str]) -> Table | None:
+    """The calibration of every method whose uncertainty is P(top-1 wrong): per set its ECE,
+    the 95% band a perfectly calibrated model with the same predictions scores, and whether
+    the ECE lies inside it. None when no method reports an ECE."""
+    index = CellIndex(cells)
+    rows: list[list[object]] = []
+    for env in index.train_envs:
+        for method in index.methods:
+            row: list[object] = [env, method]
+            for ts in test_sets:
+                cell = index.get(env, method, ts)
+                ece = cell.metrics.get("ece", math.nan) if cell else math.nan
+                lo = cell.metrics.get("ece_calibrated_lo", math.nan) if cell else math.nan
+                hi = cell.metrics.get("ece_calibrated_hi", math.nan) if cell else math.nan
+                if math.isnan(ece) or math.isnan(hi):
+                    row.append(ece)
+                    continue
+                verdict = "calibrated" if ece <= hi else "✗"
+                row.append(f"{ece:.1f} [{lo:.1f}, {hi:.1f}] {verdict}")
+            if any(not (isinstance(v, float) and math.isnan(v)) for v in row[2:]):
+                rows.append(row)
+    if not rows:
+        return None
+    return Table("Calibration of P(correct) (ECE, %, 15 equal-mass bins)",
+                 ["trained on", "method", *map(index.set_label, test_sets)], rows,
+                 note="[lo, hi]: the 95% band of the ECE a perfectly calibrated model with the "
+                      "same predictions scores on this set (labels drawn from its own "
+                      "probabilities): ECE is biased upwards on finite sets, so only an ECE "
+                      "above the band shows miscalibration. calibrated: inside the band; ✗: "
+                      "above it. The reliability figure shows where.")
 
 
 def degeneracy_table(checks: Mapping[tuple[str, str, str], Mapping[str, object]],
@@ -470,7 +547,8 @@ def degeneracy_table(checks: Mapping[tuple[str, str, str], Mapping[str, object]]
     return Table("Degeneracy check of the native uncertainties", header, rows,
                  note="ρ: Spearman rank correlation of the method's native uncertainty with the "
                       "L1 norm of its (mean) query descriptor. ✗: degenerate on that set, i.e. "
-                      "nearly constant (std below 1e-3 of its mean) or |ρ| > 0.9, a near-monotone "
+                      "nearly constant (one value holds at least half of the queries) or "
+                      "|ρ| > 0.9, a near-monotone "
                       "function of the norm rather than of the match. Methods whose native "
                       "uncertainty is their similarity are not checked.")
 
@@ -523,7 +601,7 @@ def cost_benefit_table(
             reps = index.average_reps(env, method, sets, "auroc")
             gain = auroc.value - base
             gain_cell = (Estimate(0.0, signed=True) if method == baseline
-                         else _difference(gain, reps, base_reps, +1, level))
+                         else _difference(gain, reps, base_reps, +1, level, index.units(sets)))
             share = math.nan
             share_cell: object = math.nan
             if abs(ref_gain) < NEAR_ZERO_GAIN:  # False for NaN (no reference): '–'

@@ -216,7 +216,8 @@ def write_sets(config: WorldsConfig, plans: list[EnvPlan], out: Path) -> dict:
                                                                          p.values()))
             sets.append({"name": name, "protocol": "cross-run", "database": db.name,
                          "query": q.name, "runs": [r.folder for r in test],
-                         "positive_m": cr.positive_m, "submaps": sum(map(len, runs)),
+                         "positive_m": cr.positive_m, "place_radius_m": cr.positive_m,
+                         "submaps": sum(map(len, runs)),
                          "queries_with_positives": evaluated})
             train = [sm for r in plan.train_runs if r.poses for sm in
                      build.read_run_folder(out, r.folder, r.submap_dir, r.csv_name, r.suffix,
@@ -242,7 +243,8 @@ def write_sets(config: WorldsConfig, plans: list[EnvPlan], out: Path) -> dict:
                                                       ins.revisit_m)
                 sets.append({"name": r.folder, "protocol": "in-session", "database": path.name,
                              "exclude_s": ins.exclude_s, "revisit_m": ins.revisit_m,
-                             "scans": len(scans), "queries": int((tt > 0).sum()),
+                             "place_radius_m": ins.revisit_m, "scans": len(scans),
+                             "queries": int((tt > 0).sum()),
                              "revisits": int(revisit.sum()),
                              "reverse_revisits": int((heading_changes(
                                  s.positions, s.yaws, tt, ins.revisit_m) > REVERSE_DEG).sum()),

@@ -133,6 +133,12 @@ def _submap_unit(run: RunPlan) -> tuple[float, str]:
     return (1000.0, "m") if run.suffix == ".npy" else (1.0, "normalised")
 
 
+def _submap_axes(run: RunPlan) -> tuple[str, str]:
+    """The stored frame's x and y: MulRan-style .npy scans are in the sensor frame, the
+    PointNetVLAD-style .bin submaps map-aligned (rotated by the scan's heading, as Oxford's)."""
+    return ("x, forward", "y, left") if run.suffix == ".npy" else ("x, east", "y, north")
+
+
 def submaps_figure(plan: EnvPlan, out: Path) -> Any:
     """Three submaps from above (coloured by height) and from the side (coloured by y); None
     when no run has poses."""
@@ -146,26 +152,31 @@ def submaps_figure(plan: EnvPlan, out: Path) -> Any:
     clouds = []
     for run, i in picks:
         scale, unit = _submap_unit(run)
-        clouds.append((run.path(i), scale * load_submap_xyz(out / run.path(i)), unit))
-    units = {unit for _, _, unit in clouds}
+        clouds.append((run.path(i), scale * load_submap_xyz(out / run.path(i)), unit,
+                       _submap_axes(run)))
+    units = {unit for _, _, unit, _ in clouds}
     unit = units.pop() if len(units) == 1 else "m or normalised"
     fig, axes = plt.subplots(2, 3, figsize=(15, 7.5))
     rows = []
-    for col, (name, xyz, u) in enumerate(clouds):
+    for col, (name, xyz, u, (x_axis, y_axis)) in enumerate(clouds):
         top, side = axes[0, col], axes[1, col]
         rows.append((top.scatter(xyz[:, 0], xyz[:, 1], s=0.5, c=xyz[:, 2], cmap="viridis"),
                      side.scatter(xyz[:, 0], xyz[:, 2], s=0.5, c=xyz[:, 1], cmap="viridis")))
         top.set_title(name.split("/", 1)[-1], fontsize=7)
-        top.set(xlabel=f"x, forward ({u})", ylabel=f"y, left ({u})", aspect="equal")
-        side.set(xlabel=f"x, forward ({u})", ylabel=f"z, up ({u})", aspect="equal")
+        top.set(xlabel=f"{x_axis} ({u})", ylabel=f"{y_axis} ({u})", aspect="equal")
+        side.set(xlabel=f"{x_axis} ({u})", ylabel=f"z, up ({u})", aspect="equal")
         for ax in (top, side):
             plotstyle.plain_axes(ax)
-    for r, what in ((0, f"z, height ({unit})"), (1, f"y, left ({unit})")):
+    y_axes = {axes_ for *_, axes_ in clouds}
+    y_name = y_axes.pop()[1] if len(y_axes) == 1 else "y"
+    for r, what in ((0, f"z, height ({unit})"), (1, f"{y_name} ({unit})")):
         lo = min(float(s[r].get_array().min()) for s in rows)
         hi = max(float(s[r].get_array().max()) for s in rows)
         for s in rows:
             s[r].set_clim(lo, hi)
         fig.colorbar(rows[0][r], ax=list(axes[r]), fraction=0.02, pad=0.01).set_label(what)
-    fig.suptitle(f"{plan.world.name}: three submaps as stored (sensor frame, centred on their "
-                 "mean): from above (top) and from the side (bottom)")
+    frames = {"sensor frame" if axes_[0] == "x, forward" else "map-aligned"
+              for *_, axes_ in clouds}
+    fig.suptitle(f"{plan.world.name}: three submaps as stored ({' and '.join(sorted(frames))}, "
+                 "centred on their mean): from above (top) and from the side (bottom)")
     return fig
