@@ -135,6 +135,21 @@ def test_error_model_is_sklearns_logistic_regression_and_round_trips(tmp_path: P
     np.testing.assert_allclose(again.p_error(shuffled, perm), want, rtol=1e-9, atol=1e-12)
 
 
+def test_standards_native_feature_is_dropped_as_a_copy_of_s1() -> None:
+    """Standard's native U is -s1 exactly: fitting both would only halve the regulariser's
+    hold on the similarity, so the model leaves `native` out (and says so); a native U that
+    is not -s1 (an ensemble's member variance) stays."""
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(200, len(FEATURES)))
+    x[:, FEATURES.index("native")] = -x[:, FEATURES.index("s1")]
+    wrong = (x[:, 0] + rng.normal(size=200) > 0).astype(int)
+    model = fit_error_model(x, wrong, FEATURES, ["s1", "top1_density", "native"])
+    assert model.features == ("s1", "top1_density") and model.info["dropped"] == ["native"]
+    x[:, FEATURES.index("native")] = rng.normal(size=200)
+    model = fit_error_model(x, wrong, FEATURES, ["s1", "top1_density", "native"])
+    assert model.features == ("s1", "top1_density", "native") and "dropped" not in model.info
+
+
 def test_damaged_error_models_are_refused_on_one_line(tmp_path: Path) -> None:
     path = tmp_path / ERROR_MODEL_JSON
     good = ErrorModel(("s1",), (0.0,), (1.0,), (2.0,), 0.5).to_dict()

@@ -12,7 +12,8 @@ Layout (format 1):
          "auroc_verdict": +1|0|-1|null (null: fewer than 20 resampling units, no verdict),
          "bootstrap_units": n,
          "degeneracy": {"checked": bool, "degenerate": bool, "reason": str, ...}}}}},
-     "averages": {TRAIN_SET: {METHOD: {"all" | "novel": {"recall@1": x, "recall@1_ci": ...}}}},
+     "averages": {TRAIN_SET: {METHOD: {"all" | "novel": {"recall@1": x, "recall@1_ci": ...,
+         "recall@1_vs_standard_ci": ..., "recall@1_vs_ensemble_ci": ... (the reference)}}}},
      "runtime_ms": {METHOD: ms per query}, "machine": "...",
      "step_seconds": {"generate": s, "train": s, "evaluate": s, "runtime": s}}
 
@@ -95,7 +96,8 @@ def _cell_entry(index: CellIndex, cell: CellResult, baseline: str | None,
 
 
 def _averages(index: CellIndex, train: str, method: str, sets: Sequence[str],
-              baseline: str | None, level: float) -> dict[str, Any]:
+              baseline: str | None, level: float, reference: str | None = None,
+              ) -> dict[str, Any]:
     out: dict[str, Any] = {"sets": list(sets), "bootstrap_units": index.units(sets)}
     if not sets:
         return out
@@ -105,6 +107,12 @@ def _averages(index: CellIndex, train: str, method: str, sets: Sequence[str],
             e = index.average_cell(train, method, sets, key, direction, baseline, level)
             out[key] = e.value
             out.update(_intervals(e, key, compared, str(baseline)))
+    if reference is not None and method not in (reference, baseline):
+        for key, direction in _interval_keys(""):  # the paired difference to the reference too
+            e = index.average_cell(train, method, sets, key, direction, reference, level)
+            if e.has_interval:
+                out[f"{key}_vs_{reference}_ci"] = [e.diff_lo, e.diff_hi]
+                out[f"{key}_vs_{reference}_verdict"] = None if e.few_units else e.verdict
     return out
 
 
@@ -138,9 +146,11 @@ def results_document(
         novel = [s for s in test_sets
                  if any(e.get(s, {}).get("novel") for e in by_method.values())]
         for method in by_method:
+            ref = reference if reference in index.methods else None
             doc["averages"].setdefault(train, {})[method] = {
-                "all": _averages(index, train, method, test_sets, compare, bootstrap.level),
-                "novel": _averages(index, train, method, novel, compare, bootstrap.level),
+                "all": _averages(index, train, method, test_sets, compare, bootstrap.level,
+                                 ref),
+                "novel": _averages(index, train, method, novel, compare, bootstrap.level, ref),
             }
     return _plain(doc)
 
