@@ -38,7 +38,7 @@ DISPLAY = {
 ABLATION = REPO / "docs" / "results" / "learned_ablation.json"
 PAPER = ("standard", "ppe", "stun", "dropout", "ensemble")
 METRICS = (("recall@1", "R@1", +1), ("auroc", "AuROC", +1), ("auer", "AuER", -1))
-MARK = {1: "▲", -1: "▼", 0: ""}
+MARK = {1: "▲", -1: "▼", 0: "", None: ""}  # None: too few resampling units for a verdict
 
 
 def _num(v: Any, digits: int = 1) -> str:
@@ -75,7 +75,8 @@ def demo_table(doc: dict) -> str:
         label = s + ("†" if first[s]["novel"] else "")
         if doc["sets"].get(s, {}).get("protocol") == "in-session":
             label += " (in-session)"
-        head.append(label)
+        units = doc["sets"].get(s, {}).get("bootstrap_units")
+        head.append(label + (f" [{units}]" if units is not None else ""))
     lines = ["| method | " + " | ".join(head) + " | average |",
              "|---|" + "---|" * (len(sets) + 1)]
     best: dict[tuple[str, str], float] = {}
@@ -136,7 +137,8 @@ def _verdict_phrase(doc: dict, method: str, key: str, group: str = "all") -> str
     diff = e[key] - b[key]
     if not ci or None in ci:
         return f"{diff:+.1f} (no interval)"
-    word = {1: "better", -1: "worse", 0: "not separated"}[e.get(f"{key}_verdict", 0)]
+    word = {1: "better", -1: "worse", 0: "not separated",
+            None: "no verdict (fewer than 20 resampling units)"}[e.get(f"{key}_verdict", 0)]
     return f"{diff:+.1f} [{ci[0]:+.1f}, {ci[1]:+.1f}], {word}"
 
 
@@ -264,12 +266,20 @@ def demo_learned(doc: dict) -> str:
     parts.append(f"cost <= 1.1× Standard's: {'met' if ratio <= 1.1 else 'missed'} "
                  f"({ratio:.2f}×)")
     by_set = cells["standard+learned"]
-    ece = ", ".join(f"{name}{'†' if v['novel'] else ''} {_num(v.get('ece'))}"
-                    for name, v in by_set.items())
+    ece = ", ".join(f"{name}{'†' if v['novel'] else ''} {_ece(v)}" for name, v in by_set.items())
     return ("\n".join(lines) + "\n\nThe goal (an ensemble's uncertainty at one network's "
             "cost), on these averages: " + "; ".join(parts)
             + f". Expected calibration error of P(correct) = 1 - U (%, 15 equal-mass bins; "
-            f"† novel): {ece}.")
+            "† novel), with the most a perfectly calibrated model with the same predictions "
+            f"scores on that set (the upper end of its 95% band): {ece}.")
+
+
+def _ece(cell: dict) -> str:
+    """A cell's ECE beside the calibrated band's upper end, and the verdict."""
+    ece, hi = cell.get("ece"), cell.get("ece_calibrated_hi")
+    if ece is None or hi is None:
+        return _num(ece)
+    return f"{_num(ece)} (calibrated ≤ {_num(hi)}: {'calibrated' if ece <= hi else 'not'})"
 
 
 def learned_ablation(doc: dict) -> str:
@@ -283,6 +293,54 @@ def learned_ablation(doc: dict) -> str:
         lines.append(f"| {row['variant']} | {_num(n['auroc'])} | {_num(n['auer'])} | "
                      f"{_num(n['ece'])} |")
     return "\n".join(lines) + f"\n\nNovel sets: {', '.join(ab['novel_sets'])}."
+
+
+# The learned error model where nothing was tuned: `configs/benchmark/heldout.yaml` runs.
+HELDOUT = {"seed 1": REPO / "docs" / "results" / "heldout_seed1.json",
+           "seed 2": REPO / "docs" / "results" / "heldout_seed2.json",
+           "trained on suburb": REPO / "docs" / "results" / "heldout_suburb.json"}
+
+
+def _pair(entry: dict, key: str, other: str) -> str:
+    ci = entry.get(f"{key}_vs_{other}_ci")
+    return "–" if not ci or None in ci else f"[{ci[0]:+.1f}, {ci[1]:+.1f}]"
+
+
+def learned_heldout(doc: dict) -> str:
+    """standard+learned minus Standard and minus Ensembles (mean over the novel sets, paired
+    95% intervals) on the demo (where its features were chosen) and on the held-out runs, and
+    whether the gain over Standard is established."""
+    runs = [("demo, seed 0 (features chosen here)", doc)]
+    runs += [(label, json.loads(path.read_text(encoding="utf-8")))
+             for label, path in HELDOUT.items() if path.is_file()]
+    lines = ["| run | trained on | mean AuROC: Standard / Ensemble / learned | learned − "
+             "Standard | learned − Ensemble | R@1 learned − Ensemble |",
+             "|---|---|---|---:|---:|---:|"]
+    held_out_lows = []
+    for label, d in runs:
+        train = _train(d)
+        av = d["averages"][train]
+        if "standard+learned" not in av:
+            continue
+        learned, std, ens = (av[m]["novel"] for m in ("standard+learned", "standard",
+                                                        "ensemble"))
+        base, ref = d["baseline"], d.get("reference") or "ensemble"
+        gain = learned["auroc"] - std["auroc"]
+        lines.append(
+            f"| {label} | {train} | {_num(std['auroc'])} / {_num(ens['auroc'])} / "
+            f"{_num(learned['auroc'])} | {_signed(gain)} {_pair(learned, 'auroc', base)} | "
+            f"{_signed(learned['auroc'] - ens['auroc'])} {_pair(learned, 'auroc', ref)} | "
+            f"{_signed(learned['recall@1'] - ens['recall@1'])} "
+            f"{_pair(learned, 'recall@1', ref)} |")
+        if d is not doc:
+            ci = learned.get(f"auroc_vs_{base}_ci")
+            held_out_lows.append(ci[0] if ci and None not in ci else math.nan)
+    met = len(held_out_lows) == len(HELDOUT) and all(lo > 0 for lo in held_out_lows)
+    return ("\n".join(lines) + "\n\nMean over each run's novel test sets; [lo, hi]: the "
+            "paired 95% bootstrap interval of the difference. The gain of standard+learned "
+            "over Standard in AuROC is **" + ("met" if met else "not established")
+            + "** where nothing was tuned (the rule, fixed before the held-out runs: its "
+            "interval excludes 0 on both other seeds and on the other training world).")
 
 
 REAL = {"generalist": REPO / "docs" / "results" / "hku.json",
@@ -400,6 +458,7 @@ def generalist_vs_demo(doc: dict) -> str:
 BLOCKS: dict[str, Callable[[dict], str]] = {
     "real-lidar": real_lidar, "generalist-vs-demo": generalist_vs_demo,
     "demo-learned": demo_learned, "learned-ablation": learned_ablation,
+    "learned-heldout": learned_heldout,
     "demo-loops": demo_loops, "demo-one-pass": demo_one_pass, "demo-directions": demo_directions,
     "demo-table": demo_table, "demo-differences": demo_differences,
     "demo-verdict": demo_verdict, "demo-runtime": demo_runtime, "demo-time": demo_time,

@@ -286,3 +286,50 @@ def test_the_calibrated_ece_band_is_where_a_calibrated_model_scores() -> None:
     mean_p, share, counts = reliability_bins(rng.random(300) < p, p)
     assert counts.sum() == 300 and len(counts) == 15
     assert np.all(np.diff(mean_p) >= 0) and np.all((share >= 0) & (share <= 1))
+
+
+@pytest.mark.parametrize("seed,ties", [(0, False), (1, True), (2, True), (3, False)])
+def test_closure_metrics_against_a_brute_force_sweep(seed: int, ties: bool) -> None:
+    """Recall at 100% precision, recall at 95%, max F1 and AP of loop-closure detection, by
+    sweeping every threshold: accept U <= t; recall over the queries with a true match."""
+    from ualpr.evaluation.metrics import closure_ap, max_f1, recall_at_precision
+
+    rng = np.random.default_rng(seed)
+    n = 120
+    has = rng.random(n) < 0.7
+    correct = has & (rng.random(n) < 0.75)
+    u = rng.normal(size=n) - 1.5 * correct
+    if ties:
+        u = np.round(u, 1)
+    u[np.argmin(u)] -= 1.0  # the most certain closure: right or wrong by the draw
+    best = {100.0: 0.0, 95.0: 0.0}
+    f1, ap, last_recall = 0.0, 0.0, 0.0
+    for t in np.unique(u):
+        accepted = u <= t
+        right = int((accepted & correct).sum())
+        precision = 100.0 * right / accepted.sum()
+        recall = 100.0 * right / has.sum()
+        for target in best:
+            if precision >= target:
+                best[target] = max(best[target], recall)
+        if precision + recall > 0:
+            f1 = max(f1, 2 * precision * recall / (precision + recall))
+        ap += (recall - last_recall) * precision / 100.0
+        last_recall = recall
+    assert recall_at_precision(correct, has, u) == pytest.approx(best[100.0], abs=1e-9)
+    assert recall_at_precision(correct, has, u, 95.0) == pytest.approx(best[95.0], abs=1e-9)
+    assert max_f1(correct, has, u) == pytest.approx(f1, abs=1e-9)
+    assert closure_ap(correct, has, u) == pytest.approx(ap, abs=1e-9)
+
+
+def test_recall_at_full_precision_is_zero_when_the_surest_closure_is_wrong() -> None:
+    from ualpr.evaluation.metrics import recall_at_precision
+
+    correct = np.array([False, True, True, True])
+    has = np.ones(4, bool)
+    assert recall_at_precision(correct, has, np.array([0.0, 1.0, 2.0, 3.0])) == 0.0
+    assert recall_at_precision(correct, has, np.array([3.0, 1.0, 2.0, 0.5])) == 75.0
+    # a tie between a right and a wrong closure is accepted together: not 100% precise
+    assert recall_at_precision(correct, has, np.array([1.0, 1.0, 2.0, 3.0])) == 0.0
+    with pytest.raises(ValueError, match="true match"):
+        recall_at_precision(np.array([True]), np.array([False]), np.array([0.0]))

@@ -464,3 +464,72 @@ def reliability_bins(correct: ArrayLike, p_correct: ArrayLike, bins: int = 15,
             np.array([c[part].mean() for part in parts]),
             np.array([len(part) for part in parts], np.int64))
 
+
+# --------------------------------------------------------------------------------- loop closures
+class ClosureCurve(NamedTuple):
+    """Accepting the closures of U <= each distinct U (most certain first): how many were
+    accepted, how many of those were right, and the recall (right accepted / the queries with a
+    true match, the closures there were to find), in %; `precision` likewise."""
+
+    threshold: np.ndarray
+    accepted: np.ndarray
+    right: np.ndarray
+    recall: np.ndarray
+    precision: np.ndarray
+
+
+def closure_curve(correct: ArrayLike, has_true_match: ArrayLike,
+                  uncertainty: ArrayLike) -> ClosureCurve:
+    """The precision-recall curve of loop-closure detection: a closure is accepted when its U
+    is at most the threshold (ties accepted together), right when its top-1 is correct; the
+    recall's denominator is every query with a true match, accepted or not, so a method that
+    finds few closures cannot score a high recall by being sure of them."""
+    c, u = _validate(correct, uncertainty)
+    m = _as_labels(has_true_match, "has_true_match")
+    if m.shape != c.shape:
+        raise ValueError(f"has_true_match {m.shape} and correct {c.shape} differ in shape")
+    if (c & ~m).any():
+        raise ValueError("a correct top-1 needs a true match")
+    g = _groups(c, u)
+    matches = int(m.sum())
+    with np.errstate(divide="ignore", invalid="ignore"):
+        recall = 100.0 * g.correct / matches if matches else np.full(len(g.count), np.nan)
+        precision = 100.0 * g.correct / g.count
+    return ClosureCurve(g.value, g.count, g.correct, recall, precision)
+
+
+def recall_at_precision(correct: ArrayLike, has_true_match: ArrayLike, uncertainty: ArrayLike,
+                        target: float = 100.0) -> float:
+    """The largest recall (%) of any threshold whose accepted closures are at least `target`%
+    right; at 100 (the default, what a robot's map needs): the recall at which every accepted
+    closure is right, 0 if the most certain closure is already wrong. NaN without a query that
+    has a true match."""
+    curve = closure_curve(correct, has_true_match, uncertainty)
+    if not len(curve.recall) or np.isnan(curve.recall).all():
+        return float("nan")
+    ok = curve.precision >= target - 1e-9
+    return float(curve.recall[ok].max()) if ok.any() else 0.0
+
+
+def max_f1(correct: ArrayLike, has_true_match: ArrayLike, uncertainty: ArrayLike) -> float:
+    """The best F1 (%) of closure precision and recall over every threshold (NaN without a
+    query that has a true match)."""
+    curve = closure_curve(correct, has_true_match, uncertainty)
+    if not len(curve.recall) or np.isnan(curve.recall).all():
+        return float("nan")
+    p, r = curve.precision, curve.recall
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f1 = np.where(p + r > 0, 2 * p * r / (p + r), 0.0)
+    return float(f1.max())
+
+
+def closure_ap(correct: ArrayLike, has_true_match: ArrayLike, uncertainty: ArrayLike) -> float:
+    """Area under the closure precision-recall curve (%), step-wise: the sum over thresholds of
+    the recall gained times the precision there (average precision, with the recall of closure
+    detection: a curve that stops short of 100% recall leaves its remaining area out)."""
+    curve = closure_curve(correct, has_true_match, uncertainty)
+    if not len(curve.recall) or np.isnan(curve.recall).all():
+        return float("nan")
+    gained = np.diff(curve.recall, prepend=0.0)
+    return float(np.sum(gained * curve.precision) / 100.0)
+
