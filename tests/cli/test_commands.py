@@ -94,7 +94,8 @@ def test_quiet_everywhere_there_is_a_progress_bar(argv: list[str]) -> None:
 
 def test_shipped_configs_live_in_the_package_and_the_repository_links_to_them() -> None:
     assert (REPO / "configs").resolve() == SHIPPED_CONFIGS
-    assert shipped_names("benchmark") == ["demo", "generalist", "hku", "paper", "smoke"]
+    assert shipped_names("benchmark") == ["demo", "generalist", "heldout", "hku", "paper",
+                                          "smoke"]
     assert {"minkloc3d", "minkloc3d_smoke"} <= set(shipped_names("train"))
     assert shipped_names("worlds") == ["demo", "generalist", "smoke"]
 
@@ -151,7 +152,8 @@ def test_train_and_generate_configs_by_name(tmp_path: Path,
 def test_an_unknown_config_name_lists_the_shipped_ones(tmp_path: Path,
                                                        capsys: pytest.CaptureFixture[str]) -> None:
     err = _one_line_error(capsys, ["benchmark", "--config", "demos", "--out", str(tmp_path)])
-    assert "--config" in err and "'demos'" in err and "demo, generalist, hku, paper, smoke" in err
+    assert "--config" in err and "'demos'" in err
+    assert "demo, generalist, heldout, hku, paper, smoke" in err
     err = _one_line_error(capsys, ["train", "--config", "minkloc", "--data", str(tmp_path),
                                    "--out", str(tmp_path / "r")])
     assert "minkloc3d_smoke" in err
