@@ -85,10 +85,13 @@ class Matches:
     `indices` (Nq, k) into the database, best first; `scores` (Nq, k), higher is more similar;
     `uncertainty` (Nq,): the method's native uncertainty, higher means less sure;
     `similarity_uncertainty` (Nq,): minus the (mean) cosine similarity of the top-1, for every
-    method.
+    method; `yaw` (Nq, k), where the method knows it: the rotation about z (radians) of
+    T_query_from_candidate each candidate suggests (Scan Context's best column shift), the
+    starting guess of geometric verification.
     """
 
     indices: torch.Tensor
     scores: torch.Tensor
     uncertainty: torch.Tensor
     similarity_uncertainty: torch.Tensor
+    yaw: torch.Tensor | None = None

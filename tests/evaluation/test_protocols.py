@@ -363,3 +363,34 @@ def test_no_headings_no_direction_split():
     table = evaluate_insession(s, emb, paths, numpy_matcher)
     assert np.isnan(table.heading_change_deg).all()
     assert not any("reverse" in key for key in summarize(table))
+
+
+def test_answers_found_elsewhere_give_the_protocols_own_table():
+    """A loop closure that ranks its candidates itself (geometric verification) hands its
+    answers to `insession_answers_table`: fed the protocol's own answers, it rebuilds the
+    protocol's table exactly; an answer inside the exclusion window is refused."""
+    from ualpr.evaluation.protocols import insession_answers_table
+
+    s, paths, emb = make_insession()
+    table = evaluate_insession(s, emb, paths, numpy_matcher, block=1)
+    index = {e.path: i for i, e in enumerate(s.scans)}
+    top = np.full((len(s.scans), 1), -1, np.int64)
+    unc, unc_sim = np.zeros(len(s.scans)), np.zeros(len(s.scans))
+    for row in range(len(table)):
+        i = index[str(table.query_path[row])]
+        top[i, 0] = index[str(table.top1_path[row])]
+        unc[i], unc_sim[i] = table.uncertainty[row], table.uncertainty_similarity[row]
+    l1 = {p: v for p, v in zip(table.query_path, table.query_descriptor_l1, strict=True)}
+    again = insession_answers_table(s, top, unc, unc_sim,
+                                    descriptor_l1=np.array([l1.get(e.path, np.nan)
+                                                            for e in s.scans]))
+    for name in ("query_path", "top1_path", "correct", "has_true_match", "uncertainty",
+                 "uncertainty_similarity", "num_database", "query_time_s", "top1_distance_m",
+                 "query_descriptor_l1"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(table, name), err_msg=name)
+    assert summarize(again)["recall@1"] == summarize(table)["recall@1"]
+    first_query = index[str(table.query_path[0])]
+    leak = top.copy()
+    leak[first_query, 0] = first_query  # a scan cannot be its own closure
+    with pytest.raises(UalprError, match="exclusion window"):
+        insession_answers_table(s, leak, unc, unc_sim)

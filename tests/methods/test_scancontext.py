@@ -82,6 +82,9 @@ def test_a_rotated_scan_matches_itself_and_a_narrow_view_does_not_degenerate() -
     emb = method.embed(clouds)
     found = method.match(emb.select([2]), emb.select([0, 1, 3]), 3)
     assert found.indices[0, 0] == 0 and float(found.uncertainty[0]) < 0.05
+    # its best shift says how the candidate turns into the query: p_query = Rz(angle) p_cand
+    turn = (float(found.yaw[0, 0]) - angle + math.pi) % (2 * math.pi) - math.pi
+    assert abs(turn) < 1e-9
     # a 70-degree view of one place against a full view of another: its 290 empty degrees are
     # mismatches, not free matches, so the distance stays high
     narrow = method.embed(_cloud(4, fov_deg=70))

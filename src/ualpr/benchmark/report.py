@@ -19,6 +19,7 @@ from ualpr.benchmark.results import results_document, write_results
 from ualpr.benchmark.steps import StepStore
 from ualpr.data.sets import CrossRunSet, InSessionSet
 from ualpr.evaluation.metrics import error_rejection_curve
+from ualpr.evaluation.reliability import reliability_diagrams
 from ualpr.evaluation.table import QueryTable
 from ualpr.methods import method_class
 from ualpr.provenance import code_hash, environment_info, machine_name
@@ -153,7 +154,7 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict)
             reliability = {ts: {m: (pr[ts][m][0], 1.0 - pr[ts][m][1]) for m in probabilistic}
                            for ts in names}
             out.append((f"Reliability of P(correct) = 1 - U, trained on {train_set}",
-                        figures.reliability_diagrams(
+                        reliability_diagrams(
                             reliability, fig_dir / f"reliability_{train_set}.png",
                             title=f"Reliability of P(correct) (trained on {train_set})")))
         if train_set in ablation and ablation[train_set]:

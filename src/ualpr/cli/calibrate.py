@@ -83,6 +83,18 @@ def _method_of(csv: Path) -> str | None:
     return None if method is None else str(method)
 
 
+def _verified(csv: Path) -> bool:
+    """Whether the table holds verified closures (`ualpr loop-closure --verify`): its native
+    uncertainty is then the verified one, and the threshold applies to verified closures."""
+    config = csv.parent / "config.json"
+    try:
+        args = read_json(config, "evaluation config").get("arguments", {}) \
+            if config.is_file() else {}
+    except DataFormatError:
+        return False
+    return isinstance(args, dict) and bool(args.get("verify"))
+
+
 def _query_groups(table: QueryTable, source: int) -> np.ndarray:
     """One id per distinct query: its cross-run rows (one per database run) split together."""
     keys = np.stack([np.full(len(table), source), np.unique(table.set_name,
@@ -124,6 +136,11 @@ def handler(args: argparse.Namespace) -> int:
     column = COLUMNS[args.score]
     correct, u, groups = [], [], []
     methods: set[str] = set()
+    verified = {_verified(csv) for csv in csvs}
+    if len(verified) > 1:
+        raise UalprError("the tables mix verified and unverified closures: calibrate each "
+                         "kind on its own")
+    score = "verified" if verified == {True} and args.score == "native" else args.score
     for i, csv in enumerate(csvs):
         table = QueryTable.from_csv(csv)
         correct.append(table.correct)
@@ -142,7 +159,7 @@ def handler(args: argparse.Namespace) -> int:
     method = args.method or (", ".join(sorted(methods)) if methods else "unknown")
     record: dict[str, Any] = {
         **{k: _finite(v) for k, v in cal.to_dict().items()},
-        "accept": "uncertainty <= threshold", "score": args.score, "column": column,
+        "accept": "uncertainty <= threshold", "score": score, "column": column,
         "method": method, "tables": [str(p.resolve()) for p in csvs],
         # P(correct | U) on the same queries: the probability a deployed closure carries
         "p_correct": fit_correctness(c[~held], unc[~held]).to_dict(),
@@ -153,7 +170,7 @@ def handler(args: argparse.Namespace) -> int:
                              "precision": _finite(precision), "coverage": coverage,
                              "seed": args.seed, "share": args.holdout}
     write_text_atomic(out / THRESHOLD_JSON, json.dumps(record, indent=2) + "\n")
-    print(f"{method} ({args.score} uncertainty): accept U <= {cal.threshold:.6g}")
+    print(f"{method} ({score} uncertainty): accept U <= {cal.threshold:.6g}")
     print(f"  calibration: {cal.num_accepted} of {cal.num_queries} queries accepted "
           f"(coverage {100 * cal.coverage:.1f}%), precision {100 * cal.precision:.2f}%; "
           f"error bound {100 * cal.error_bound:.2f}% <= {100 * (1 - cal.target_precision):.2f}% "

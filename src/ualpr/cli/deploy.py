@@ -20,6 +20,7 @@ from ualpr.cli.options import (
     HelpFormatter,
     add_device_option,
     add_quiet_option,
+    config_file,
     count,
     examples,
     non_negative,
@@ -65,6 +66,27 @@ def _session_args(p: argparse.ArgumentParser, radius: str, default_m: float) -> 
     p.add_argument(f"--{radius}", type=positive, default=default_m, dest="radius_m",
                    help=f"a closure is right within this distance of the poses (default "
                         f"{default_m:g} m, as `ualpr evaluate`)")
+
+
+def _verify_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group(
+        "verification", "register every scan's candidates to it before trusting one "
+        "(docs/localization.md, 'Verified loop closure')")
+    g.add_argument("--verify", nargs="?", const="default", default=None, metavar="CONFIG",
+                   type=config_file("verify"),
+                   help="verify candidates geometrically, with a configs/verify config by name "
+                        "or a YAML path (alone: default); the decision is the verified top-1, "
+                        "with its relative pose")
+    g.add_argument("--verify-k", type=count, default=10, metavar="N",
+                   help="candidates of the method verified per scan (--k: those written)")
+    g.add_argument("--verify-with", default=None, metavar="METHOD",
+                   help="verify another method's candidates too (e.g. scancontext, which finds "
+                        "revisits driven in reverse): a method that needs no runs")
+    g.add_argument("--gravity", choices=("poses", "none"), default="poses",
+                   help="level scans with the poses' roll and pitch (what an IMU gives; the "
+                        "heading is never read), or not at all")
+    g.add_argument("--pose-graph", type=Path, default=None, metavar="FILE",
+                   help="write the accepted closures as g2o EDGE_SE3:QUAT lines")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -114,6 +136,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help="scans this recent are never candidates (default 30 s)")
     lc.add_argument("--threshold", type=Path, default=None, metavar="FILE",
                     help="threshold.json of `ualpr calibrate` (without it nothing is accepted)")
+    _verify_args(lc)
     _common(lc)
     lc.set_defaults(func=run_loop_closure)
 
@@ -190,18 +213,48 @@ def _arguments(args: argparse.Namespace) -> dict[str, Any]:
             for k, v in vars(args).items() if k != "func"}
 
 
+def _verifying(args: argparse.Namespace) -> Any:
+    """The verification of a loop closure, from its options (None: not verifying)."""
+    from ualpr.errors import UalprError
+    from ualpr.localize import Localizer
+    from ualpr.localize.verified import Verifying
+    from ualpr.verification import Verifier, load_verify_options
+
+    if args.verify is None:
+        if args.verify_with is not None or args.pose_graph is not None:
+            raise UalprError("--verify-with and --pose-graph need --verify")
+        return None
+    also = None
+    if args.verify_with is not None:
+        from ualpr.devices import resolve_device
+
+        also = Localizer.from_runs(args.verify_with, [], device=str(resolve_device(args.device)))
+        also.seed = args.seed
+    verifier = Verifier(load_verify_options(args.verify), radius_m=args.radius_m)
+    return Verifying(verifier, k=args.verify_k, also=also, gravity=args.gravity == "poses")
+
+
 def run_loop_closure(args: argparse.Namespace) -> int:
     from ualpr.fileio import check_output_dir
     from ualpr.localize.session import loop_closure, summary_lines, write_session
 
     check_output_dir(args.out)
+    if args.pose_graph is not None:
+        check_output_dir(args.pose_graph.parent, "--pose-graph")
+    verifying = _verifying(args)
     loc = _localizer(args)
+    loc.place_radius_m = args.radius_m  # "another place" is beyond the revisit radius
     rec = _recording(args)
     result = loop_closure(loc, rec, exclude_s=args.exclude_seconds, k=args.k,
-                          progress=not args.quiet and sys.stderr.isatty())
+                          progress=not args.quiet and sys.stderr.isatty(), verifying=verifying)
     summary = write_session(args.out, result, loc, radius_m=args.radius_m,
                             arguments={"command": "loop-closure", **_arguments(args)})
     print("\n".join(summary_lines(summary, args.out)))
+    if args.pose_graph is not None:
+        from ualpr.localize.posegraph import write_pose_graph
+
+        edges = write_pose_graph(args.pose_graph, result)
+        print(f"  -> {args.pose_graph} ({edges} accepted closures as g2o edges)")
     return 0
 
 

@@ -51,11 +51,20 @@ def evaluate(
     error_probability: bool = False,
 ) -> Evaluation:
     """The set's protocol on embeddings of `paths`, ranked and scored by `matcher` (None: mean
-    cosine); `exact_database`: the matcher's uncertainty reads more than its top-1;
+    cosine); `exact_database`: match each query against exactly its own database;
     `error_probability`: the uncertainty is P(top-1 wrong), so its calibration is measured too
     (`ece`: expected calibration error of 1 - U, 15 equal-mass bins, in %; `ece_calibrated_lo`
     / `_hi`: the 95% band a calibrated model with the same predictions would score)."""
     table = protocol.run(s, embeddings, paths, matcher, exact_database=exact_database)
+    return evaluation_of(s, table, protocol, bootstrap, error_probability=error_probability)
+
+
+def evaluation_of(s: EvaluationSet, table: QueryTable,
+                  protocol: ProtocolOptions = ProtocolOptions(),
+                  bootstrap: BootstrapOptions = BootstrapOptions(), *,
+                  error_probability: bool = False) -> Evaluation:
+    """The metrics and intervals of a per-query table, however its answers were found (the
+    protocol's matcher, or a loop closure's verified ranking)."""
     summary = {"place_radius_m": protocol.place_radius(s), **summarize(table),
                **summary_intervals(table, bootstrap)}
     if error_probability:

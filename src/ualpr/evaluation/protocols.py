@@ -338,7 +338,19 @@ def evaluate_insession(
         unc_sim[group] = _numpy(found.similarity_uncertainty)
     # keep exactly k_max entries per query
     top[np.arange(width)[None, :] >= k_max[:, None]] = -1
+    return _insession_table(s, order, sizes, queries, top, unc, unc_sim,
+                            descriptor_l1(emb)[queries], revisit_m)
 
+
+def _insession_table(s: InSessionSet, order: np.ndarray, sizes: np.ndarray,
+                     queries: np.ndarray, top: np.ndarray, unc: np.ndarray,
+                     unc_sim: np.ndarray, l1: np.ndarray, revisit_m: float) -> QueryTable:
+    """The in-session rows of the `queries` (positions in the time-sorted scans `order`) given
+    their answers: `top` (nq, K) time-sorted scan positions (-1: none), the native and the
+    similarity-based uncertainty, and the query descriptors' L1 norms."""
+    times, xy = s.timestamps[order], s.positions[order]
+    scan_paths = np.array(s.paths(), dtype=str)[order]
+    nq = len(queries)
     q_xy = xy[queries]
     delta = xy[top.clip(min=0)] - q_xy[:, None, :]
     dist = np.where(top >= 0, np.hypot(delta[..., 0], delta[..., 1]), np.inf)
@@ -349,14 +361,54 @@ def evaluate_insession(
     cols = {
         "db_run": [np.zeros(nq, np.int64)], "query_run": [np.full(nq, -1)],
         "query_index": [order[queries]], "query_path": [scan_paths[queries]],
-        "num_database": [c], "top1_index": [order[top1]], "top1_path": [scan_paths[top1]],
+        "num_database": [sizes[queries]], "top1_index": [order[top1]],
+        "top1_path": [scan_paths[top1]],
         "top1_distance_m": [dist[:, 0]], "correct": [correct], "has_true_match": [revisit],
         "first_correct_rank": [_first_true(hit)], "uncertainty": [unc],
         "uncertainty_similarity": [unc_sim], "query_time_s": [times[queries]],
-        "query_descriptor_l1": [descriptor_l1(emb)[queries]],
+        "query_descriptor_l1": [l1],
         "heading_change_deg": [heading_changes(xy, s.yaws[order], sizes, revisit_m)[queries]],
     }
     return _table(s.name, "insession", cols)
+
+
+def insession_answers_table(
+    s: InSessionSet, top: np.ndarray, uncertainty: np.ndarray,
+    uncertainty_similarity: np.ndarray, *, exclude_s: float = 90.0,
+    revisit_m: float | None = None, boundary: Boundary = "paper",
+    descriptor_l1: np.ndarray | None = None,
+) -> QueryTable:
+    """The in-session table of answers found elsewhere (a loop closure that verified its
+    candidates geometrically): per scan of `s`, in its own order, its ranked answers `top`
+    (N, K) as indices into `s.scans` (-1: none) and its two uncertainties. The rows, metrics
+    and intervals are then the protocol's own; an answer that is not in the scan's database
+    (too recent) is an error, not a silent leak."""
+    if revisit_m is None:
+        revisit_m = s.place_radius_m or PAPER_REVISIT_M
+    times = s.timestamps
+    if not np.isfinite(times).all():
+        raise UalprError(f"set {s.name!r}: every scan needs a timestamp for in-session evaluation")
+    n = len(s.scans)
+    top = np.asarray(top, np.int64).reshape(n, -1)
+    order = np.argsort(times, kind="stable")
+    position = np.empty(n, np.int64)
+    position[order] = np.arange(n)
+    sizes = insession_database_sizes(times[order], exclude_s, boundary)
+    queries = np.flatnonzero(sizes > 0)
+    if len(queries) == 0:
+        return QueryTable.empty()
+    ranked = np.where(top >= 0, position[top.clip(min=0)], -1)[order][queries]
+    if (ranked[:, 0] < 0).any():
+        raise UalprError(f"set {s.name!r}: a query with a database has no answer")
+    if (ranked >= sizes[queries, None]).any():
+        raise UalprError(f"set {s.name!r}: an answer lies inside its query's exclusion "
+                         f"window of {exclude_s:g} s")
+    l1 = (np.full(len(queries), np.nan) if descriptor_l1 is None
+          else np.asarray(descriptor_l1, np.float64)[order][queries])
+    return _insession_table(s, order, sizes, queries, ranked,
+                            np.asarray(uncertainty, np.float64)[order][queries],
+                            np.asarray(uncertainty_similarity, np.float64)[order][queries],
+                            l1, revisit_m)
 
 
 # --------------------------------------------------------------------------- summaries

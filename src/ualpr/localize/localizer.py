@@ -37,7 +37,8 @@ from ualpr.errors import UalprError
 from ualpr.fileio import read_json
 from ualpr.methods.base import Method
 
-Score = Literal["native", "similarity"]
+# which uncertainty a threshold applies to: the method's own, -cosine, or a verified closure's
+Score = Literal["native", "similarity", "verified"]
 CANDIDATES = 64  # entries the index hands to the method's exact scoring, at least
 FAISS_ABOVE = 50_000  # entries from which the index is faiss IVF (when faiss is installed)
 
@@ -52,6 +53,7 @@ class Candidate:
     easting: float
     similarity: float  # (mean member) cosine similarity
     uncertainty_similarity: float  # minus the similarity: a per-candidate uncertainty
+    yaw: float | None = None  # T_query_from_candidate's turn the method suggests (Scan Context)
 
 
 @dataclass(frozen=True)
@@ -316,8 +318,9 @@ class Localizer:
         elif isinstance(threshold, Calibration):
             self.calibration = threshold.to_dict()
             threshold = threshold.threshold
-        if score not in ("native", "similarity"):
-            raise UalprError(f"unknown score {score!r}: use 'native' or 'similarity'")
+        if score not in ("native", "similarity", "verified"):
+            raise UalprError(f"unknown score {score!r}: use 'native', 'similarity' or "
+                             "'verified'")
         if threshold is not None and not (isinstance(threshold, (int, float))
                                           and math.isfinite(threshold)):
             raise UalprError(f"the threshold must be a finite number or None, got {threshold!r}")
@@ -399,21 +402,25 @@ class Localizer:
         return self._result(found, 0, rows)
 
     def _result(self, found: Any, i: int, back: np.ndarray) -> Localization:
-        unc = found.uncertainty if self.score == "native" else found.similarity_uncertainty
+        """The localisation of query i; a threshold of verified closures accepts none of the
+        method's own answers (the verified decision is `ualpr.localize.verified.decide`)."""
+        unc = found.similarity_uncertainty if self.score == "similarity" else found.uncertainty
         u = float(unc[i])
+        verified = self.score == "verified"
         xy = self._xy.view()
         candidates = []
-        for j, s in zip(found.indices[i].tolist(), found.scores[i].tolist()):
+        yaws = [None] * found.indices.shape[1] if found.yaw is None else found.yaw[i].tolist()
+        for j, s, yaw in zip(found.indices[i].tolist(), found.scores[i].tolist(), yaws):
             e = int(back[j])
             candidates.append(Candidate(e, self.names[e], float(xy[e, 0]), float(xy[e, 1]),
-                                        float(s), -float(s)))
+                                        float(s), -float(s), yaw))
         best = candidates[0]
         return Localization(
             index=best.index, path=best.name, northing=best.northing, easting=best.easting,
             uncertainty=u, similarity=-float(found.similarity_uncertainty[i]),
-            accepted=self.threshold is not None and u <= self.threshold,
+            accepted=self.threshold is not None and not verified and u <= self.threshold,
             threshold=self.threshold,
-            p_correct=self._p_correct(u),
+            p_correct=None if verified else self._p_correct(u),
             candidates=tuple(candidates),
         )
 

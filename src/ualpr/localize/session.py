@@ -5,12 +5,16 @@
   `ualpr.data.sets.insession_database_sizes`), then joins the map (`Localizer.add`).
 - `localize_recording`: a new recording against a map of an earlier one (`ualpr map build`).
 
+Loop closure can verify every scan's candidates geometrically (`Verifying`,
+`ualpr.localize.verified`): the decision is then the verified top-1, with its relative pose.
+
 `write_session` writes `closures.csv` (one row per scan: its top-K candidates, uncertainty,
-decision and P(correct)), `route.png` and `summary.json`. When the recording has poses, the
-metrics come from the benchmark's own protocol code on the same descriptors (in-session for
-loop closure, cross-run for a map: `ualpr.evaluation.pipeline.evaluate`), written to
-`evaluation/` exactly as `ualpr evaluate` writes them, plus the precision and recall of the
-accepted closures at the radius.
+decision and P(correct); verified: the relative pose and the evidence appended), `route.png`
+and `summary.json`. When the recording has poses, the metrics come from the benchmark's own
+protocol code (in-session for loop closure, cross-run for a map:
+`ualpr.evaluation.pipeline`), on the same descriptors or, verified, on the verified answers,
+written to `evaluation/` exactly as `ualpr evaluate` writes them, plus the precision and
+recall of the accepted closures at the radius and, verified, the closures' pose errors.
 """
 
 from __future__ import annotations
@@ -32,10 +36,12 @@ from ualpr.embeddings import Embeddings
 from ualpr.errors import UalprError
 from ualpr.fileio import write_text_atomic
 from ualpr.localize.localizer import Localization, Localizer
+from ualpr.localize.verified import VerifiedHit, Verifying, decide, propose
 
 CLOSURES_CSV = "closures.csv"
 SUMMARY_JSON = "summary.json"
 ROUTE_PNG = "route.png"
+RELIABILITY_PNG = "reliability.png"
 
 
 def yaw_of(pose: np.ndarray) -> float:
@@ -56,6 +62,9 @@ class SessionResult:
     k: int
     exclude_s: float | None = None
     seconds: dict[str, float] = field(default_factory=dict)
+    verified: list[VerifiedHit | None] | None = None  # per scan, where the session verified
+    used_gravity: bool = False  # the poses' roll and pitch levelled the scans
+    used_heading: bool = False  # the poses' heading turned the scans (a map-aligned network)
 
 
 def _scan_name(recording: Recording, i: int) -> str:
@@ -79,13 +88,19 @@ class _Timer:
         return now
 
 
-def _embed(loc: Localizer, recording: Recording, i: int, timer: _Timer) -> Embeddings:
+def _read(recording: Recording, i: int, timer: _Timer) -> np.ndarray:
+    t = time.perf_counter()
+    scan = recording.load(recording.paths[i])
+    timer.add("read", t)
+    return scan
+
+
+def _embed_scan(loc: Localizer, scan: np.ndarray, yaw: float | None, where: str,
+                timer: _Timer) -> Embeddings:
     from ualpr.devices import synchronize
 
     t = time.perf_counter()
-    scan = recording.load(recording.paths[i])
-    t = timer.add("read", t)
-    cloud = loc.prepare(scan, yaw=yaw_of(recording.poses[i]), where=str(recording.paths[i]))
+    cloud = loc.prepare(scan, yaw=yaw, where=where)
     t = timer.add("preprocess", t)
     with torch.inference_mode():
         emb = loc.method.embed(torch.from_numpy(cloud)[None])
@@ -94,31 +109,113 @@ def _embed(loc: Localizer, recording: Recording, i: int, timer: _Timer) -> Embed
     return emb
 
 
+def _embed(loc: Localizer, recording: Recording, i: int, timer: _Timer) -> Embeddings:
+    scan = _read(recording, i, timer)
+    return _embed_scan(loc, scan, yaw_of(recording.poses[i]), str(recording.paths[i]), timer)
+
+
+def _heading_free(loc: Localizer) -> None:
+    """Verified closures use no heading from the poses: a network that needs one is refused."""
+    if loc.recipe is not None and loc.recipe.frame == "map-aligned":
+        raise UalprError(f"method {loc.method.name!r} was trained on map-aligned submaps and "
+                         "needs each scan's heading from the poses, which verified loop "
+                         "closure never reads: train a sensor-frame network "
+                         "(configs/train/minkloc3d_sensor.yaml) or verify Scan Context")
+
+
 def loop_closure(loc: Localizer, recording: Recording, *, exclude_s: float = 30.0, k: int = 5,
-                 progress: bool = True) -> SessionResult:
-    """Online loop closure over `recording` with a map that starts empty and grows."""
+                 progress: bool = True, verifying: Verifying | None = None) -> SessionResult:
+    """Online loop closure over `recording` with a map that starts empty and grows;
+    `verifying`: every scan's candidates are verified geometrically and the verified top-1 is
+    the decision."""
     if len(loc):
         raise UalprError("loop closure starts from an empty map (the recording is the map)")
     if not (math.isfinite(exclude_s) and exclude_s >= 0):
         raise UalprError(f"--exclude-seconds must be a finite number >= 0, got {exclude_s!r}")
+    locs = [loc]
+    if verifying is not None:
+        _heading_free(loc)
+        if verifying.also is not None:
+            _heading_free(verifying.also)
+            locs.append(verifying.also)
+        if loc.threshold is not None and loc.score != "verified":
+            raise UalprError("the threshold was calibrated on the method's own uncertainty, "
+                             "not on verified closures: calibrate on a verified run's "
+                             "evaluation/queries.csv")
+    elif loc.score == "verified":
+        raise UalprError("the threshold was calibrated on verified closures: run loop "
+                         "closure with --verify")
     sizes = insession_database_sizes(recording.timestamps, exclude_s)
     timer, hits, embs = _Timer(), [], []
+    if verifying is not None:
+        timer.seconds["verify"] = 0.0
+    verified: list[VerifiedHit | None] = []
+    geometries: list = []
     positions = recording.positions()
+    want = k if verifying is None else max(k, verifying.k)
     with _progress(len(recording), "loop closure", progress) as bar:
         for i in range(len(recording)):
-            emb = _embed(loc, recording, i, timer)
-            t = time.perf_counter()
+            scan = _read(recording, i, timer)
+            where = str(recording.paths[i])
+            yaw = yaw_of(recording.poses[i]) if verifying is None else None
             before = float(recording.timestamps[i] - exclude_s)
-            hit = loc.query(emb, k=k, before_s=before)[0]  # eligible: exactly sizes[i]
-            timer.add("search", t)
-            loc.add(None, position=positions[i], time_s=float(recording.timestamps[i]),
-                    yaw=yaw_of(recording.poses[i]), pose=recording.poses[i],
-                    name=_scan_name(recording, i), embedding=emb)
-            hits.append(hit)
+            found, emb = [], None
+            for source in locs:
+                e = _embed_scan(source, scan, yaw, where, timer)
+                t = time.perf_counter()
+                found.append(source.query(e, k=want, before_s=before)[0])  # exactly sizes[i]
+                timer.add("search", t)
+                emb = emb if emb is not None else e
+                source.add(None, position=positions[i], time_s=float(recording.timestamps[i]),
+                           yaw=yaw_of(recording.poses[i]), pose=recording.poses[i],
+                           name=_scan_name(recording, i), embedding=e)
+            hit = found[0]
+            if verifying is not None:
+                hit, check = _verify(verifying, loc, recording, i, scan, found, geometries,
+                                     int(sizes[i]), timer)
+                verified.append(check)
+            hits.append(_keep(hit, k))
             embs.append(emb)
             bar.update(1)
-    return SessionResult("loop-closure", recording, list(loc.names), hits, sizes,
-                         _stack(embs), k, exclude_s, timer.seconds)
+    result = SessionResult("loop-closure", recording, list(loc.names), hits, sizes,
+                           _stack(embs), k, exclude_s, timer.seconds,
+                           used_heading=verifying is None and loc.recipe is not None
+                           and loc.recipe.frame == "map-aligned")
+    if verifying is not None:
+        result.verified = verified
+        result.used_gravity = verifying.gravity and verifying.verifier.options.level
+    return result
+
+
+def _keep(hit: Localization, k: int) -> Localization:
+    """The localisation with its first `k` candidates (the verified session asks for more)."""
+    from dataclasses import replace
+
+    return hit if len(hit.candidates) <= k else replace(hit, candidates=hit.candidates[:k])
+
+
+def _verify(verifying: Verifying, loc: Localizer, recording: Recording, i: int,
+            scan: np.ndarray, found: list[Localization], geometries: list, eligible: int,
+            timer: _Timer) -> tuple[Localization, VerifiedHit | None]:
+    """Scan i's geometry (kept for its later turns as a candidate), and, when it has
+    candidates, their verification and the verified localisation."""
+    t = time.perf_counter()
+    v = verifying.verifier
+    gravity = recording.poses[i][:3, :3] if verifying.gravity else None
+    geometry = v.geometry(scan, gravity)
+    geometries.append(geometry)
+    hit = found[0]
+    check = None
+    if hit.found:
+        o = v.options
+        proposal = propose(found, verifying.k, eligible, o.neighbours_of_top, o.neighbour_span)
+        results = v.verify(geometry, [geometries[j] for j in proposal.entries], proposal.yaws)
+        decision, best = decide(loc, hit, proposal, results)
+        check = VerifiedHit(proposal.entries, results, best, hit, time.perf_counter() - t)
+        hit = decision
+    geometry.forget_query_role()
+    timer.add("verify", t)
+    return hit, check
 
 
 def add_recording(loc: Localizer, recording: Recording, *, progress: bool = True) -> None:
@@ -159,25 +256,53 @@ def _stack(embs: list[Embeddings]) -> Embeddings:
 
 
 # --------------------------------------------------------------------------- outputs
+POSE_COLUMNS = tuple(f"t{r}{c}" for r in range(4) for c in range(4))
+EVIDENCE_COLUMNS = ("score", "overlap_query", "overlap_candidate", "inliers", "rmse_m",
+                    "translation_m", "yaw_deg", "bev_peak", "bev_sharpness")
+
+
 def write_closures_csv(path: Path, result: SessionResult, loc: Localizer) -> None:
+    """One row per scan; a verified session appends the method's own answer (`method_match`,
+    `method_uncertainty`), the verified top-1's evidence and T_query_from_match row-major
+    (`t00`..`t33`: pose_match = pose_query @ T)."""
     k = result.k
     head = ["scan", "time_s", *[f"match_{j + 1}" for j in range(k)],
             *[f"similarity_{j + 1}" for j in range(k)], "uncertainty", "accepted", "p_correct"]
+    if result.verified is not None:
+        head += ["method_match", "method_uncertainty", *EVIDENCE_COLUMNS, *POSE_COLUMNS]
     tmp = path.with_name(f".tmp-{path.name}")
     with open(tmp, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(head)
         for i, hit in enumerate(result.hits):
             names = [c.name for c in hit.candidates] + [""] * (k - len(hit.candidates))
-            sims = [f"{c.similarity:.6f}" for c in hit.candidates] + \
+            sims = [_number(c.similarity, ".6f") for c in hit.candidates] + \
                 [""] * (k - len(hit.candidates))
-            w.writerow([result.names[i] if result.mode == "loop-closure" else
-                        _scan_name(result.recording, i),
-                        f"{result.recording.timestamps[i]:.6f}", *names, *sims,
-                        "" if not hit.found else f"{hit.uncertainty:.6g}",
-                        int(hit.accepted), "" if hit.p_correct is None else
-                        f"{hit.p_correct:.4f}"])
+            row = [result.names[i] if result.mode == "loop-closure" else
+                   _scan_name(result.recording, i),
+                   f"{result.recording.timestamps[i]:.6f}", *names, *sims,
+                   "" if not hit.found else f"{hit.uncertainty:.6g}",
+                   int(hit.accepted), "" if hit.p_correct is None else f"{hit.p_correct:.4f}"]
+            if result.verified is not None:
+                row += _verified_columns(result.verified[i])
+            w.writerow(row)
     tmp.replace(path)
+
+
+def _number(value: float, spec: str) -> str:
+    return "" if value is None or not math.isfinite(value) else format(value, spec)
+
+
+def _verified_columns(check: VerifiedHit | None) -> list[str]:
+    if check is None:
+        return [""] * (2 + len(EVIDENCE_COLUMNS) + len(POSE_COLUMNS))
+    proposed = check.proposed
+    v = check.verification
+    evidence = [] if v is None else [v.score, *(v.evidence[c] for c in EVIDENCE_COLUMNS[1:])]
+    return [proposed.path, _number(proposed.uncertainty, ".6g"),
+            *(_number(x, ".6g") for x in evidence or [math.nan] * len(EVIDENCE_COLUMNS)),
+            *(_number(x, ".9g") for x in (v.transform.reshape(-1) if v is not None
+                                          else [math.nan] * 16))]
 
 
 def closure_quality(result: SessionResult, loc: Localizer, radius_m: float) -> dict[str, Any]:
@@ -221,6 +346,8 @@ def protocol_evaluation(result: SessionResult, loc: Localizer, radius_m: float) 
         s = InSessionSet(rec.name, rec.root, scans)
         protocol = ProtocolOptions(exclude_seconds=float(result.exclude_s or 0.0),
                                    revisit_m=radius_m)
+        if result.verified is not None:
+            return _verified_evaluation(result, s, protocol)
         return evaluate(s, result.queries, result.names, loc.method.match, protocol,
                         exact_database=not loc.method.block_safe)
     map_xy = loc.positions
@@ -235,6 +362,75 @@ def protocol_evaluation(result: SessionResult, loc: Localizer, radius_m: float) 
                       torch.cat([db.variance, result.queries.variance], dim=1))
     paths = [e.path for e in database] + [e.path for e in queries]
     return evaluate(s, both, paths, loc.method.match, ProtocolOptions(positive_m=radius_m))
+
+
+def _verified_evaluation(result: SessionResult, s: InSessionSet, protocol: Any) -> Any:
+    """The protocol's table, metrics and intervals of the verified answers: U is the verified
+    one; `uncertainty_similarity` is the method's own, unverified, of its own top-1 (how well
+    the retrieval alone would have told the verified closures apart)."""
+    from ualpr.evaluation.pipeline import evaluation_of
+    from ualpr.evaluation.protocols import descriptor_l1, insession_answers_table
+
+    n = len(result.hits)
+    width = max([len(h.candidates) for h in result.hits] + [1])
+    top = np.full((n, width), -1, np.int64)
+    unc, unc_sim = np.full(n, np.nan), np.full(n, np.nan)
+    for i, (hit, check) in enumerate(zip(result.hits, result.verified or [], strict=True)):
+        if not hit.found:
+            continue
+        top[i, : len(hit.candidates)] = [c.index for c in hit.candidates]
+        unc[i] = hit.uncertainty
+        unc_sim[i] = -check.proposed.similarity if check is not None else hit.uncertainty
+    table = insession_answers_table(s, top, unc, unc_sim, exclude_s=protocol.exclude_seconds,
+                                    revisit_m=protocol.revisit_m,
+                                    descriptor_l1=descriptor_l1(result.queries))
+    return evaluation_of(s, table, protocol)
+
+
+def closure_metrics(table: Any) -> dict[str, Any]:
+    """Loop-closure detection from the protocol's table: recall at 100% precision (and at
+    99 and 95), the best F1 and the area under the closure precision-recall curve, in %."""
+    from ualpr.evaluation.metrics import closure_ap, max_f1, recall_at_precision
+
+    if not len(table):
+        return {}
+    args = (table.correct, table.has_true_match, table.uncertainty)
+    return {"recall@100%precision": recall_at_precision(*args),
+            "recall@99%precision": recall_at_precision(*args, target=99.0),
+            "recall@95%precision": recall_at_precision(*args, target=95.0),
+            "max_f1": max_f1(*args), "closure_ap": closure_ap(*args)}
+
+
+def pose_errors(result: SessionResult, loc: Localizer, radius_m: float) -> dict[str, Any]:
+    """Translation (m) and rotation (degrees) errors of the verified relative poses against the
+    poses: of the accepted closures, and of every verified top-1 within the radius."""
+    from ualpr.localize.verified import relative_pose_error
+
+    poses = result.recording.poses
+    map_poses = loc.poses
+    xy, map_xy = result.recording.positions(), loc.positions
+    groups: dict[str, list[tuple[float, float]]] = {"accepted": [], "right_top1": []}
+    for i, (hit, check) in enumerate(zip(result.hits, result.verified or [], strict=True)):
+        if check is None or check.verification is None or not hit.found:
+            continue
+        truth = np.linalg.inv(poses[i]) @ map_poses[hit.index]
+        error = relative_pose_error(check.verification.transform, truth)
+        if float(np.hypot(*(map_xy[hit.index] - xy[i]))) <= radius_m:
+            groups["right_top1"].append(error)
+        if hit.accepted:
+            groups["accepted"].append(error)
+
+    def describe(errors: list[tuple[float, float]]) -> dict[str, Any]:
+        if not errors:
+            return {"count": 0}
+        t, r = np.array(errors).T
+        return {"count": len(errors),
+                "translation_m": {"median": float(np.median(t)),
+                                  "p95": float(np.percentile(t, 95)), "max": float(t.max())},
+                "rotation_deg": {"median": float(np.median(r)),
+                                 "p95": float(np.percentile(r, 95)), "max": float(r.max())}}
+
+    return {name: describe(errors) for name, errors in groups.items()}
 
 
 def write_session(out: str | Path, result: SessionResult, loc: Localizer, *, radius_m: float,
@@ -262,12 +458,38 @@ def write_session(out: str | Path, result: SessionResult, loc: Localizer, *, rad
         "metrics": {key: json_value(metrics.get(key)) for key in
                     ("num_queries", "num_no_match", "recall@1", "recall@1_ci", "auroc",
                      "auroc_ci", "auer", "auer_ci")},
+        "detection": {key: json_value(v)
+                      for key, v in closure_metrics(evaluation.table).items()},
+        "poses_used": {"scoring": True, "heading": result.used_heading,
+                       "gravity": result.used_gravity},
         "ms_per_scan": {part: 1000.0 * s / n for part, s in result.seconds.items()},
         "recipe": None if loc.recipe is None else loc.recipe.to_dict(),
         "arguments": {k: json_value(v) for k, v in arguments.items()},
     }
+    if result.verified is not None:
+        summary["verified"] = {"pose_errors": pose_errors(result, loc, radius_m),
+                               "candidates_per_scan": float(np.mean(
+                                   [len(c.entries) for c in result.verified if c] or [0]))}
+    if loc.p_correct is not None and len(evaluation.table):
+        summary["calibration"] = _reliability(out / RELIABILITY_PNG, evaluation, loc)
     write_text_atomic(out / SUMMARY_JSON, json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _reliability(path: Path, evaluation: Any, loc: Localizer) -> dict[str, Any]:
+    """How well this session's P(correct) (the calibration's curve) matched its closures: the
+    ECE, the band a calibrated model would score, and the reliability diagram."""
+    from ualpr.evaluation.metrics import calibrated_ece_band, expected_calibration_error
+    from ualpr.evaluation.reliability import reliability_diagrams
+
+    table = evaluation.table
+    p = np.clip(loc.p_correct(table.uncertainty), 0.0, 1.0)
+    lo, hi = calibrated_ece_band(p)
+    reliability_diagrams({evaluation.set.name: {loc.method.name: (table.correct, p)}}, path,
+                         title="Reliability of the closures' P(correct)")
+    ece = expected_calibration_error(table.correct, p)
+    return {"ece": ece, "ece_calibrated_lo": lo, "ece_calibrated_hi": hi,
+            "calibrated": bool(ece <= hi), "figure": path.name}
 
 
 def summary_lines(summary: dict[str, Any], out: Path) -> list[str]:
@@ -282,14 +504,26 @@ def summary_lines(summary: dict[str, Any], out: Path) -> list[str]:
     cal = ("not calibrated: nothing accepted (pass --threshold from `ualpr calibrate`)"
            if not summary["calibrated"] else f"accept U <= {summary['threshold']:.6g}")
     ms = summary["ms_per_scan"]
-    return [
-        f"{summary['mode']} on {summary['recording']} ({summary['scans']} scans, "
+    d = summary.get("detection", {})
+    verified = " (verified)" if "verified" in summary else ""
+    lines = [
+        f"{summary['mode']}{verified} on {summary['recording']} ({summary['scans']} scans, "
         f"{summary['method']}, map {summary['map_entries']} entries): {cal}",
         f"  accepted {q['accepted']} closures, {q['accepted_correct']} within "
         f"{q['radius_m']:g} m: precision {pct(q['precision'])}, recall {pct(q['recall'])} "
         f"({q['scans_with_true_match']} scans had a true match)",
         f"  protocol: R@1 {num(m['recall@1'])}, AuROC {num(m['auroc'])}, AuER {num(m['auer'])} "
         f"over {m['num_queries']} queries",
-        "  ms per scan: " + ", ".join(f"{k} {v:.1f}" for k, v in ms.items()),
-        f"  -> {out / CLOSURES_CSV}, {out / ROUTE_PNG}, {out / SUMMARY_JSON}",
     ]
+    if d:
+        lines.append(f"  detection: recall at 100% precision {num(d.get('recall@100%precision'))}"
+                     f"%, max F1 {num(d.get('max_f1'))}%, AP {num(d.get('closure_ap'))}%")
+    errors = summary.get("verified", {}).get("pose_errors", {}).get("accepted", {})
+    if errors.get("count"):
+        t, r = errors["translation_m"], errors["rotation_deg"]
+        lines.append(f"  accepted closures' pose error: median {t['median']:.2f} m / "
+                     f"{r['median']:.2f} deg, 95th percentile {t['p95']:.2f} m / "
+                     f"{r['p95']:.2f} deg")
+    lines += ["  ms per scan: " + ", ".join(f"{k} {v:.1f}" for k, v in ms.items()),
+              f"  -> {out / CLOSURES_CSV}, {out / ROUTE_PNG}, {out / SUMMARY_JSON}"]
+    return lines

@@ -103,6 +103,14 @@ def scan_context_distance(query: torch.Tensor, database: torch.Tensor) -> torch.
     the minimum over the S column shifts of 1 - sum(cos of columns both occupied) / (columns
     occupied in either): a column occupied in only one image counts as a mismatch. 1 where
     both images are empty."""
+    return scan_context_distance_and_shift(query, database)[0]
+
+
+def scan_context_distance_and_shift(query: torch.Tensor, database: torch.Tensor,
+                                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """`scan_context_distance` and the column shift t (Nq, C) that attains it: query column j
+    meets candidate column j + t, so the candidate sees the query's view turned by t sectors
+    and T_query_from_candidate turns by -t sectors."""
     s = query.shape[-1]
 
     def unit_columns(x: torch.Tensor) -> torch.Tensor:
@@ -120,7 +128,8 @@ def scan_context_distance(query: torch.Tensor, database: torch.Tensor) -> torch.
                            n=s, dim=-1)
     either = oq.sum(-1, keepdim=True) + od.sum(-1, keepdim=True) - both.round()
     dist = torch.where(either > 0, 1.0 - cos / either.clamp(min=1), torch.ones_like(cos))
-    return dist.min(dim=-1).values.clamp(0.0, 2.0)
+    best = dist.min(dim=-1)
+    return best.values.clamp(0.0, 2.0), best.indices
 
 
 class ScanContext(Method):
@@ -183,7 +192,7 @@ class ScanContext(Method):
         d = database.mean[0].float().view(-1, o.rings, o.sectors)
         nd = len(d)
         take = nd if o.candidates == 0 else min(max(o.candidates, k), nd)
-        indices, dists = [], []
+        indices, dists, shifts = [], [], []
         for begin in range(0, len(q), 256):
             qb = q[begin:begin + 256]
             if take < nd:
@@ -191,14 +200,16 @@ class ScanContext(Method):
                 cand = _stable_smallest(key_dist, take)
             else:
                 cand = torch.arange(nd).expand(len(qb), nd)
-            dist = scan_context_distance(qb, d[cand])
+            dist, shift = scan_context_distance_and_shift(qb, d[cand])
             order = _stable_smallest(dist, min(k, take))
             indices.append(cand.gather(1, order))
             dists.append(dist.gather(1, order))
+            shifts.append(shift.gather(1, order))
         idx = torch.cat(indices)
         dist = torch.cat(dists).float()
+        yaw = -torch.cat(shifts).double() * (2 * math.pi / o.sectors)
         return Matches(indices=idx, scores=-dist, uncertainty=dist[:, 0].clone(),
-                       similarity_uncertainty=dist[:, 0].clone())
+                       similarity_uncertainty=dist[:, 0].clone(), yaw=yaw)
 
     @classmethod
     def from_runs(cls, runs: Sequence[Path], options: Mapping[str, Any] | None = None,

@@ -88,41 +88,6 @@ def precision_recall_curves(
     return _save(fig, path)
 
 
-def reliability_diagrams(
-    data: Mapping[str, Mapping[str, tuple[np.ndarray, np.ndarray]]], path: Path,
-    title: str = "Reliability of P(correct)", bins: int = 15,
-) -> Path:
-    """`data[panel][method]` = (correct, predicted P(correct)): per panel (a test set, a
-    recording) the observed share correct against the mean prediction in equal-mass bins, the
-    diagonal of perfect calibration, and each method's ECE with the band a calibrated model
-    with the same predictions scores (`metrics.calibrated_ece_band`) in its legend entry."""
-    from ualpr.evaluation.metrics import (
-        calibrated_ece_band,
-        expected_calibration_error,
-        reliability_bins,
-    )
-
-    fig, axes = _grid(len(data), width=3.6, height=3.4)
-    for ax, (panel, by_method) in zip(axes, data.items()):
-        ax.plot([0, 100], [0, 100], color=plotstyle.REFERENCE, linewidth=0.8, linestyle=":",
-                label="perfectly calibrated", zorder=1)
-        for rank, (method, (correct, p)) in enumerate(by_method.items()):
-            mean_p, share, _ = reliability_bins(correct, p, bins)
-            if not len(mean_p):
-                continue
-            ece = expected_calibration_error(correct, p, bins)
-            _, hi = calibrated_ece_band(p, bins)
-            ax.plot(100 * mean_p, 100 * share, label=f"{method}: ECE {ece:.1f} "
-                    f"(calibrated ≤ {hi:.1f})", **plotstyle.method_style(method).line(rank))
-        ax.set(title=panel, xlabel="predicted P(correct) (%)", ylabel="observed correct (%)",
-               xlim=(0, 100), ylim=(0, 100.5))
-        ax.set_aspect("equal")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="upper left", frameon=False)  # ECEs differ per panel
-    fig.suptitle(title)
-    return _save(fig, path)
-
-
 def oracle_error(error_rate: float, rejection: np.ndarray) -> np.ndarray:
     """Error among kept when the errors are rejected first, the best any uncertainty can do;
     both fractions of 1. Rejecting r keeps (e - r) errors among (1 - r) until r = e, then none."""
