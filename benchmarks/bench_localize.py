@@ -22,6 +22,13 @@ map of places; real place descriptors cluster by place, which is what an inverte
 
     PYTHONPATH=src .venv/bin/python benchmarks/bench_localize.py [--entries 1000000] [--skip-search]
 
+Verified scan to decision (`verified_figures`): loop closure over a recording with Scan
+Context's candidates verified geometrically (`--verify`, the shipped configuration, verify-k
+10 plus the time neighbours of the first three): per scan that has candidates, the wall time
+from reading the raw scan to the verified decision, median and 90th percentile, and each part's
+share; goal <= 100 ms on 2 cores. The recording is the development pair's HKU_1 (a Livox Avia,
+`../shared/real/hku_pair`) where it is present, else a generated one.
+
 Prints the figures, then one JSON line (the last line) merging every part's figures.
 """
 
@@ -179,6 +186,47 @@ def decision_figures(map_entries: int = 10_000, scans: int = 12, rounds: int = 3
     }
 
 
+def verified_figures(recording: str | None = None) -> dict:
+    """Median and p90 ms per scan from a raw scan to its verified loop-closure decision."""
+    import tempfile
+    from pathlib import Path
+
+    from ualpr.data.raw import read_recording
+    from ualpr.localize import Localizer
+    from ualpr.localize.session import loop_closure
+    from ualpr.localize.verified import Verifying
+    from ualpr.verification import Verifier, load_verify_options
+
+    hku = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "hku_pair" / "HKU_1"
+    if recording is None and hku.is_dir():
+        recording, name = str(hku), "HKU_1 (Livox Avia, development pair)"
+    if recording is None:
+        from ualpr.data.synthetic.recordings import DriveConfig, write_recording
+
+        folder = Path(tempfile.mkdtemp()) / "rec"
+        write_recording(folder, "kitti", DriveConfig(route="out-and-back", length_m=600.0,
+                                                     spacing_m=2.0, sensor="os1-64"))
+        recording, name = str(folder), "generated out-and-back, os1-64"
+    else:
+        name = name if recording == str(hku) else recording
+    rec = read_recording("kitti", recording)
+    loc = Localizer.from_runs("scancontext", [], device="cpu")
+    verifying = Verifying(Verifier(load_verify_options("default")), k=10)
+    result = loop_closure(loc, rec, exclude_s=30.0, k=5, progress=False, verifying=verifying)
+    with_candidates = np.array([h.found for h in result.hits])
+    ms = 1000 * result.scan_seconds[with_candidates]
+    total = sum(result.seconds.values())
+    return {
+        "verified_recording": name, "verified_scans_timed": int(with_candidates.sum()),
+        "verified_scan_to_decision_ms": float(np.median(ms)),
+        "verified_scan_to_decision_p90_ms": float(np.percentile(ms, 90)),
+        "verified_candidates_per_scan": float(np.mean(
+            [len(c.entries) for c in result.verified if c])),
+        **{f"verified_share_{k}": v / total for k, v in result.seconds.items()},
+        "threads": torch.get_num_threads(),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--entries", type=int, default=1_000_000)
@@ -186,6 +234,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-search", action="store_true", help="skip the map-search part")
     parser.add_argument("--skip-decision", action="store_true",
                         help="skip the scan-to-decision part")
+    parser.add_argument("--skip-verified", action="store_true",
+                        help="skip the verified scan-to-decision part")
+    parser.add_argument("--recording", default=None,
+                        help="KITTI-layout recording of the verified part (default: HKU_1)")
     args = parser.parse_args(argv)
     figures: dict = {}
     if not args.skip_search:
@@ -206,6 +258,18 @@ def main(argv: list[str] | None = None) -> int:
               f"{decision['preprocess_ms']:.1f} + network {decision['network_ms']:.1f} + "
               f"search and decision {decision['search_ms']:.2f}")
         figures.update(decision)
+
+    if not args.skip_verified:
+        verified = verified_figures(args.recording)
+        print(f"verified scan to decision ({verified['verified_recording']}, Scan Context, "
+              f"{verified['verified_candidates_per_scan']:.1f} candidates verified per scan): "
+              f"{verified['verified_scan_to_decision_ms']:.1f} ms median, "
+              f"{verified['verified_scan_to_decision_p90_ms']:.1f} ms p90 over "
+              f"{verified['verified_scans_timed']} scans")
+        print("  time shares: " + ", ".join(
+            f"{k.removeprefix('verified_share_')} {100 * v:.0f}%" for k, v in verified.items()
+            if k.startswith("verified_share_")))
+        figures.update(verified)
 
     figures["peak_rss_mb"] = _peak_rss_mb()
     print(f"peak RSS {figures['peak_rss_mb']:.0f} MB")

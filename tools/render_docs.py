@@ -24,7 +24,7 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "docs" / "results" / "demo.json"
 FILES = [REPO / "README.md", REPO / "docs" / "methods.md", REPO / "docs" / "benchmark.md",
-         REPO / "docs" / "worlds.md"]
+         REPO / "docs" / "worlds.md", REPO / "docs" / "localization.md"]
 
 # How the README names methods (presentation only; results.json keys are the method names).
 DISPLAY = {
@@ -343,6 +343,63 @@ def learned_heldout(doc: dict) -> str:
             "interval excludes 0 on both other seeds and on the other training world).")
 
 
+# `benchmarks/compare_loop_closure.py --write`: loop closure with and without verification.
+LOOP_CLOSURE = REPO / "docs" / "results" / "loop_closure.json"
+DEVELOPMENT = ("HKU_1", "HKU_2")  # the recordings the verification was chosen on
+
+
+def verified_loop_closure(doc: dict) -> str:
+    """Per recording, each configuration's R@1, recall at 100% precision, max F1, AP, AuROC,
+    the pose errors of the closures accepted at 100% precision and ms per scan; then the
+    issue's goals on the development recordings, met or by how far."""
+    if not LOOP_CLOSURE.is_file():
+        return "No loop-closure results committed (docs/results/loop_closure.json)."
+    lc = json.loads(LOOP_CLOSURE.read_text(encoding="utf-8"))
+    lines = ["| recording | configuration | R@1 | recall @ 100% precision | max F1 | AP | "
+             "AuROC | pose error of accepted, median / p95 | ms per scan |",
+             "|---|---|---:|---:|---:|---:|---:|---|---:|"]
+    goals = []
+    for name, rows in lc["recordings"].items():
+        role = " (development)" if name in DEVELOPMENT else ""
+        for r in rows:
+            pose = "–"
+            if r.get("accepted"):
+                pose = (f"{r['translation_median_m']:.2f} / {r['translation_p95_m']:.2f} m, "
+                        f"{r['rotation_median_deg']:.2f} / {r['rotation_p95_deg']:.2f}°")
+            lines.append(f"| {name}{role} | {r['configuration']} | {_num(r['recall@1'])} | "
+                         f"{_num(r.get('recall@100%precision'))} | {_num(r.get('max_f1'))} | "
+                         f"{_num(r.get('closure_ap'))} | {_num(r['auroc'])} | {pose} | "
+                         f"{_num(r['ms_per_scan'])} |")
+        verified = [r for r in rows if "verified" in r["configuration"]]
+        plain = [r for r in rows if "verified" not in r["configuration"]]
+        if name in DEVELOPMENT and verified and plain:
+            best = max(verified, key=lambda r: r.get("recall@100%precision") or 0)
+            r100 = best.get("recall@100%precision") or 0.0
+            top = max(p["recall@1"] for p in plain)
+            checks = [f"recall at 100% precision {_num(r100)} "
+                      + ("(goal 50: met)" if r100 >= 50 else f"(goal 50: missed by "
+                                                            f"{_num(50 - r100)})"),
+                      f"R@1 {_num(best['recall@1'])} against the best unverified "
+                      f"{_num(top)} ({'met' if best['recall@1'] >= top else 'missed'})",
+                      f"AuROC {_num(best['auroc'])} "
+                      f"({'met' if best['auroc'] >= 90 else 'missed'}, goal 90)"]
+            if best.get("accepted"):
+                ok = (best["translation_median_m"] < 0.5 and best["rotation_median_deg"] < 2
+                      and best["translation_p95_m"] < 1.5 and best["rotation_p95_deg"] < 5)
+                checks.append("pose error median < 0.5 m / 2°, 95th percentile < 1.5 m / 5°: "
+                              + ("met" if ok else "missed"))
+            goals.append(f"{name} ({best['configuration']}): " + "; ".join(checks))
+    text = "\n".join(lines)
+    if goals:
+        text += "\n\nThe goals on the development recordings: " + ". ".join(goals) + "."
+    protocol = lc.get("protocol", {})
+    text += (f"\n\nIn-session, {protocol.get('exclude_s', 30):g} s exclusion, "
+             f"{protocol.get('revisit_m', 10):g} m revisit radius; the verification config "
+             f"`{lc.get('verify', 'default')}`; ms per scan: the median wall time from reading "
+             "a raw scan to its decision (`benchmarks/compare_loop_closure.py`, 2 CPU cores).")
+    return text
+
+
 REAL = {"generalist": REPO / "docs" / "results" / "hku.json",
         "demo": REPO / "docs" / "results" / "demo_hku.json"}
 REAL_SETS = ("HKU_1", "HKU_2", "HKU_cross")
@@ -458,7 +515,7 @@ def generalist_vs_demo(doc: dict) -> str:
 BLOCKS: dict[str, Callable[[dict], str]] = {
     "real-lidar": real_lidar, "generalist-vs-demo": generalist_vs_demo,
     "demo-learned": demo_learned, "learned-ablation": learned_ablation,
-    "learned-heldout": learned_heldout,
+    "learned-heldout": learned_heldout, "verified-loop-closure": verified_loop_closure,
     "demo-loops": demo_loops, "demo-one-pass": demo_one_pass, "demo-directions": demo_directions,
     "demo-table": demo_table, "demo-differences": demo_differences,
     "demo-verdict": demo_verdict, "demo-runtime": demo_runtime, "demo-time": demo_time,

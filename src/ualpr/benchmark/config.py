@@ -87,6 +87,15 @@ class ArchitecturesSection(_Strict):
     train_on: list[str] = Field(default_factory=list, description="default: the benchmark's")
 
 
+class DeploySection(_Strict):
+    """A network for loop closure on a robot, trained beside the benchmark's (not a row of its
+    tables): Standard on `train_on` with `network`, e.g. sensor-frame drives and a full turn per
+    sample, so that at run time it needs no heading (docs/localization.md)."""
+
+    network: str = Field(description="training config (configs/train/)")
+    train_on: str = Field(description="its training set (training_queries_*)")
+
+
 class RuntimeSection(_Strict):
     """Table III, timed on the benchmark's `device` (`ualpr.methods.runtime`): the median and
     interquartile range of `queries` x `rounds` queries per method (the defaults are those of
@@ -127,6 +136,7 @@ class BenchmarkConfig(_Strict):
     methods: dict[str, MethodEntry] = Field(min_length=1)
     ablation: AblationSection = Field(default_factory=AblationSection)
     architectures: ArchitecturesSection | None = None
+    deploy: DeploySection | None = None
     runtime: RuntimeSection = Field(default_factory=RuntimeSection)
     intervals: IntervalsSection = Field(default_factory=IntervalsSection)
     workers: int = Field(2, ge=1, le=256, description="processes for world generation")
@@ -191,6 +201,8 @@ def load_benchmark_config(path: str | Path,
                               "'reference', e.g. ensemble) in methods")
         for name, value in cfg.architectures.networks.items():
             must_exist(value, f"architectures.networks.{name}")
+    if cfg.deploy is not None:
+        must_exist(cfg.deploy.network, "deploy.network")
     if cfg.data.worlds is not None:
         must_exist(cfg.data.worlds, "data.worlds")
     if cfg.data.root is not None and not cfg.path(cfg.data.root).is_dir():

@@ -84,7 +84,7 @@ class BenchmarkRunner:
             trained = 1 + (self.reference is not None)
             arch = len(cfg.architectures.train_on or cfg.train_on) * nets * 2 * trained
         return ((cfg.data.worlds is not None) + len(cfg.train_on) * per_train + arch
-                + int(cfg.runtime.enabled))
+                + (cfg.deploy is not None) + int(cfg.runtime.enabled))
 
     # ------------------------------------------------------------------ data
     @property
@@ -359,8 +359,18 @@ class BenchmarkRunner:
                     if m <= cls.size(*_method_config(self.cfg, reference))
                 }
         architectures = self.architectures(sets)
+        self.deploy()
         runtime = self.runtime()
         return build_report(self, sets, results, ablation, runtime, architectures)
+
+    def deploy(self) -> Path | None:
+        """The config's network for loop closure on raw scans (`deploy:`), trained beside the
+        benchmark's: OUT/runs/<train_on>@deploy/standard."""
+        section = self.cfg.deploy
+        if section is None:
+            return None
+        trained = self.train(section.train_on, section.network, [self.baseline], "@deploy")
+        return trained[self.baseline].runs[0]
 
     def architectures(self, sets: list[CrossRunSet | InSessionSet]) -> dict:
         """The paper's Figure 4: Standard and Ensembles for each network of the config's

@@ -65,6 +65,7 @@ class SessionResult:
     verified: list[VerifiedHit | None] | None = None  # per scan, where the session verified
     used_gravity: bool = False  # the poses' roll and pitch levelled the scans
     used_heading: bool = False  # the poses' heading turned the scans (a map-aligned network)
+    scan_seconds: np.ndarray | None = None  # per scan: from reading it to the decision
 
 
 def _scan_name(recording: Recording, i: int) -> str:
@@ -153,8 +154,10 @@ def loop_closure(loc: Localizer, recording: Recording, *, exclude_s: float = 30.
     geometries: list = []
     positions = recording.positions()
     want = k if verifying is None else max(k, verifying.k)
+    per_scan = np.zeros(len(recording))
     with _progress(len(recording), "loop closure", progress) as bar:
         for i in range(len(recording)):
+            start = time.perf_counter()
             scan = _read(recording, i, timer)
             where = str(recording.paths[i])
             yaw = yaw_of(recording.poses[i]) if verifying is None else None
@@ -176,11 +179,12 @@ def loop_closure(loc: Localizer, recording: Recording, *, exclude_s: float = 30.
                 verified.append(check)
             hits.append(_keep(hit, k))
             embs.append(emb)
+            per_scan[i] = time.perf_counter() - start
             bar.update(1)
     result = SessionResult("loop-closure", recording, list(loc.names), hits, sizes,
                            _stack(embs), k, exclude_s, timer.seconds,
                            used_heading=verifying is None and loc.recipe is not None
-                           and loc.recipe.frame == "map-aligned")
+                           and loc.recipe.frame == "map-aligned", scan_seconds=per_scan)
     if verifying is not None:
         result.verified = verified
         result.used_gravity = verifying.gravity and verifying.verifier.options.level

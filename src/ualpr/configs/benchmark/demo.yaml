@@ -31,4 +31,7 @@ methods:
   scancontext: {}        # the handcrafted baseline (Kim and Kim, 2018): nothing to train
 ablation:
   ensemble_sizes: [1, 2, 3, 4, 5]
+deploy:                  # a sensor-frame, full-yaw network for loop closure on raw scans
+  network: ../train/minkloc3d_sensor.yaml
+  train_on: oldtown_insession
 runtime: {database: 1000, queries: 10, rounds: 3}

@@ -23,6 +23,9 @@ methods:
   scancontext: {}                              # the handcrafted baseline: nothing to train
 ablation:
   ensemble_sizes: [1, 2, 3]
+deploy:                                        # a sensor-frame network for loop closure
+  network: ../train/minkloc3d_smoke.yaml
+  train_on: smoke_town_insession
 runtime: {database: 200, queries: 3, rounds: 1}
 architectures:              # the paper's Figure 4: Standard vs Ensembles for the other networks
   networks:
