@@ -20,12 +20,16 @@ class Embeddings:
     two entries are one place) are set by the protocols on *database* embeddings only, so that
     training-free scores (`ualpr.methods.scores`) can tell places apart; matchers that rank by
     descriptors alone ignore them. Query embeddings never carry positions (that is the answer).
+    `ids` (N,), where set, say which cloud of a larger table each row is, through every
+    `select`: a stage after matching that reads the clouds themselves (geometric verification)
+    finds them by it.
     """
 
     mean: torch.Tensor
     variance: torch.Tensor | None = None
     positions: torch.Tensor | None = None
     place_radius_m: float | None = None
+    ids: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         if self.mean.ndim == 2:
@@ -42,6 +46,10 @@ class Embeddings:
             if self.positions.shape != (self.mean.shape[1], 2):
                 raise ValueError(f"positions must be (N, 2) = ({self.mean.shape[1]}, 2), "
                                  f"got {tuple(self.positions.shape)}")
+        if self.ids is not None:
+            self.ids = torch.as_tensor(self.ids, dtype=torch.long).reshape(-1)
+            if len(self.ids) != self.mean.shape[1]:
+                raise ValueError(f"ids must be ({self.mean.shape[1]},), got {len(self.ids)}")
 
     @property
     def num_members(self) -> int:
@@ -56,7 +64,8 @@ class Embeddings:
         var = None if self.variance is None else self.variance.index_select(1, index)
         pos = (None if self.positions is None
                else self.positions.index_select(0, index.to(self.positions.device)))
-        return Embeddings(self.mean.index_select(1, index), var, pos, self.place_radius_m)
+        ids = None if self.ids is None else self.ids.index_select(0, index.cpu())
+        return Embeddings(self.mean.index_select(1, index), var, pos, self.place_radius_m, ids)
 
     def unpack(self, groups: int) -> Embeddings:
         """Single-member descriptors (1, N, G * L) that hold G descriptors side by side (a
@@ -70,12 +79,18 @@ class Embeddings:
             return x[0].reshape(x.shape[1], groups, -1).permute(1, 0, 2).contiguous()
 
         var = None if self.variance is None else split(self.variance)
-        return Embeddings(split(self.mean), var, self.positions, self.place_radius_m)
+        return Embeddings(split(self.mean), var, self.positions, self.place_radius_m, self.ids)
 
     def with_positions(self, positions: torch.Tensor | np.ndarray, place_radius_m: float,
                        ) -> Embeddings:
         """The same descriptors as a database: where each entry is, and the place radius."""
-        return Embeddings(self.mean, self.variance, torch.as_tensor(positions), place_radius_m)
+        return Embeddings(self.mean, self.variance, torch.as_tensor(positions), place_radius_m,
+                          self.ids)
+
+    def with_ids(self, ids: torch.Tensor | np.ndarray | None = None) -> Embeddings:
+        """The same descriptors with row ids (default 0..N-1), kept through `select`."""
+        ids = torch.arange(len(self)) if ids is None else torch.as_tensor(ids)
+        return Embeddings(self.mean, self.variance, self.positions, self.place_radius_m, ids)
 
 
 @dataclass

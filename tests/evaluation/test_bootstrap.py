@@ -76,7 +76,8 @@ def test_replicates_equal_metrics_of_the_materialised_resample(insession, ties):
         resample = _materialise(table, weights)
         expected = summarize(resample)
         for key in ("recall@1", "auroc", "auer", "auroc_similarity", "auer_similarity",
-                    "auroc_no_match", "auer_incorrect_match"):
+                    "auroc_no_match", "auer_incorrect_match", "recall@100%precision",
+                    "recall@100%precision_similarity"):
             want = expected[key]
             if math.isnan(want):
                 assert math.isnan(reps[key][b]), key

@@ -96,6 +96,15 @@ class DeploySection(_Strict):
     train_on: str = Field(description="its training set (training_queries_*)")
 
 
+class VerifySection(_Strict):
+    """Rows `<method>+verify`: these methods' candidates verified geometrically on the test
+    sets' own submaps (`ualpr.evaluation.verified`), beside their unverified rows."""
+
+    methods: list[str] = Field(min_length=1, description="methods of `methods:` to verify")
+    config: str = Field("default", description="configs/verify config (name or path)")
+    k: int = Field(10, ge=1, le=100, description="candidates of each method verified")
+
+
 class RuntimeSection(_Strict):
     """Table III, timed on the benchmark's `device` (`ualpr.methods.runtime`): the median and
     interquartile range of `queries` x `rounds` queries per method (the defaults are those of
@@ -137,6 +146,7 @@ class BenchmarkConfig(_Strict):
     ablation: AblationSection = Field(default_factory=AblationSection)
     architectures: ArchitecturesSection | None = None
     deploy: DeploySection | None = None
+    verify: VerifySection | None = None
     runtime: RuntimeSection = Field(default_factory=RuntimeSection)
     intervals: IntervalsSection = Field(default_factory=IntervalsSection)
     workers: int = Field(2, ge=1, le=256, description="processes for world generation")
@@ -152,6 +162,15 @@ class BenchmarkConfig(_Strict):
         """The protocol settings of `test_set`: its `protocols` entry, else the paper's."""
         entry = self.protocols.get(test_set)
         return entry.options() if entry is not None else ProtocolOptions()
+
+    def verify_options(self) -> Any:
+        """The `VerifyOptions` of `verify.config`: a shipped name, or a path relative to the
+        config file."""
+        from ualpr.verification import load_verify_options
+
+        value = self.verify.config if self.verify is not None else "default"
+        named = "/" not in value and not value.endswith((".yaml", ".yml"))
+        return load_verify_options(value if named else self.path(value))
 
     def bootstrap(self, test_set: str) -> BootstrapOptions:
         """The intervals of `test_set`: the benchmark's, with the set's own block length where
@@ -203,6 +222,11 @@ def load_benchmark_config(path: str | Path,
             must_exist(value, f"architectures.networks.{name}")
     if cfg.deploy is not None:
         must_exist(cfg.deploy.network, "deploy.network")
+    if cfg.verify is not None:
+        for name in cfg.verify.methods:
+            if name not in cfg.methods:
+                raise ConfigError(f"{path}: verify.methods: {name!r} is not one of methods")
+        cfg.verify_options()
     if cfg.data.worlds is not None:
         must_exist(cfg.data.worlds, "data.worlds")
     if cfg.data.root is not None and not cfg.path(cfg.data.root).is_dir():

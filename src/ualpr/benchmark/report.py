@@ -27,6 +27,7 @@ from ualpr.report import figures
 from ualpr.report.document import Report, write_report
 from ualpr.report.tables import (
     TABLE1_METRICS,
+    VERIFIED,
     CellIndex,
     CellResult,
     calibration_table,
@@ -35,6 +36,7 @@ from ualpr.report.tables import (
     difference_table,
     direction_table,
     error_type_table,
+    loop_closure_table,
     main_table,
     runtime_table,
 )
@@ -149,7 +151,8 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict)
                     figures.precision_recall_curves(pr, fig_dir / f"pr_{train_set}.png")))
         out.append((f"Error vs rejection (native uncertainty), trained on {train_set}",
                     figures.error_rejection_curves(er, fig_dir / f"er_{train_set}.png")))
-        probabilistic = [m for m in by_method if method_class(m).uncertainty_is_error_probability]
+        probabilistic = [m for m in by_method if not m.endswith(VERIFIED)
+                         and method_class(m).uncertainty_is_error_probability]
         if probabilistic:
             reliability = {ts: {m: (pr[ts][m][0], 1.0 - pr[ts][m][1]) for m in probabilistic}
                            for ts in names}
@@ -267,6 +270,9 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
         directions = direction_table(cells, insession)
         if directions is not None:
             tables.append(("directions", directions))
+        closures = loop_closure_table(cells, insession, base, level=level)
+        if closures is not None:
+            tables.append(("loop_closure", closures))
     calibration = calibration_table(cells, names)
     if calibration is not None:
         tables.append(("calibration", calibration))

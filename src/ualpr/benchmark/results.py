@@ -38,7 +38,7 @@ from ualpr.fileio import write_text_atomic
 from ualpr.report.tables import TABLE1_METRICS, CellIndex, CellResult, Estimate
 
 FORMAT = 1
-DIRECTION = {key: d for key, _, d in TABLE1_METRICS}
+DIRECTION = {**{key: d for key, _, d in TABLE1_METRICS}, "recall@100%precision": +1}
 # Everything that may differ between two correct runs of the same code and config.
 MACHINE_DEPENDENT = ("code", "runtime_ms", "machine", "step_seconds")
 # Metrics of metrics.json kept per cell (beside the interval metrics and their variants).
@@ -63,8 +63,10 @@ def _plain(value: Any) -> Any:
 
 
 def _interval_keys(suffix: str) -> Iterator[tuple[str, int]]:
+    """Each interval metric's key for the native ('') or similarity-based uncertainty: R@1
+    does not depend on the uncertainty, everything else does."""
     for key in INTERVAL_METRICS:
-        yield (key if key.startswith("recall") else key + suffix), DIRECTION[key]
+        yield (key if key == "recall@1" else key + suffix), DIRECTION[key]
 
 
 def _intervals(e: Estimate, key: str, compared: bool, baseline: str) -> dict[str, Any]:

@@ -66,6 +66,7 @@ class BenchmarkRunner:
         self.progress = progress
         self.steps = StepStore(self.out, total=self.planned_step_count())
         self.started = time.time()
+        self._verified: dict[str, Any] = {}  # per test set: its submaps' verification
 
     def planned_step_count(self) -> int:
         """How many steps `run` passes through (done or not), for "step k of N"."""
@@ -77,7 +78,8 @@ class BenchmarkRunner:
 
             size = method_class(self.reference).size(*_method_config(cfg, self.reference))
             ablation = sum(1 for m in cfg.ablation.ensemble_sizes if m <= size)
-        per_train = 2 * methods + ablation
+        verified = len(cfg.verify.methods) if cfg.verify is not None else 0
+        per_train = 2 * methods + verified + ablation
         arch = 0
         if cfg.architectures is not None:
             nets = len(cfg.architectures.networks)
@@ -144,9 +146,11 @@ class BenchmarkRunner:
         evaluation, training = planned if planned is not None else self.existing_sets()
         evaluation = evaluation | set(self.extra_sets())
         arch = self.cfg.architectures
-        for name in self.cfg.train_on + (arch.train_on if arch else []):
+        deploy = [self.cfg.deploy.train_on] if self.cfg.deploy is not None else []
+        for name in self.cfg.train_on + (arch.train_on if arch else []) + deploy:
             if name not in training:
-                raise ConfigError(f"train_on: unknown training set {name!r} "
+                key = "deploy.train_on" if name in deploy else "train_on"
+                raise ConfigError(f"{key}: unknown training set {name!r} "
                                   f"(available: {', '.join(sorted(training)) or 'none'})")
         for name in self.cfg.test_on:
             if name not in evaluation:
@@ -254,15 +258,40 @@ class BenchmarkRunner:
         files = sorted(self.set_folder(s.name).glob(f"{s.name}_evaluation_*.pickle"))
         return file_digest(*files)
 
+    def verified_sets(self, sets: list[CrossRunSet | InSessionSet]) -> dict:
+        """Each test set's submaps to verify on, one per set for the whole run, so that the
+        verified methods share the pairs they all propose."""
+        from ualpr.evaluation.verified import VerifiedSet
+        from ualpr.verification import Verifier
+
+        options = self.cfg.verify_options()
+        for s in sets:
+            if s.name not in self._verified:
+                verifier = Verifier(options, self.cfg.protocol(s.name).place_radius(s))
+                self._verified[s.name] = VerifiedSet(s.root, s.paths(), verifier,
+                                                     self._crop_m(s.name))
+        return {s.name: self._verified[s.name] for s in sets}
+
+    def _crop_m(self, set_name: str) -> float:
+        """The crop radius a set's `.bin` submaps were cut at (their scale), from the data's
+        benchmark.json, else the 25 m of Oxford and the generated worlds."""
+        meta = self.set_folder(set_name) / "benchmark.json"
+        if meta.is_file():
+            crop = json.loads(meta.read_text()).get("config", {}).get("submap", {}).get("crop_m")
+            if isinstance(crop, (int, float)) and crop > 0:
+                return float(crop)
+        return 25.0
+
     def evaluate(self, train_set: str, method: str, runs: list[Path],
                  sets: list[CrossRunSet | InSessionSet], label: str | None = None,
-                 train_key: str = "") -> dict[str, dict]:
+                 train_key: str = "", verify: bool = False) -> dict[str, dict]:
         """Evaluate one method (its runs) on every test set; returns {set: metrics}.
-        Results go to `results/<train_set>/<label>/<set>/`."""
+        Results go to `results/<train_set>/<label>/<set>/`; `verify`: its candidates verified
+        geometrically (the config's `verify:`), as `<method>+verify`."""
         from ualpr.methods import method_class
         from ualpr.methods.evaluate import evaluate_method_on_sets
 
-        label = label or method
+        label = label or (f"{method}+verify" if verify else method)
         options, _ = _method_config(self.cfg, method)
         out = self.out / "results" / train_set / label
         inputs = {"train": train_key, "runs": [str(r) for r in runs], "options": options,
@@ -273,6 +302,9 @@ class BenchmarkRunner:
                      if self.cfg.protocols else {}),
                   "intervals": self.cfg.intervals.model_dump(),
                   "method_code": method_code(method_class(method))}
+        if verify:
+            inputs["verify"] = {"options": self.cfg.verify_options().model_dump(),
+                                "k": self.cfg.verify.k}
 
         def run() -> dict:
             m = method_class(method).from_runs(runs, options, device=self.device)
@@ -280,7 +312,9 @@ class BenchmarkRunner:
                                     bootstraps={s.name: self.cfg.bootstrap(s.name)
                                                 for s in sets},
                                     progress=self.progress,
-                                    protocols={s.name: self.cfg.protocol(s.name) for s in sets})
+                                    protocols={s.name: self.cfg.protocol(s.name) for s in sets},
+                                    verified=self.verified_sets(sets) if verify else None,
+                                    verify_k=self.cfg.verify.k if verify else 10)
             return {}
 
         self.steps.run(f"eval/{train_set}/{label}", inputs, run, self.log)
@@ -317,11 +351,39 @@ class BenchmarkRunner:
                       "ms_per_query": r.ms_per_query, "ms_per_query_p25": r.ms_per_query_p25,
                       "ms_per_query_p75": r.ms_per_query_p75, "ms_embed": r.ms_embed,
                       "ms_match": r.ms_match, "device": r.device} for r in measured]
+            table += self._verified_runtime(table)
             write_text_atomic(path, json.dumps(table, indent=2) + "\n")
             return {}
 
+        if self.cfg.verify is not None:
+            inputs["verify"] = {"methods": self.cfg.verify.methods, "k": self.cfg.verify.k,
+                                "options": self.cfg.verify_options().model_dump()}
         self.steps.run("runtime", inputs, run, self.log)
         return json.loads(path.read_text())
+
+    def _verified_runtime(self, table: list[dict]) -> list[dict]:
+        """Table III's rows of the verified methods: the method's time plus one query's
+        verification on the first test set's submaps (`verification_ms`, the top-k and the
+        neighbours of the first few)."""
+        if self.cfg.verify is None:
+            return []
+        from ualpr.evaluation.verified import verification_ms
+
+        first = self.load_test_sets()[0]
+        checked = self.verified_sets([first])[first.name]
+        o = checked.verifier.options
+        ms = verification_ms(checked, self.cfg.runtime.queries,
+                             self.cfg.verify.k + o.neighbours_of_top * 2 * o.neighbour_span)
+        rows = []
+        for name in self.cfg.verify.methods:
+            base = next(r for r in table if r["name"] == name)
+            kept = {k: v for k, v in base.items()  # one median, not a spread of its own
+                    if k not in ("ms_per_query_p25", "ms_per_query_p75")}
+            rows.append({**kept, "method": f"{base['method']}+verify",
+                         "name": f"{name}+verify", "ms_per_query": base["ms_per_query"] + ms,
+                         "ms_match": base["ms_match"] + ms,
+                         "queries_per_s": 1000.0 / (base["ms_per_query"] + ms)})
+        return rows
 
     # ------------------------------------------------------------------ everything
     def run(self) -> Path:
@@ -341,10 +403,15 @@ class BenchmarkRunner:
         for train_set in self.cfg.train_on:
             trained = self.train(train_set)
             results[train_set] = {}
+            verified = self.cfg.verify.methods if self.cfg.verify is not None else []
             for name, mr in trained.items():
                 key = self.steps.record(f"train/{train_set}/{name}").key
                 results[train_set][name] = self.evaluate(train_set, name, mr.runs, sets,
                                                          train_key=key)
+            for name in verified:  # after every unverified row: their order in the tables
+                key = self.steps.record(f"train/{train_set}/{name}").key
+                results[train_set][f"{name}+verify"] = self.evaluate(
+                    train_set, name, trained[name].runs, sets, train_key=key, verify=True)
             reference = self.reference
             if self.cfg.ablation.ensemble_sizes and reference in trained:
                 from ualpr.methods import method_class

@@ -44,8 +44,9 @@ __all__ = [
     "weighted_uncertainty_metrics",
 ]
 
-# The metrics that carry intervals: Table I's, and Table II's error-type split.
-INTERVAL_METRICS = ("recall@1", "auroc", "auer")
+# The metrics that carry intervals: Table I's, and Table II's error-type split, and loop
+# closure's recall at 100% precision.
+INTERVAL_METRICS = ("recall@1", "auroc", "auer", "recall@100%precision")
 ERROR_TYPE_METRICS = ("auroc_incorrect_match", "auer_incorrect_match", "auroc_no_match",
                       "auer_no_match")
 
@@ -243,12 +244,40 @@ def weighted_recall_at_1(table: QueryTable, weights: np.ndarray) -> np.ndarray:
     return out
 
 
+def weighted_recall_at_full_precision(correct: np.ndarray, has_true_match: np.ndarray,
+                                      uncertainty: np.ndarray, weights: np.ndarray,
+                                      ) -> np.ndarray:
+    """Recall at 100% precision (%) of every resample at once, as
+    `metrics.recall_at_precision`: accept the tie groups of U in order while no accepted row is
+    wrong; the recall is their weight of right rows over the weight of rows with a true match.
+    NaN where a resample holds no row with a true match."""
+    c = np.asarray(correct, bool)
+    u = np.asarray(uncertainty, np.float64)
+    w = np.atleast_2d(np.asarray(weights, np.float64))
+    if c.size == 0:
+        return np.full(w.shape[0], np.nan)
+    order = np.argsort(u, kind="stable")
+    sorted_u = u[order]
+    starts = np.flatnonzero(np.r_[True, sorted_u[1:] != sorted_u[:-1]])
+    w_sorted = w[:, order]
+    right = np.add.reduceat(w_sorted * c[order], starts, axis=1)
+    wrong = np.add.reduceat(w_sorted * ~c[order], starts, axis=1)
+    accepted = np.cumsum(wrong, axis=1) == 0  # a prefix of the groups
+    total = (w * np.asarray(has_true_match, bool)).sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = 100.0 * (right * accepted).sum(axis=1) / total
+    out[total == 0] = np.nan
+    return out
+
+
 def _table_statistics(table: QueryTable, weights: np.ndarray) -> dict[str, np.ndarray]:
     out = {"recall@1": weighted_recall_at_1(table, weights)}
     c, m = table.correct, table.has_true_match
     for suffix, u in (("", table.uncertainty), ("_similarity", table.uncertainty_similarity)):
         for key, value in weighted_uncertainty_metrics(c, u, weights).items():
             out[key + suffix] = value
+        out["recall@100%precision" + suffix] = weighted_recall_at_full_precision(c, m, u,
+                                                                                weights)
         for name, errors in (("incorrect_match", ~c & m), ("no_match", ~m)):
             keep = c | errors
             split = weighted_uncertainty_metrics(c[keep], u[keep], weights[:, keep])

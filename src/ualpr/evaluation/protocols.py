@@ -451,6 +451,9 @@ def summarize(table: QueryTable, ks: tuple[int, ...] = RECALL_KS) -> dict[str, f
             values["fpr@95tpr"] = values.pop("fpr_at_95tpr")
         for key, value in values.items():
             out[f"{key}{suffix}"] = value
+        out[f"recall@100%precision{suffix}"] = (
+            metrics.recall_at_precision(table.correct, table.has_true_match, u)
+            if len(table) else nan)
         split = metrics.error_type_split(table.correct, table.has_true_match, u)
         split.update(metrics.direction_split(table.correct, table.has_true_match,
                                              table.heading_change_deg, u))

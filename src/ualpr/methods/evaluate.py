@@ -25,6 +25,7 @@ from ualpr.evaluation.descriptor_file import (
 )
 from ualpr.evaluation.pipeline import Evaluation, evaluate, write_evaluation
 from ualpr.evaluation.protocols import ProtocolOptions
+from ualpr.evaluation.verified import VerifiedMatcher, VerifiedSet
 from ualpr.fileio import write_text_atomic
 from ualpr.methods import load_method_config
 from ualpr.methods.base import Method
@@ -46,15 +47,26 @@ def load_method(spec: str | Path, runs: Sequence[str | Path], device: str = "cpu
 def evaluate_method(method: Method, s: EvaluationSet, *, cache_dir: str | Path | None = None,
                     protocol: ProtocolOptions = ProtocolOptions(),
                     bootstrap: BootstrapOptions = BootstrapOptions(),
-                    progress: bool = False) -> Evaluation:
+                    progress: bool = False, verified: VerifiedSet | None = None,
+                    verify_k: int = 10) -> Evaluation:
     """Embed the set's submaps with the method and run the set's protocol with its matcher
-    (`progress`: a bar over the embedding, named by the method and the set)."""
+    (`progress`: a bar over the embedding, named by the method and the set); `verified`: the
+    set's submaps to verify the method's top `verify_k` on (`ualpr.evaluation.verified`), the
+    answer being the verified one."""
     paths = s.paths()
     embeddings = method.embed_paths(s.root, paths, cache_dir=cache_dir,
                                     desc=f"{method.name} embeds {s.name}" if progress else None)
-    return evaluate(s, embeddings, paths, method.match, protocol, bootstrap,
-                    exact_database=not method.block_safe,
-                    error_probability=method.uncertainty_is_error_probability)
+    if verified is None:
+        return evaluate(s, embeddings, paths, method.match, protocol, bootstrap,
+                        exact_database=not method.block_safe,
+                        error_probability=method.uncertainty_is_error_probability)
+    o = verified.verifier.options
+    matcher = VerifiedMatcher(method.match, verified, verify_k, o.neighbours_of_top,
+                              o.neighbour_span)
+    evaluation = evaluate(s, embeddings.with_ids(), paths, matcher, protocol, bootstrap,
+                          exact_database=True)
+    evaluation.summary["verify_ms_per_query"] = verified.ms_per_query
+    return evaluation
 
 
 def _record(protocol: ProtocolOptions, bootstrap: BootstrapOptions,
@@ -72,13 +84,14 @@ def evaluate_method_on_sets(
     cache_dir: str | Path | None = None, bootstrap: BootstrapOptions = BootstrapOptions(),
     arguments: Mapping[str, Any] | None = None, show: Show | None = None,
     progress: bool = False, protocols: Mapping[str, ProtocolOptions] | None = None,
-    bootstraps: Mapping[str, BootstrapOptions] | None = None, **protocol: Any,
+    bootstraps: Mapping[str, BootstrapOptions] | None = None,
+    verified: Mapping[str, VerifiedSet] | None = None, verify_k: int = 10, **protocol: Any,
 ) -> dict[str, dict[str, Any]]:
     """Evaluate a built method on each set; writes `out/<set>/{metrics.json, queries.csv,
     config.json}` and returns {set name: metrics}. `protocol`: the `ProtocolOptions` fields
     (k, exclude_seconds, revisit_m, boundary, positive_m) of every set, or `protocols` per set
-    name; `bootstraps`: a set's own intervals instead of `bootstrap`; `show` sees every
-    evaluation."""
+    name; `bootstraps`: a set's own intervals instead of `bootstrap`; `verified`: per set
+    name, its submaps to verify the method's answers on; `show` sees every evaluation."""
     out = Path(out)
     default = ProtocolOptions(**protocol)
     cache = Path(cache_dir) if cache_dir else out / "descriptor_cache"
@@ -89,7 +102,9 @@ def evaluate_method_on_sets(
         record = _record(options, intervals, **(arguments or {"method": method.name,
                                                                "out": str(out)}))
         evaluation = evaluate_method(method, s, cache_dir=cache, protocol=options,
-                                     bootstrap=intervals, progress=progress)
+                                     bootstrap=intervals, progress=progress,
+                                     verified=None if verified is None else verified[s.name],
+                                     verify_k=verify_k)
         results[s.name] = write_evaluation(out / s.name, evaluation, record)
         if show is not None:
             show(evaluation)

@@ -491,6 +491,61 @@ def difference_table(
     return table
 
 
+VERIFIED = "+verify"  # the suffix of a method's verified row (`ualpr.evaluation.verified`)
+CLOSURE_METRICS = (("recall@1", "R@1", +1), ("recall@100%precision", "R@100%P", +1),
+                   ("auroc", "AuROC", +1))
+
+
+def loop_closure_table(cells: Sequence[CellResult], test_sets: Sequence[str], baseline: str,
+                       level: float = 0.95) -> Table | None:
+    """Loop closure on the in-session sets: per set R@1, recall at 100% precision (accepting
+    the most certain closures while every accepted one is right; over the revisits) and AuROC,
+    with intervals and verdicts against `baseline`; a verified row (`<method>+verify`) also gets
+    its gain over its own unverified method in recall at 100% precision, averaged over the
+    sets, with the paired interval. None without in-session sets."""
+    if not test_sets:
+        return None
+    index = CellIndex(cells)
+    labels = [index.set_label(ts) for ts in test_sets]
+    header = ["trained on", "method"] + [f"{ts} {label}" for ts in labels
+                                         for _, label, _ in CLOSURE_METRICS]
+    header.append("ΔR@100%P vs unverified")
+    table = Table("Loop closure on the in-session sets", header, [],
+                  groups=_metric_groups(labels, per=len(CLOSURE_METRICS)) + [("", 1)],
+                  subheader=["trained on", "method"]
+                  + [label for _ in test_sets for _, label, _ in CLOSURE_METRICS]
+                  + ["ΔR@100%P vs unverified"])
+    compare = baseline if baseline in index.methods else None
+    key = "recall@100%precision"
+    for env in index.train_envs:
+        start = len(table.rows)
+        for method in index.methods:
+            row: list[object] = [env, method]
+            for ts in test_sets:
+                for metric, _, direction in CLOSURE_METRICS:
+                    row.append(index.cell(env, method, ts, metric, direction, compare, level))
+            plain = method.removesuffix(VERIFIED)
+            if method.endswith(VERIFIED) and plain in index.methods:
+                value = index.average(env, method, test_sets, key) - index.average(
+                    env, plain, test_sets, key)
+                row.append(_difference(value, index.average_reps(env, method, test_sets, key),
+                                       index.average_reps(env, plain, test_sets, key), +1,
+                                       level, index.units(test_sets)))
+            else:
+                row.append("")
+            table.rows.append(row)
+        for col in range(2, len(header) - 1):
+            _bold_best(table, range(start, len(table.rows)), col, +1)
+    table.note = ("Recall at 100% precision (R@100%P): sweeping the threshold on each method's "
+                  "native uncertainty, the largest share of the revisits accepted while every "
+                  "accepted closure is right (0 when the most certain is wrong); what a robot's "
+                  "map lives by. `+verify`: the method's candidates registered to the query "
+                  "geometrically (docs/localization.md). The last column: a verified row minus "
+                  "its unverified method, averaged over the sets, with the paired interval. "
+                  + VERDICT_NOTE.format(baseline=baseline) + UNITS_NOTE)
+    return table
+
+
 def calibration_table(cells: Sequence[CellResult], test_sets: Sequence[str]) -> Table | None:
     """The calibration of every method whose uncertainty is P(top-1 wrong): per set its ECE,
     the 95% band a perfectly calibrated model with the same predictions scores, and whether

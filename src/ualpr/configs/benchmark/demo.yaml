@@ -31,6 +31,8 @@ methods:
   scancontext: {}        # the handcrafted baseline (Kim and Kim, 2018): nothing to train
 ablation:
   ensemble_sizes: [1, 2, 3, 4, 5]
+verify:                  # rows <method>+verify: candidates registered to the query (issue 28)
+  methods: [standard, ensemble, scancontext]
 deploy:                  # a sensor-frame, full-yaw network for loop closure on raw scans
   network: ../train/minkloc3d_sensor.yaml
   train_on: oldtown_insession

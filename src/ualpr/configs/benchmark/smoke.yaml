@@ -19,13 +19,16 @@ methods:
   standard+margin: {}
   standard+ratio: {}
   standard+zscore: {}
-  standard+learned: {}                         # beyond the paper: a learned error model
+  standard+learned: {train: {buffer_m: 25}}    # a learned error model (a 25 m fold buffer:
+                                               # the smoke world is too small for 50 m)
   scancontext: {}                              # the handcrafted baseline: nothing to train
 ablation:
   ensemble_sizes: [1, 2, 3]
-deploy:                                        # a sensor-frame network for loop closure
-  network: ../train/minkloc3d_smoke.yaml
-  train_on: smoke_town_insession
+verify:                                        # <method>+verify rows: candidates registered
+  methods: [standard, scancontext]
+deploy:                                        # one more network, beside the rows (the smoke
+  network: ../train/minkloc3d_smoke.yaml       # world has no sensor-frame training drive)
+  train_on: smoke_river
 runtime: {database: 200, queries: 3, rounds: 1}
 architectures:              # the paper's Figure 4: Standard vs Ensembles for the other networks
   networks:
