@@ -34,7 +34,8 @@ def test_loop_closure_writes_closures_route_summary_and_protocol_metrics(closure
     rows = _rows(closures / "closures.csv")
     assert list(rows[0]) == ["scan", "time_s", "match_1", "match_2", "match_3",
                              "similarity_1", "similarity_2", "similarity_3", "uncertainty",
-                             "accepted", "p_correct"]
+                             "accepted", "p_correct", "status"]
+    assert {r["status"] for r in rows} == {"ok"}
     times = np.array([float(r["time_s"]) for r in rows])
     sizes = insession_database_sizes(times, 20.0)
     for r, n in zip(rows, sizes):

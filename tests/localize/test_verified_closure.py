@@ -47,8 +47,8 @@ def test_verified_closures_carry_poses_that_agree_with_the_drive(verified, recor
     from ualpr.data.raw import read_recording
 
     rows = _rows(verified / "closures.csv")
-    assert list(rows[0])[-(2 + len(EVIDENCE_COLUMNS) + 16):] == [
-        "method_match", "method_uncertainty", *EVIDENCE_COLUMNS, *POSE_COLUMNS]
+    assert list(rows[0])[-(3 + len(EVIDENCE_COLUMNS) + 16):] == [
+        "method_match", "method_uncertainty", *EVIDENCE_COLUMNS, *POSE_COLUMNS, "status"]
     rec = read_recording("kitti", recording)
     xy = rec.positions()
     checked = 0

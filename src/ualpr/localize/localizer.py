@@ -288,8 +288,9 @@ class Localizer:
             raise UalprError(f"{where}: this localiser has no input recipe (built from a method "
                              "alone); use localize_clouds with preprocessed clouds, or from_runs")
         rng = np.random.default_rng([self.seed, self._scans_seen])
-        self._scans_seen += 1
-        return self.recipe.apply(scan, rng, yaw=yaw, where=where)
+        cloud = self.recipe.apply(scan, rng, yaw=yaw, where=where)
+        self._scans_seen += 1  # a refused scan does not shift the seeds of those after it
+        return cloud
 
     # ------------------------------------------------------------------ the threshold
     def set_threshold(self, threshold: float | Calibration | str | Path | None,

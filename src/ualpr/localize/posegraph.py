@@ -49,13 +49,16 @@ def edge_line(i: int, j: int, transform: np.ndarray, information: np.ndarray) ->
 
 
 def write_pose_graph(path: str | Path, result: Any) -> int:
-    """The accepted closures of a verified `SessionResult` as g2o edges; returns how many."""
+    """The accepted closures of a verified `SessionResult` as g2o edges (vertex ids: the
+    recording's scan indices); returns how many."""
     lines = []
+    scan_of = result.map_scans
     for i, (hit, check) in enumerate(zip(result.hits, result.verified or [], strict=True)):
         if not hit.accepted or check is None or check.verification is None:
             continue
         v = check.verification
-        lines.append(edge_line(i, hit.index, v.transform, g2o_information(v.information)))
+        j = int(scan_of[hit.index]) if scan_of is not None else hit.index
+        lines.append(edge_line(i, j, v.transform, g2o_information(v.information)))
     write_text_atomic(Path(path), "".join(line + "\n" for line in lines))
     return len(lines)
 

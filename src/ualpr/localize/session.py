@@ -23,6 +23,7 @@ import csv
 import json
 import math
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,11 +32,11 @@ import numpy as np
 import torch
 
 from ualpr.data.raw import Recording
-from ualpr.data.sets import CrossRunSet, InSessionSet, Submap, insession_database_sizes
+from ualpr.data.sets import CrossRunSet, InSessionSet, Submap
 from ualpr.embeddings import Embeddings
 from ualpr.errors import UalprError
 from ualpr.fileio import write_text_atomic
-from ualpr.localize.localizer import Localization, Localizer
+from ualpr.localize.localizer import NOTHING, Localization, Localizer
 from ualpr.localize.verified import VerifiedHit, Verifying, decide, propose
 
 CLOSURES_CSV = "closures.csv"
@@ -66,6 +67,8 @@ class SessionResult:
     used_gravity: bool = False  # the poses' roll and pitch levelled the scans
     used_heading: bool = False  # the poses' heading turned the scans (a map-aligned network)
     scan_seconds: np.ndarray | None = None  # per scan: from reading it to the decision
+    status: list[str] | None = None  # per scan: "ok", or why the stream could not use it
+    map_scans: np.ndarray | None = None  # per map entry: the scan it is (loop closure)
 
 
 def _scan_name(recording: Recording, i: int) -> str:
@@ -124,11 +127,35 @@ def _heading_free(loc: Localizer) -> None:
                          "(configs/train/minkloc3d_sensor.yaml) or verify Scan Context")
 
 
+MAX_SCAN_POINTS = 1_000_000  # a scan of more is a stream fault, not a scan (a 128-beam
+# spinning lidar at 2048 columns gives 262,144 points)
+
+
+def _checked_scan(recording: Recording, i: int, last_time: float,
+                  timer: _Timer) -> tuple[str, np.ndarray | None]:
+    """("ok", points) for a scan the stream can use, else (why not, None): unreadable, empty,
+    too many points, or a timestamp that does not move forward. A bad scan never stops the
+    stream; it gets its status and the next scan is processed."""
+    t = float(recording.timestamps[i])
+    if not (math.isfinite(t) and t > last_time):
+        return "timestamp not after the previous scan's", None
+    try:
+        scan = _read(recording, i, timer)
+    except (UalprError, OSError, ValueError) as exc:
+        return f"unreadable: {str(exc).splitlines()[0]}", None
+    if scan.ndim != 2 or len(scan) == 0:
+        return "empty", None
+    if len(scan) > MAX_SCAN_POINTS:
+        return f"{len(scan)} points, more than {MAX_SCAN_POINTS}", None
+    return "ok", scan
+
+
 def loop_closure(loc: Localizer, recording: Recording, *, exclude_s: float = 30.0, k: int = 5,
                  progress: bool = True, verifying: Verifying | None = None) -> SessionResult:
     """Online loop closure over `recording` with a map that starts empty and grows;
     `verifying`: every scan's candidates are verified geometrically and the verified top-1 is
-    the decision."""
+    the decision. A scan the stream cannot use (`_checked_scan`, or one the input recipe
+    refuses) gets a status other than "ok" and no answer, and never joins the map."""
     if len(loc):
         raise UalprError("loop closure starts from an empty map (the recording is the map)")
     if not (math.isfinite(exclude_s) and exclude_s >= 0):
@@ -146,8 +173,7 @@ def loop_closure(loc: Localizer, recording: Recording, *, exclude_s: float = 30.
     elif loc.score == "verified":
         raise UalprError("the threshold was calibrated on verified closures: run loop "
                          "closure with --verify")
-    sizes = insession_database_sizes(recording.timestamps, exclude_s)
-    timer, hits, embs = _Timer(), [], []
+    timer, hits, embs, statuses, eligible, map_scans = _Timer(), [], [], [], [], []
     if verifying is not None:
         timer.seconds["verify"] = 0.0
     verified: list[VerifiedHit | None] = []
@@ -155,36 +181,55 @@ def loop_closure(loc: Localizer, recording: Recording, *, exclude_s: float = 30.
     positions = recording.positions()
     want = k if verifying is None else max(k, verifying.k)
     per_scan = np.zeros(len(recording))
+    last_time = -math.inf
     with _progress(len(recording), "loop closure", progress) as bar:
         for i in range(len(recording)):
             start = time.perf_counter()
-            scan = _read(recording, i, timer)
-            where = str(recording.paths[i])
-            yaw = yaw_of(recording.poses[i]) if verifying is None else None
             before = float(recording.timestamps[i] - exclude_s)
-            found, emb = [], None
-            for source in locs:
-                e = _embed_scan(source, scan, yaw, where, timer)
+            eligible.append(loc.eligible(before) if math.isfinite(before) else 0)
+            status, scan = _checked_scan(recording, i, last_time, timer)
+            yaw = yaw_of(recording.poses[i]) if verifying is None else None
+            embedded = []
+            if scan is not None:
+                try:
+                    embedded = [_embed_scan(source, scan, yaw, str(recording.paths[i]), timer)
+                                for source in locs]
+                except UalprError as exc:
+                    status = f"refused: {str(exc).splitlines()[0]}"
+            statuses.append(status)
+            if status != "ok":
+                hits.append(NOTHING)
+                verified.append(None)
+                bar.update(1)
+                continue
+            found = []
+            for source, e in zip(locs, embedded, strict=True):
                 t = time.perf_counter()
-                found.append(source.query(e, k=want, before_s=before)[0])  # exactly sizes[i]
+                found.append(source.query(e, k=want, before_s=before)[0])
                 timer.add("search", t)
-                emb = emb if emb is not None else e
                 source.add(None, position=positions[i], time_s=float(recording.timestamps[i]),
                            yaw=yaw_of(recording.poses[i]), pose=recording.poses[i],
                            name=_scan_name(recording, i), embedding=e)
             hit = found[0]
             if verifying is not None:
                 hit, check = _verify(verifying, loc, recording, i, scan, found, geometries,
-                                     int(sizes[i]), timer)
+                                     int(eligible[-1]), timer)
                 verified.append(check)
             hits.append(_keep(hit, k))
-            embs.append(emb)
+            embs.append(embedded[0])
+            map_scans.append(i)
+            last_time = float(recording.timestamps[i])
             per_scan[i] = time.perf_counter() - start
             bar.update(1)
-    result = SessionResult("loop-closure", recording, list(loc.names), hits, sizes,
-                           _stack(embs), k, exclude_s, timer.seconds,
+    if not embs:
+        raise UalprError(f"{recording.root}: no scan of the recording could be used "
+                         f"(first: {statuses[0] if statuses else 'no scans'})")
+    result = SessionResult("loop-closure", recording, list(loc.names), hits,
+                           np.asarray(eligible, np.int64), _stack(embs), k, exclude_s,
+                           timer.seconds,
                            used_heading=verifying is None and loc.recipe is not None
-                           and loc.recipe.frame == "map-aligned", scan_seconds=per_scan)
+                           and loc.recipe.frame == "map-aligned", scan_seconds=per_scan,
+                           status=statuses, map_scans=np.asarray(map_scans, np.int64))
     if verifying is not None:
         result.verified = verified
         result.used_gravity = verifying.gravity and verifying.verifier.options.level
@@ -274,6 +319,8 @@ def write_closures_csv(path: Path, result: SessionResult, loc: Localizer) -> Non
             *[f"similarity_{j + 1}" for j in range(k)], "uncertainty", "accepted", "p_correct"]
     if result.verified is not None:
         head += ["method_match", "method_uncertainty", *EVIDENCE_COLUMNS, *POSE_COLUMNS]
+    if result.status is not None:
+        head.append("status")
     tmp = path.with_name(f".tmp-{path.name}")
     with open(tmp, "w", newline="") as f:
         w = csv.writer(f)
@@ -282,13 +329,14 @@ def write_closures_csv(path: Path, result: SessionResult, loc: Localizer) -> Non
             names = [c.name for c in hit.candidates] + [""] * (k - len(hit.candidates))
             sims = [_number(c.similarity, ".6f") for c in hit.candidates] + \
                 [""] * (k - len(hit.candidates))
-            row = [result.names[i] if result.mode == "loop-closure" else
-                   _scan_name(result.recording, i),
+            row = [_scan_name(result.recording, i),
                    f"{result.recording.timestamps[i]:.6f}", *names, *sims,
                    "" if not hit.found else f"{hit.uncertainty:.6g}",
                    int(hit.accepted), "" if hit.p_correct is None else f"{hit.p_correct:.4f}"]
             if result.verified is not None:
                 row += _verified_columns(result.verified[i])
+            if result.status is not None:
+                row.append(result.status[i])
             w.writerow(row)
     tmp.replace(path)
 
@@ -344,9 +392,10 @@ def protocol_evaluation(result: SessionResult, loc: Localizer, radius_m: float) 
 
     rec = result.recording
     xy = rec.positions()
-    if result.mode == "loop-closure":
-        scans = [Submap(result.names[i], float(xy[i, 0]), float(xy[i, 1]),
-                        float(rec.timestamps[i]), yaw_of(rec.poses[i])) for i in range(len(rec))]
+    if result.mode == "loop-closure":  # the map: the scans the stream could use, in order
+        scans = [Submap(result.names[e], float(xy[i, 0]), float(xy[i, 1]),
+                        float(rec.timestamps[i]), yaw_of(rec.poses[i]))
+                 for e, i in enumerate(result.map_scans)]
         s = InSessionSet(rec.name, rec.root, scans)
         protocol = ProtocolOptions(exclude_seconds=float(result.exclude_s or 0.0),
                                    revisit_m=radius_m)
@@ -375,16 +424,18 @@ def _verified_evaluation(result: SessionResult, s: InSessionSet, protocol: Any) 
     from ualpr.evaluation.pipeline import evaluation_of
     from ualpr.evaluation.protocols import descriptor_l1, insession_answers_table
 
-    n = len(result.hits)
+    kept = result.map_scans
+    n = len(kept)
     width = max([len(h.candidates) for h in result.hits] + [1])
     top = np.full((n, width), -1, np.int64)
     unc, unc_sim = np.full(n, np.nan), np.full(n, np.nan)
-    for i, (hit, check) in enumerate(zip(result.hits, result.verified or [], strict=True)):
+    for e, i in enumerate(kept):
+        hit, check = result.hits[i], (result.verified or [])[i]
         if not hit.found:
             continue
-        top[i, : len(hit.candidates)] = [c.index for c in hit.candidates]
-        unc[i] = hit.uncertainty
-        unc_sim[i] = -check.proposed.similarity if check is not None else hit.uncertainty
+        top[e, : len(hit.candidates)] = [c.index for c in hit.candidates]
+        unc[e] = hit.uncertainty
+        unc_sim[e] = -check.proposed.similarity if check is not None else hit.uncertainty
     table = insession_answers_table(s, top, unc, unc_sim, exclude_s=protocol.exclude_seconds,
                                     revisit_m=protocol.revisit_m,
                                     descriptor_l1=descriptor_l1(result.queries))
@@ -464,6 +515,9 @@ def write_session(out: str | Path, result: SessionResult, loc: Localizer, *, rad
                      "auroc_ci", "auer", "auer_ci")},
         "detection": {key: json_value(v)
                       for key, v in closure_metrics(evaluation.table).items()},
+        **({"status": dict(sorted(Counter(
+            "ok" if x == "ok" else x.split(":")[0] for x in result.status).items()))}
+           if result.status is not None else {}),
         "poses_used": {"scoring": True, "heading": result.used_heading,
                        "gravity": result.used_gravity},
         "ms_per_scan": {part: 1000.0 * s / n for part, s in result.seconds.items()},
