@@ -66,7 +66,7 @@ class SessionResult:
     verified: list[VerifiedHit | None] | None = None  # per scan, where the session verified
     used_gravity: bool = False  # the poses' roll and pitch levelled the scans
     used_heading: bool = False  # the poses' heading turned the scans (a map-aligned network)
-    scan_seconds: np.ndarray | None = None  # per scan: from reading it to the decision
+    scan_seconds: np.ndarray | None = None  # per scan: from its points to the decision
     status: list[str] | None = None  # per scan: "ok", or why the stream could not use it
     map_scans: np.ndarray | None = None  # per map entry: the scan it is (loop closure)
 
@@ -184,10 +184,10 @@ def loop_closure(loc: Localizer, recording: Recording, *, exclude_s: float = 30.
     last_time = -math.inf
     with _progress(len(recording), "loop closure", progress) as bar:
         for i in range(len(recording)):
-            start = time.perf_counter()
             before = float(recording.timestamps[i] - exclude_s)
             eligible.append(loc.eligible(before) if math.isfinite(before) else 0)
             status, scan = _checked_scan(recording, i, last_time, timer)
+            start = time.perf_counter()  # the scan's points in memory: the robot's latency
             yaw = yaw_of(recording.poses[i]) if verifying is None else None
             embedded = []
             if scan is not None:

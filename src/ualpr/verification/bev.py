@@ -73,8 +73,10 @@ class BirdsEye:
         return f
 
     def forget_turned(self) -> None:
-        """Drop the turned spectra once the scan has been a query (memory of a long map)."""
+        """Drop the turned spectra and the points they are made of once the scan has been a
+        query: a candidate needs only its own spectrum (the memory of a long map)."""
         self._turned.clear()
+        self.xy = np.zeros((0, 2))
 
 
 @dataclass(frozen=True)

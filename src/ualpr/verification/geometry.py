@@ -42,8 +42,8 @@ class ScanGeometry:
         return self._voxels[which]
 
     def forget_query_role(self) -> None:
-        """Drop what only a query needs (voxel maps, turned images): a map of thousands of
-        scans keeps only what candidates need."""
+        """Drop what only a query needs (voxel maps, turned images, the image's points): a map
+        of thousands of scans keeps only what candidates need."""
         self._voxels.clear()
         self.birdseye.forget_turned()
 
@@ -61,8 +61,9 @@ def scan_geometry(points: np.ndarray, options: VerifyOptions,
         xyz = xyz[np.linspace(0, len(xyz) - 1, options.max_points).astype(np.int64)]
     level = tilt_of(gravity) if options.level and gravity is not None else np.eye(3)
     xyz = xyz @ level.T
-    fine = prepare_cloud(xyz, options.fine_voxel_m, options.neighbors)
-    coarse = prepare_cloud(xyz, options.coarse_voxel_m, options.neighbors)
+    fine = prepare_cloud(xyz, options.fine_voxel_m, options.neighbors, options.max_fine_points)
+    coarse = prepare_cloud(xyz, options.coarse_voxel_m, options.neighbors,
+                           options.max_coarse_points)
     sample = fine.xyz()
     if len(sample) > options.overlap_points:
         sample = sample[np.linspace(0, len(sample) - 1, options.overlap_points).astype(np.int64)]

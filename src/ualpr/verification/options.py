@@ -21,6 +21,8 @@ class VerifyOptions(BaseModel):
     min_range_m: float = Field(0.5, ge=0)
     max_range_m: float = Field(40.0, gt=0)
     max_points: int = Field(20000, ge=100, description="a denser scan is thinned evenly")
+    max_fine_points: int = Field(1500, ge=100, description="voxels kept at fine_voxel_m")
+    max_coarse_points: int = Field(750, ge=100, description="voxels kept at coarse_voxel_m")
     bev_cell_m: float = Field(0.5, gt=0)
     bev_size: int = Field(96, ge=16, le=1024, description="cells per side of the BEV image")
     bev_ground_clear_m: float = Field(1.2, ge=0, description="BEV: points this far above the "

@@ -51,11 +51,19 @@ class Cloud:
         return int(self.points.size())
 
 
-def prepare_cloud(xyz: np.ndarray, voxel_m: float, neighbors: int) -> Cloud:
+def prepare_cloud(xyz: np.ndarray, voxel_m: float, neighbors: int,
+                  max_points: int | None = None) -> Cloud:
     """Downsample (N, 3) points to `voxel_m` voxels, estimate covariances from `neighbors`
-    points and build the kd-tree: once per scan, reused by every pair it takes part in."""
-    points, tree = _library().preprocess_points(np.ascontiguousarray(xyz, np.float64), voxel_m,
-                                                neighbors, 1)
+    points and build the kd-tree: once per scan, reused by every pair it takes part in. Past
+    `max_points` voxels the cloud is thinned evenly first (a dense 360-degree scan): each
+    point costs about 225 bytes and a registration's time grows with them."""
+    lib = _library()
+    points, tree = lib.preprocess_points(np.ascontiguousarray(xyz, np.float64), voxel_m,
+                                         neighbors, 1)
+    if max_points is not None and points.size() > max_points:
+        kept = np.asarray(points.points())[:, :3]
+        kept = kept[np.linspace(0, len(kept) - 1, max_points).astype(np.int64)]
+        points, tree = lib.preprocess_points(np.ascontiguousarray(kept), voxel_m, neighbors, 1)
     return Cloud(points, tree, voxel_m)
 
 

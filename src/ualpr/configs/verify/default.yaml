@@ -6,6 +6,8 @@ level: true               # level each scan with gravity (roll / pitch) where it
 min_range_m: 0.5
 max_range_m: 40.0
 max_points: 20000         # a dense scan is thinned (evenly) to this many points first
+max_fine_points: 1500     # and to this many voxels at each resolution (memory: ~225 bytes a
+max_coarse_points: 750    # voxel per map entry; the time of a registration grows with them)
 # global initial guess: phase correlation of bird's-eye-view images over yaw and shift
 bev_cell_m: 0.5
 bev_size: 96
