@@ -26,8 +26,8 @@ Verified scan to decision (`verified_figures`): loop closure over a recording wi
 Context's candidates verified geometrically (`--verify`, the shipped configuration, verify-k
 10 plus the time neighbours of the first three): per scan that has candidates, the wall time
 from the raw scan's points to the verified decision, median and 90th percentile, and each
-part's share; goal <= 100 ms on 2 cores. The recording is the development pair's HKU_1 (a Livox Avia,
-`../shared/real/hku_pair`) where it is present, else a generated one.
+part's share; goal <= 100 ms on 2 cores. The recording is the development pair's HKU_1 (a
+Livox Avia, `../shared/real/hku_pair`) where it is present, else a generated one.
 
 Prints the figures, then one JSON line (the last line) merging every part's figures.
 """
