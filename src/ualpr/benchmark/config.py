@@ -7,6 +7,7 @@ errors naming the key or the file.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -45,9 +46,22 @@ class ProtocolSection(_Strict):
     flags): short real recordings need a shorter in-session exclusion window than 90 s."""
 
     exclude_seconds: float = Field(90.0, ge=0, description="in-session exclusion window")
-    revisit_m: float = Field(10.0, gt=0, description="in-session revisit radius")
+    revisit_m: float | None = Field(None, gt=0, description="in-session revisit radius "
+                                    "(default: the set's, else the paper's 10 m)")
     boundary: Literal["paper", "released"] = "paper"
-    positive_m: float | None = Field(None, gt=0, description="cross-run positives radius")
+    positive_m: float | None = Field(None, gt=0, description="cross-run positives radius "
+                                     "(default: the set's positives and radius)")
+    block_s: float | None = Field(None, gt=0, description="in-session resampling blocks of "
+                                  "this set, seconds (default: intervals.block_s)")
+    reason: str = Field("", description="why this set's protocol differs (required with "
+                        "block_s: a shorter block makes more, more correlated units)")
+
+    @model_validator(mode="after")
+    def _block_needs_a_reason(self) -> ProtocolSection:
+        if self.block_s is not None and not self.reason.strip():
+            raise ValueError("block_s needs a reason: say why this set resamples in blocks "
+                             "other than the benchmark's")
+        return self
 
     def options(self) -> ProtocolOptions:
         return ProtocolOptions(exclude_seconds=self.exclude_seconds, revisit_m=self.revisit_m,
@@ -71,6 +85,24 @@ class ArchitecturesSection(_Strict):
 
     networks: dict[str, str] = Field(min_length=1, description="name -> training config")
     train_on: list[str] = Field(default_factory=list, description="default: the benchmark's")
+
+
+class DeploySection(_Strict):
+    """A network for loop closure on a robot, trained beside the benchmark's (not a row of its
+    tables): Standard on `train_on` with `network`, e.g. sensor-frame drives and a full turn per
+    sample, so that at run time it needs no heading (docs/localization.md)."""
+
+    network: str = Field(description="training config (configs/train/)")
+    train_on: str = Field(description="its training set (training_queries_*)")
+
+
+class VerifySection(_Strict):
+    """Rows `<method>+verify`: these methods' candidates verified geometrically on the test
+    sets' own submaps (`ualpr.evaluation.verified`), beside their unverified rows."""
+
+    methods: list[str] = Field(min_length=1, description="methods of `methods:` to verify")
+    config: str = Field("default", description="configs/verify config (name or path)")
+    k: int = Field(10, ge=1, le=100, description="candidates of each method verified")
 
 
 class RuntimeSection(_Strict):
@@ -113,6 +145,8 @@ class BenchmarkConfig(_Strict):
     methods: dict[str, MethodEntry] = Field(min_length=1)
     ablation: AblationSection = Field(default_factory=AblationSection)
     architectures: ArchitecturesSection | None = None
+    deploy: DeploySection | None = None
+    verify: VerifySection | None = None
     runtime: RuntimeSection = Field(default_factory=RuntimeSection)
     intervals: IntervalsSection = Field(default_factory=IntervalsSection)
     workers: int = Field(2, ge=1, le=256, description="processes for world generation")
@@ -128,6 +162,24 @@ class BenchmarkConfig(_Strict):
         """The protocol settings of `test_set`: its `protocols` entry, else the paper's."""
         entry = self.protocols.get(test_set)
         return entry.options() if entry is not None else ProtocolOptions()
+
+    def verify_options(self) -> Any:
+        """The `VerifyOptions` of `verify.config`: a shipped name, or a path relative to the
+        config file."""
+        from ualpr.verification import load_verify_options
+
+        value = self.verify.config if self.verify is not None else "default"
+        named = "/" not in value and not value.endswith((".yaml", ".yml"))
+        return load_verify_options(value if named else self.path(value))
+
+    def bootstrap(self, test_set: str) -> BootstrapOptions:
+        """The intervals of `test_set`: the benchmark's, with the set's own block length where
+        its `protocols` entry gives one."""
+        entry = self.protocols.get(test_set)
+        options = self.intervals.options()
+        if entry is not None and entry.block_s is not None:
+            options = dataclasses.replace(options, block_s=entry.block_s)
+        return options
 
 
 def method_sections(cfg: BenchmarkConfig, name: str) -> tuple[dict, dict]:
@@ -189,6 +241,13 @@ def load_benchmark_config(path: str | Path,
                               "'reference', e.g. ensemble) in methods")
         for name, value in cfg.architectures.networks.items():
             must_exist(value, f"architectures.networks.{name}")
+    if cfg.deploy is not None:
+        must_exist(cfg.deploy.network, "deploy.network")
+    if cfg.verify is not None:
+        for name in cfg.verify.methods:
+            if name not in cfg.methods:
+                raise ConfigError(f"{path}: verify.methods: {name!r} is not one of methods")
+        cfg.verify_options()
     if cfg.data.worlds is not None:
         must_exist(cfg.data.worlds, "data.worlds")
     if cfg.data.root is not None and not cfg.path(cfg.data.root).is_dir():

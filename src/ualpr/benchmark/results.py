@@ -8,9 +8,12 @@ Layout (format 1):
      "sets": {TEST_SET: {"protocol": ..., "num_queries": n, "num_no_match": n, ...}},
      "cells": {TRAIN_SET: {METHOD: {TEST_SET: {
          "novel": bool, "recall@1": x, "auroc": x, "auer": x, ... every Table I / II metric,
-         "recall@1_ci": [lo, hi], ..., "auroc_vs_standard_ci": [lo, hi], "auroc_verdict": +1|0|-1,
+         "recall@1_ci": [lo, hi], ..., "auroc_vs_standard_ci": [lo, hi],
+         "auroc_verdict": +1|0|-1|null (null: fewer than 20 resampling units, no verdict),
+         "bootstrap_units": n,
          "degeneracy": {"checked": bool, "degenerate": bool, "reason": str, ...}}}}},
-     "averages": {TRAIN_SET: {METHOD: {"all" | "novel": {"recall@1": x, "recall@1_ci": ...}}}},
+     "averages": {TRAIN_SET: {METHOD: {"all" | "novel": {"recall@1": x, "recall@1_ci": ...,
+         "recall@1_vs_standard_ci": ..., "recall@1_vs_ensemble_ci": ... (the reference)}}}},
      "runtime_ms": {METHOD: ms per query}, "machine": "...",
      "step_seconds": {"generate": s, "train": s, "evaluate": s, "runtime": s}}
 
@@ -35,7 +38,7 @@ from ualpr.fileio import write_text_atomic
 from ualpr.report.tables import TABLE1_METRICS, CellIndex, CellResult, Estimate
 
 FORMAT = 1
-DIRECTION = {key: d for key, _, d in TABLE1_METRICS}
+DIRECTION = {**{key: d for key, _, d in TABLE1_METRICS}, "recall@100%precision": +1}
 # Everything that may differ between two correct runs of the same code and config.
 MACHINE_DEPENDENT = ("code", "runtime_ms", "machine", "step_seconds")
 # Metrics of metrics.json kept per cell (beside the interval metrics and their variants).
@@ -60,17 +63,21 @@ def _plain(value: Any) -> Any:
 
 
 def _interval_keys(suffix: str) -> Iterator[tuple[str, int]]:
+    """Each interval metric's key for the native ('') or similarity-based uncertainty: R@1
+    does not depend on the uncertainty, everything else does."""
     for key in INTERVAL_METRICS:
-        yield (key if key.startswith("recall") else key + suffix), DIRECTION[key]
+        yield (key if key == "recall@1" else key + suffix), DIRECTION[key]
 
 
 def _intervals(e: Estimate, key: str, compared: bool, baseline: str) -> dict[str, Any]:
+    """A cell's interval, and against the baseline the paired interval and the verdict: +1,
+    0, -1, or null where the units are too few to rest a verdict on (`tables.MIN_UNITS`)."""
     if not e.has_interval:
         return {}
     out: dict[str, Any] = {f"{key}_ci": [e.lo, e.hi]}
     if compared:
         out[f"{key}_vs_{baseline}_ci"] = [e.diff_lo, e.diff_hi]
-        out[f"{key}_verdict"] = e.verdict
+        out[f"{key}_verdict"] = None if e.few_units else e.verdict
     return out
 
 
@@ -91,8 +98,9 @@ def _cell_entry(index: CellIndex, cell: CellResult, baseline: str | None,
 
 
 def _averages(index: CellIndex, train: str, method: str, sets: Sequence[str],
-              baseline: str | None, level: float) -> dict[str, Any]:
-    out: dict[str, Any] = {"sets": list(sets)}
+              baseline: str | None, level: float, reference: str | None = None,
+              ) -> dict[str, Any]:
+    out: dict[str, Any] = {"sets": list(sets), "bootstrap_units": index.units(sets)}
     if not sets:
         return out
     compared = baseline is not None and method != baseline
@@ -101,6 +109,12 @@ def _averages(index: CellIndex, train: str, method: str, sets: Sequence[str],
             e = index.average_cell(train, method, sets, key, direction, baseline, level)
             out[key] = e.value
             out.update(_intervals(e, key, compared, str(baseline)))
+    if reference is not None and method not in (reference, baseline):
+        for key, direction in _interval_keys(""):  # the paired difference to the reference too
+            e = index.average_cell(train, method, sets, key, direction, reference, level)
+            if e.has_interval:
+                out[f"{key}_vs_{reference}_ci"] = [e.diff_lo, e.diff_hi]
+                out[f"{key}_vs_{reference}_verdict"] = None if e.few_units else e.verdict
     return out
 
 
@@ -134,9 +148,11 @@ def results_document(
         novel = [s for s in test_sets
                  if any(e.get(s, {}).get("novel") for e in by_method.values())]
         for method in by_method:
+            ref = reference if reference in index.methods else None
             doc["averages"].setdefault(train, {})[method] = {
-                "all": _averages(index, train, method, test_sets, compare, bootstrap.level),
-                "novel": _averages(index, train, method, novel, compare, bootstrap.level),
+                "all": _averages(index, train, method, test_sets, compare, bootstrap.level,
+                                 ref),
+                "novel": _averages(index, train, method, novel, compare, bootstrap.level, ref),
             }
     return _plain(doc)
 

@@ -139,6 +139,18 @@ def _method_of(csv: Path) -> str | None:
     return None if method is None else str(method)
 
 
+def _verified(csv: Path) -> bool:
+    """Whether the table holds verified closures (`ualpr loop-closure --verify`): its native
+    uncertainty is then the verified one, and the threshold applies to verified closures."""
+    config = csv.parent / "config.json"
+    try:
+        args = read_json(config, "evaluation config").get("arguments", {}) \
+            if config.is_file() else {}
+    except DataFormatError:
+        return False
+    return isinstance(args, dict) and bool(args.get("verify"))
+
+
 def _query_groups(table: QueryTable, source: int) -> np.ndarray:
     """One id per distinct query: its cross-run rows (one per database run) split together."""
     keys = np.stack([np.full(len(table), source), np.unique(table.set_name,
@@ -181,6 +193,11 @@ def handler(args: argparse.Namespace) -> int:
     remove_stale_temps(out, recursive=False, of=THRESHOLD_JSON)
     column = COLUMNS[args.score]
     correct, u, groups = [], [], []
+    verified = {_verified(csv) for csv in csvs}
+    if len(verified) > 1:
+        raise UalprError("the tables mix verified and unverified closures: calibrate each "
+                         "kind on its own")
+    score = "verified" if verified == {True} and args.score == "native" else args.score
     for i, csv in enumerate(csvs):
         table = QueryTable.from_csv(csv)
         correct.append(table.correct)
@@ -195,7 +212,7 @@ def handler(args: argparse.Namespace) -> int:
         raise UalprError(refusal(cal))
     record: dict[str, Any] = {
         **{k: _finite(v) for k, v in cal.to_dict().items()},
-        "accept": "uncertainty <= threshold", "score": args.score, "column": column,
+        "accept": "uncertainty <= threshold", "score": score, "column": column,
         "method": method, "tables": relative_paths(csvs, out),
         # P(correct | U) on the same queries: the probability a deployed closure carries
         "p_correct": fit_correctness(c[~held], unc[~held]).to_dict(),
@@ -209,7 +226,7 @@ def handler(args: argparse.Namespace) -> int:
     if args.quiet:
         print(out / THRESHOLD_JSON)
         return 0
-    print(f"{method} ({args.score} uncertainty): accept U <= {cal.threshold:.6g}")
+    print(f"{method} ({score} uncertainty): accept U <= {cal.threshold:.6g}")
     print(f"  calibration: {cal.num_accepted} of {cal.num_queries} queries accepted "
           f"(coverage {100 * cal.coverage:.1f}%), precision {100 * cal.precision:.2f}%; "
           f"error bound {100 * cal.error_bound:.2f}% <= {100 * (1 - cal.target_precision):.2f}% "

@@ -149,7 +149,9 @@ def fpr_at_95tpr(correct: ArrayLike, uncertainty: ArrayLike, target_tpr: float =
     Accept the queries with U <= lambda for the smallest lambda at which
     TPR = |U_C <= lambda| / |U_C| reaches `target_tpr`; return FPR = |U_I <= lambda| / |U_I| (the
     standard FPR: the paper's printed FPR equation is the error rate). Same as taking, in
-    sklearn's `roc_curve(correct, -U)`, `fpr[np.searchsorted(tpr, target_tpr, side="left")]`.
+    sklearn's `roc_curve(correct, -U, drop_intermediate=False)` (the default drops the
+    collinear thresholds that the search may land on),
+    `fpr[np.searchsorted(tpr, target_tpr, side="left")]`.
     Lower is better. NaN when all predictions are correct or all are wrong.
     """
     return _fpr_at_tpr(_groups(*_validate(correct, uncertainty)), target_tpr)
@@ -416,3 +418,118 @@ def expected_calibration_error(correct: ArrayLike, p_correct: ArrayLike, bins: i
     for part in np.array_split(order, min(bins, c.size)):
         total += len(part) * abs(float(c[part].mean()) - float(p[part].mean()))
     return 100.0 * total / c.size
+
+
+def calibrated_ece_band(p_correct: ArrayLike, bins: int = 15, draws: int = 1000,
+                        level: float = 0.95, seed: int = 0) -> tuple[float, float]:
+    """The central `level` band (%) of the ECE that a perfectly calibrated model with these
+    same predictions scores: labels drawn as Bernoulli(p), `draws` times.
+
+    ECE is biased upwards on finite sets (every bin's mean is noisy), so a calibrated model
+    scores several points on a few hundred queries; an ECE means "miscalibrated" only above
+    this band. The bins are those of `expected_calibration_error` (the sort by p does not
+    depend on the labels), so the simulation is one matrix product."""
+    p = np.asarray(p_correct, np.float64).reshape(-1)
+    if ((p < 0) | (p > 1)).any() or not np.isfinite(p).all():
+        raise ValueError("p_correct must lie in [0, 1]")
+    if p.size == 0:
+        return float("nan"), float("nan")
+    order = np.argsort(p, kind="stable")
+    parts = np.array_split(order, min(bins, p.size))
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), p.size]))
+    ece = np.zeros(draws)
+    chunk = max(1, (1 << 22) // p.size)  # draws at a time: a few MB of labels
+    for start in range(0, draws, chunk):
+        labels = rng.random((min(chunk, draws - start), p.size)) < p
+        for part in parts:
+            ece[start:start + len(labels)] += len(part) * np.abs(
+                labels[:, part].mean(axis=1) - p[part].mean())
+    ece *= 100.0 / p.size
+    tail = 50.0 * (1.0 - level)
+    lo, hi = np.percentile(ece, [tail, 100.0 - tail])
+    return float(lo), float(hi)
+
+
+def reliability_bins(correct: ArrayLike, p_correct: ArrayLike, bins: int = 15,
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The reliability diagram of `expected_calibration_error`'s equal-mass bins: per bin the
+    mean predicted P(correct), the observed share correct, and the number of queries."""
+    c, p = _validate(correct, p_correct)
+    if c.size == 0:
+        empty = np.zeros(0)
+        return empty, empty, empty.astype(np.int64)
+    order = np.argsort(p, kind="stable")
+    parts = np.array_split(order, min(bins, c.size))
+    return (np.array([p[part].mean() for part in parts]),
+            np.array([c[part].mean() for part in parts]),
+            np.array([len(part) for part in parts], np.int64))
+
+
+# --------------------------------------------------------------------------------- loop closures
+class ClosureCurve(NamedTuple):
+    """Accepting the closures of U <= each distinct U (most certain first): how many were
+    accepted, how many of those were right, and the recall (right accepted / the queries with a
+    true match, the closures there were to find), in %; `precision` likewise."""
+
+    threshold: np.ndarray
+    accepted: np.ndarray
+    right: np.ndarray
+    recall: np.ndarray
+    precision: np.ndarray
+
+
+def closure_curve(correct: ArrayLike, has_true_match: ArrayLike,
+                  uncertainty: ArrayLike) -> ClosureCurve:
+    """The precision-recall curve of loop-closure detection: a closure is accepted when its U
+    is at most the threshold (ties accepted together), right when its top-1 is correct; the
+    recall's denominator is every query with a true match, accepted or not, so a method that
+    finds few closures cannot score a high recall by being sure of them."""
+    c, u = _validate(correct, uncertainty)
+    m = _as_labels(has_true_match, "has_true_match")
+    if m.shape != c.shape:
+        raise ValueError(f"has_true_match {m.shape} and correct {c.shape} differ in shape")
+    if (c & ~m).any():
+        raise ValueError("a correct top-1 needs a true match")
+    g = _groups(c, u)
+    matches = int(m.sum())
+    with np.errstate(divide="ignore", invalid="ignore"):
+        recall = 100.0 * g.correct / matches if matches else np.full(len(g.count), np.nan)
+        precision = 100.0 * g.correct / g.count
+    return ClosureCurve(g.value, g.count, g.correct, recall, precision)
+
+
+def recall_at_precision(correct: ArrayLike, has_true_match: ArrayLike, uncertainty: ArrayLike,
+                        target: float = 100.0) -> float:
+    """The largest recall (%) of any threshold whose accepted closures are at least `target`%
+    right; at 100 (the default, what a robot's map needs): the recall at which every accepted
+    closure is right, 0 if the most certain closure is already wrong. NaN without a query that
+    has a true match."""
+    curve = closure_curve(correct, has_true_match, uncertainty)
+    if not len(curve.recall) or np.isnan(curve.recall).all():
+        return float("nan")
+    ok = curve.precision >= target - 1e-9
+    return float(curve.recall[ok].max()) if ok.any() else 0.0
+
+
+def max_f1(correct: ArrayLike, has_true_match: ArrayLike, uncertainty: ArrayLike) -> float:
+    """The best F1 (%) of closure precision and recall over every threshold (NaN without a
+    query that has a true match)."""
+    curve = closure_curve(correct, has_true_match, uncertainty)
+    if not len(curve.recall) or np.isnan(curve.recall).all():
+        return float("nan")
+    p, r = curve.precision, curve.recall
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f1 = np.where(p + r > 0, 2 * p * r / (p + r), 0.0)
+    return float(f1.max())
+
+
+def closure_ap(correct: ArrayLike, has_true_match: ArrayLike, uncertainty: ArrayLike) -> float:
+    """Area under the closure precision-recall curve (%), step-wise: the sum over thresholds of
+    the recall gained times the precision there (average precision, with the recall of closure
+    detection: a curve that stops short of 100% recall leaves its remaining area out)."""
+    curve = closure_curve(correct, has_true_match, uncertainty)
+    if not len(curve.recall) or np.isnan(curve.recall).all():
+        return float("nan")
+    gained = np.diff(curve.recall, prepend=0.0)
+    return float(np.sum(gained * curve.precision) / 100.0)
+

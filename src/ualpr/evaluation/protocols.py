@@ -9,10 +9,9 @@ into the numbers of metrics.json.
 
 Database embeddings reach the matcher with their positions and the protocol's place radius
 (`Embeddings.positions`, `place_radius_m`), for scores computed from where the retrieved places
-are; queries never carry positions. For a matcher whose uncertainty depends on more than its
-top-1 (the whole top-K, the second-best place; `Method.needs_exact_database`), the caller says
-`exact_database=True`, and the in-session protocol matches each query against exactly its own
-database.
+are; queries never carry positions. Unless a matcher's answer depends on the query and its
+top-1 alone (`Method.block_safe`), the caller says `exact_database=True`, and the in-session
+protocol matches each query against exactly its own database.
 """
 
 from __future__ import annotations
@@ -25,6 +24,8 @@ import torch
 from scipy.spatial import cKDTree
 
 from ualpr.data.sets import (
+    PAPER_POSITIVE_M,
+    PAPER_REVISIT_M,
     Boundary,
     CrossRunSet,
     InSessionSet,
@@ -40,7 +41,6 @@ from ualpr.evaluation.table import QueryTable, error_types
 
 Matcher = Callable[[Embeddings, Embeddings, int], Matches]
 RECALL_KS = tuple(range(1, 26))
-CROSS_RUN_PLACE_RADIUS_M = 25.0  # the positives' radius of Oxford / NUS and the generated sets
 
 
 def _default_matcher() -> Matcher:
@@ -101,7 +101,7 @@ def with_positives(s: CrossRunSet, radius: float) -> CrossRunSet:
                 for m, tree in enumerate(trees) if m != n}
         positives.append([{m: np.sort(np.asarray(h[i], np.int64)) for m, h in hits.items()}
                           for i in range(len(run))])
-    return CrossRunSet(s.name, s.root, s.database, s.queries, positives)
+    return CrossRunSet(s.name, s.root, s.database, s.queries, positives, radius)
 
 
 def _is_default(matcher: Matcher | None) -> bool:
@@ -164,14 +164,17 @@ def evaluate_cross_run(
     paths: list[str],
     matcher: Matcher | None = None,
     k: int = 25,
-    place_radius_m: float = CROSS_RUN_PLACE_RADIUS_M,
+    place_radius_m: float | None = None,
 ) -> QueryTable:
     """The cross-run protocol: one table row per (query, database run) with a true match.
 
     `embeddings` hold one row per entry of `paths` (normally `s.paths()`). The top-1 is correct
     when it is among the query's positives; `first_correct_rank` is read from the top
-    max(k, Recall@1% K) list. `place_radius_m` goes to the matcher with the database positions.
+    max(k, Recall@1% K) list. `place_radius_m` (None: the set's, else the paper's 25 m) goes
+    to the matcher with the database positions.
     """
+    if place_radius_m is None:
+        place_radius_m = s.place_radius_m or PAPER_POSITIVE_M
     fast = _is_default(matcher)
     matcher = matcher or _default_matcher()
     index = _row_index(embeddings, paths)
@@ -261,7 +264,7 @@ def evaluate_insession(
     paths: list[str],
     matcher: Matcher | None = None,
     exclude_s: float = 90.0,
-    revisit_m: float = 10.0,
+    revisit_m: float | None = None,
     boundary: Boundary = "paper",
     k: int = 25,
     block: int = 32,
@@ -278,6 +281,8 @@ def evaluate_insession(
     whole top-K or the second place) each query is matched against exactly its own database.
     """
     matcher = matcher or _default_matcher()
+    if revisit_m is None:
+        revisit_m = s.place_radius_m or PAPER_REVISIT_M
     if exact_database:
         block = 1
     index = _row_index(embeddings, paths)
@@ -332,7 +337,19 @@ def evaluate_insession(
         unc_sim[group] = _numpy(found.similarity_uncertainty)
     # keep exactly k_max entries per query
     top[np.arange(width)[None, :] >= k_max[:, None]] = -1
+    return _insession_table(s, order, sizes, queries, top, unc, unc_sim,
+                            descriptor_l1(emb)[queries], revisit_m)
 
+
+def _insession_table(s: InSessionSet, order: np.ndarray, sizes: np.ndarray,
+                     queries: np.ndarray, top: np.ndarray, unc: np.ndarray,
+                     unc_sim: np.ndarray, l1: np.ndarray, revisit_m: float) -> QueryTable:
+    """The in-session rows of the `queries` (positions in the time-sorted scans `order`) given
+    their answers: `top` (nq, K) time-sorted scan positions (-1: none), the native and the
+    similarity-based uncertainty, and the query descriptors' L1 norms."""
+    times, xy = s.timestamps[order], s.positions[order]
+    scan_paths = np.array(s.paths(), dtype=str)[order]
+    nq = len(queries)
     q_xy = xy[queries]
     delta = xy[top.clip(min=0)] - q_xy[:, None, :]
     dist = np.where(top >= 0, np.hypot(delta[..., 0], delta[..., 1]), np.inf)
@@ -343,14 +360,54 @@ def evaluate_insession(
     cols = {
         "db_run": [np.zeros(nq, np.int64)], "query_run": [np.full(nq, -1)],
         "query_index": [order[queries]], "query_path": [scan_paths[queries]],
-        "num_database": [c], "top1_index": [order[top1]], "top1_path": [scan_paths[top1]],
+        "num_database": [sizes[queries]], "top1_index": [order[top1]],
+        "top1_path": [scan_paths[top1]],
         "top1_distance_m": [dist[:, 0]], "correct": [correct], "has_true_match": [revisit],
         "first_correct_rank": [_first_true(hit)], "uncertainty": [unc],
         "uncertainty_similarity": [unc_sim], "query_time_s": [times[queries]],
-        "query_descriptor_l1": [descriptor_l1(emb)[queries]],
+        "query_descriptor_l1": [l1],
         "heading_change_deg": [heading_changes(xy, s.yaws[order], sizes, revisit_m)[queries]],
     }
     return _table(s.name, "insession", cols)
+
+
+def insession_answers_table(
+    s: InSessionSet, top: np.ndarray, uncertainty: np.ndarray,
+    uncertainty_similarity: np.ndarray, *, exclude_s: float = 90.0,
+    revisit_m: float | None = None, boundary: Boundary = "paper",
+    descriptor_l1: np.ndarray | None = None,
+) -> QueryTable:
+    """The in-session table of answers found elsewhere (a loop closure that verified its
+    candidates geometrically): per scan of `s`, in its own order, its ranked answers `top`
+    (N, K) as indices into `s.scans` (-1: none) and its two uncertainties. The rows, metrics
+    and intervals are then the protocol's own; an answer that is not in the scan's database
+    (too recent) is an error, not a silent leak."""
+    if revisit_m is None:
+        revisit_m = s.place_radius_m or PAPER_REVISIT_M
+    times = s.timestamps
+    if not np.isfinite(times).all():
+        raise UalprError(f"set {s.name!r}: every scan needs a timestamp for in-session evaluation")
+    n = len(s.scans)
+    top = np.asarray(top, np.int64).reshape(n, -1)
+    order = np.argsort(times, kind="stable")
+    position = np.empty(n, np.int64)
+    position[order] = np.arange(n)
+    sizes = insession_database_sizes(times[order], exclude_s, boundary)
+    queries = np.flatnonzero(sizes > 0)
+    if len(queries) == 0:
+        return QueryTable.empty()
+    ranked = np.where(top >= 0, position[top.clip(min=0)], -1)[order][queries]
+    if (ranked[:, 0] < 0).any():
+        raise UalprError(f"set {s.name!r}: a query with a database has no answer")
+    if (ranked >= sizes[queries, None]).any():
+        raise UalprError(f"set {s.name!r}: an answer lies inside its query's exclusion "
+                         f"window of {exclude_s:g} s")
+    l1 = (np.full(len(queries), np.nan) if descriptor_l1 is None
+          else np.asarray(descriptor_l1, np.float64)[order][queries])
+    return _insession_table(s, order, sizes, queries, ranked,
+                            np.asarray(uncertainty, np.float64)[order][queries],
+                            np.asarray(uncertainty_similarity, np.float64)[order][queries],
+                            l1, revisit_m)
 
 
 # --------------------------------------------------------------------------- summaries
@@ -393,6 +450,9 @@ def summarize(table: QueryTable, ks: tuple[int, ...] = RECALL_KS) -> dict[str, f
             values["fpr@95tpr"] = values.pop("fpr_at_95tpr")
         for key, value in values.items():
             out[f"{key}{suffix}"] = value
+        out[f"recall@100%precision{suffix}"] = (
+            metrics.recall_at_precision(table.correct, table.has_true_match, u)
+            if len(table) else nan)
         split = metrics.error_type_split(table.correct, table.has_true_match, u)
         split.update(metrics.direction_split(table.correct, table.has_true_match,
                                              table.heading_change_deg, u))
@@ -408,11 +468,11 @@ def summarize(table: QueryTable, ks: tuple[int, ...] = RECALL_KS) -> dict[str, f
 class ProtocolOptions:
     """The protocol settings of one evaluation (`ualpr evaluate`'s protocol flags): the largest
     K of Recall@K for both protocols, and the in-session exclusion window, revisit radius and
-    database boundary."""
+    database boundary. The radii default to the set's own (`place_radius`)."""
 
     k: int = 25
     exclude_seconds: float = 90.0
-    revisit_m: float = 10.0
+    revisit_m: float | None = None  # in-session: None = the set's radius, else the paper's
     boundary: Boundary = "paper"
     positive_m: float | None = None  # cross-run: recompute positives within this radius
 
@@ -424,7 +484,8 @@ class ProtocolOptions:
                 and np.isfinite(self.exclude_seconds) and self.exclude_seconds >= 0):
             raise UalprError(f"--exclude-seconds must be a finite number >= 0, got "
                              f"{self.exclude_seconds!r}")
-        if not (isinstance(self.revisit_m, (int, float)) and np.isfinite(self.revisit_m)
+        if self.revisit_m is not None and not (
+                isinstance(self.revisit_m, (int, float)) and np.isfinite(self.revisit_m)
                 and self.revisit_m > 0):
             raise UalprError(f"--revisit-m must be a finite number > 0, got {self.revisit_m!r}")
         if self.boundary not in ("paper", "released"):
@@ -435,16 +496,27 @@ class ProtocolOptions:
             raise UalprError(f"--positive-m must be a finite number > 0, got "
                              f"{self.positive_m!r}")
 
+    def place_radius(self, s: CrossRunSet | InSessionSet) -> float:
+        """The place radius of this evaluation of `s`: the option where given (`positive_m`
+        cross-run, `revisit_m` in-session), else the set's own, else the paper's."""
+        if isinstance(s, CrossRunSet):
+            given, paper = self.positive_m, PAPER_POSITIVE_M
+        else:
+            given, paper = self.revisit_m, PAPER_REVISIT_M
+        return float(given if given is not None else s.place_radius_m or paper)
+
     def run(self, s: CrossRunSet | InSessionSet, embeddings: Embeddings, paths: list[str],
             matcher: Matcher | None = None, *, exact_database: bool = False) -> QueryTable:
-        """The set's protocol (cross-run or in-session) with these settings; `exact_database`:
-        the matcher's uncertainty reads more than its top-1 (see `evaluate_insession`)."""
+        """The set's protocol (cross-run or in-session) with these settings and the set's place
+        radius (`place_radius`), which every matcher gets with the database positions;
+        `exact_database`: match each query against exactly its own database (see
+        `evaluate_insession`)."""
+        radius = self.place_radius(s)
         if isinstance(s, CrossRunSet):
-            radius = CROSS_RUN_PLACE_RADIUS_M
             if self.positive_m is not None:
-                s, radius = with_positives(s, self.positive_m), self.positive_m
+                s = with_positives(s, radius)
             return evaluate_cross_run(s, embeddings, paths, matcher, k=self.k,
                                       place_radius_m=radius)
         return evaluate_insession(s, embeddings, paths, matcher, exclude_s=self.exclude_seconds,
-                                  revisit_m=self.revisit_m, boundary=self.boundary, k=self.k,
+                                  revisit_m=radius, boundary=self.boundary, k=self.k,
                                   exact_database=exact_database)
