@@ -343,22 +343,25 @@ def learned_heldout(doc: dict) -> str:
             "interval excludes 0 on both other seeds and on the other training world).")
 
 
-# `benchmarks/compare_loop_closure.py --write`: loop closure with and without verification.
+# `benchmarks/compare_loop_closure.py --write`: loop closure with and without verification,
+# and MapClosures (`--peers`).
 LOOP_CLOSURE = REPO / "docs" / "results" / "loop_closure.json"
 DEVELOPMENT = ("HKU_1", "HKU_2")  # the recordings the verification was chosen on
+PEER = "MapClosures"
 
 
 def verified_loop_closure(doc: dict) -> str:
     """Per recording, each configuration's R@1, recall at 100% precision, max F1, AP, AuROC,
     the pose errors of the closures accepted at 100% precision and ms per scan; then the
-    issue's goals on the development recordings, met or by how far."""
+    issue's goals on the development recordings, MapClosures in its own unit and, on the
+    generated recordings, the goal against it, met or by how far."""
     if not LOOP_CLOSURE.is_file():
         return "No loop-closure results committed (docs/results/loop_closure.json)."
     lc = json.loads(LOOP_CLOSURE.read_text(encoding="utf-8"))
     lines = ["| recording | configuration | R@1 | recall @ 100% precision | max F1 | AP | "
-             "AuROC | pose error of accepted, median / p95 | ms per scan |",
+             "AuROC | pose error of accepted, median / p95 | ms per scan, median / mean |",
              "|---|---|---:|---:|---:|---:|---:|---|---:|"]
-    goals = []
+    goals, own, against = [], [], []
     for name, rows in lc["recordings"].items():
         role = " (development)" if name in DEVELOPMENT else ""
         for r in rows:
@@ -369,11 +372,13 @@ def verified_loop_closure(doc: dict) -> str:
             lines.append(f"| {name}{role} | {r['configuration']} | {_num(r['recall@1'])} | "
                          f"{_num(r.get('recall@100%precision'))} | {_num(r.get('max_f1'))} | "
                          f"{_num(r.get('closure_ap'))} | {_num(r['auroc'])} | {pose} | "
-                         f"{_num(r['ms_per_scan'])} |")
+                         f"{_num(r['ms_per_scan'])} / {_num(r.get('ms_per_scan_mean'))} |")
         verified = [r for r in rows if "verified" in r["configuration"]]
-        plain = [r for r in rows if "verified" not in r["configuration"]]
-        if name in DEVELOPMENT and verified and plain:
-            best = max(verified, key=lambda r: r.get("recall@100%precision") or 0)
+        plain = [r for r in rows if "verified" not in r["configuration"]
+                 and r["configuration"] != PEER]
+        peer = next((r for r in rows if r["configuration"] == PEER), None)
+        best = max(verified, key=lambda r: r.get("recall@100%precision") or 0, default=None)
+        if name in DEVELOPMENT and best and plain:
             r100 = best.get("recall@100%precision") or 0.0
             top = max(p["recall@1"] for p in plain)
             checks = [f"recall at 100% precision {_num(r100)} "
@@ -389,15 +394,57 @@ def verified_loop_closure(doc: dict) -> str:
                 checks.append("pose error median < 0.5 m / 2°, 95th percentile < 1.5 m / 5°: "
                               + ("met" if ok else "missed"))
             goals.append(f"{name} ({best['configuration']}): " + "; ".join(checks))
+        if peer is not None:
+            own.append(_peer_own_unit(name, peer["own_unit"]))
+            if name not in DEVELOPMENT and best:
+                against.append(_goal_against_peer(name, best, peer))
     text = "\n".join(lines)
     if goals:
         text += "\n\nThe goals on the development recordings: " + ". ".join(goals) + "."
+    if own:
+        text += ("\n\nMapClosures in its own unit (closures between local maps; right: the "
+                 "relative pose within the revisit radius of the recording's; accepted: more "
+                 "inliers than its `inliers_threshold`): " + ". ".join(own) + ".")
+    if against:
+        text += ("\n\nThe goal on the generated recordings (recall at 100% precision of "
+                 "ualpr's verified loop closure at least MapClosures', at no more mean ms per "
+                 "scan): " + ". ".join(against) + ".")
     protocol = lc.get("protocol", {})
     text += (f"\n\nIn-session, {protocol.get('exclude_s', 30):g} s exclusion, "
              f"{protocol.get('revisit_m', 10):g} m revisit radius; the verification config "
-             f"`{lc.get('verify', 'default')}`; ms per scan: the median wall time from reading "
-             "a raw scan to its decision (`benchmarks/compare_loop_closure.py`, 2 CPU cores).")
+             f"`{lc.get('verify', 'default')}`; ms per scan: the wall time from reading a raw "
+             "scan to its decision, median and mean over the recording "
+             "(`benchmarks/compare_loop_closure.py`, 2 CPU cores shared with other work: "
+             "timings are noisy).")
     return text
+
+
+def _peer_own_unit(name: str, u: dict) -> str:
+    """One recording's MapClosures figures in its own unit, as a sentence."""
+    text = (f"{name}: {u['local_maps']} local maps ({u['scans_per_map_median']:.0f} scans "
+            f"each on the median), {u['candidates']} candidates ({u['candidates_right']} "
+            f"right), {u['accepted']} accepted ({u['accepted_right']} right), "
+            f"{u['found_pairs']} of the {u['place_pairs']} pairs of maps that share a place "
+            "found")
+    if u.get("accepted_translation_error_median_m") is not None:
+        text += (f", the right accepted ones' pose error "
+                 f"{u['accepted_translation_error_median_m']:.2f} m / "
+                 f"{u['accepted_rotation_error_median_deg']:.1f}° on the median")
+    if u.get("odometry_error_per_map_median_percent") is not None:
+        text += (f"; its odometry's error over a local map "
+                 f"{u['odometry_error_per_map_median_percent']:.1f}% of the distance")
+    return text
+
+
+def _goal_against_peer(name: str, best: dict, peer: dict) -> str:
+    """Whether ualpr's best verified row meets the goal against MapClosures on a recording."""
+    ours, theirs = best.get("recall@100%precision") or 0.0, peer.get("recall@100%precision") or 0.0
+    ms, peer_ms = best["ms_per_scan_mean"], peer["ms_per_scan_mean"]
+    recall = ("met" if ours >= theirs else f"missed by {_num(theirs - ours)} points")
+    speed = ("met" if ms <= peer_ms else f"missed by {_num(ms - peer_ms)} ms")
+    return (f"{name} ({best['configuration']}): recall at 100% precision {_num(ours)} against "
+            f"{_num(theirs)} ({recall}), {_num(ms)} against {_num(peer_ms)} ms per scan "
+            f"({speed})")
 
 
 REAL = {"generalist": REPO / "docs" / "results" / "hku.json",
