@@ -410,19 +410,25 @@ def verified_loop_closure(doc: dict) -> str:
                  "ualpr's verified loop closure at least MapClosures', at no more mean ms per "
                  "scan): " + ". ".join(against) + ".")
     protocol = lc.get("protocol", {})
+    loads = [v for c in lc.get("conditions", {}).values() for v in (c["load_start"],
+                                                                     c["load_end"])]
+    shared = (f", at a 1-minute load of {min(loads):.1f}-{max(loads):.1f}, its own included"
+              if loads else "")
     text += (f"\n\nIn-session, {protocol.get('exclude_s', 30):g} s exclusion, "
              f"{protocol.get('revisit_m', 10):g} m revisit radius; the verification config "
              f"`{lc.get('verify', 'default')}`; ms per scan: the wall time from reading a raw "
              "scan to its decision, median and mean over the recording "
-             "(`benchmarks/compare_loop_closure.py`, 2 CPU cores shared with other work: "
-             "timings are noisy).")
+             "(`benchmarks/compare_loop_closure.py`, 2 CPU cores shared with other work"
+             f"{shared}: the timings are noisy).")
     return text
 
 
 def _peer_own_unit(name: str, u: dict) -> str:
     """One recording's MapClosures figures in its own unit, as a sentence."""
-    text = (f"{name}: {u['local_maps']} local maps ({u['scans_per_map_median']:.0f} scans "
-            f"each on the median), {u['candidates']} candidates ({u['candidates_right']} "
+    maps = u["local_maps"]
+    text = (f"{name}: {maps} local map{'s' if maps != 1 else ''} "
+            f"({u['scans_per_map_median']:.0f} scans{' each on the median' if maps > 1 else ''}"
+            f"), {u['candidates']} candidates ({u['candidates_right']} "
             f"right), {u['accepted']} accepted ({u['accepted_right']} right), "
             f"{u['found_pairs']} of the {u['place_pairs']} pairs of maps that share a place "
             "found")
