@@ -185,8 +185,9 @@ def demo_time(doc: dict) -> str:
     steps = doc.get("step_seconds", {})
     total = sum(steps.values())
     parts = ", ".join(f"{v / 60:.1f} min {k}" for k, v in steps.items() if v >= 1)
-    return (f"On {doc.get('machine') or 'the demo machine'} (no GPU, otherwise idle) the whole "
-            f"demo took {total / 60:.1f} minutes: {parts}.")
+    return (f"On {doc.get('machine') or 'the demo machine'} (no GPU) the committed demo run "
+            f"took {total / 60:.1f} minutes: {parts} (`step_seconds` of docs/results/demo.json; "
+            "wall-clock time, which other work on the same cores stretches).")
 
 
 def demo_one_pass(doc: dict) -> str:
