@@ -17,7 +17,7 @@ REPO = Path(__file__).resolve().parents[2]
 CONFIG = REPO / "configs" / "benchmark" / "smoke.yaml"
 METHODS = ("standard", "ppe", "stun", "dropout", "ensemble", "distilled", "standard+spread",
            "standard+margin", "standard+ratio", "standard+zscore", "standard+learned",
-           "scancontext")
+           "scancontext", "standard+verify", "scancontext+verify")
 TEST_SETS = ("smoke_town", "smoke_river", "smoke_town_01")
 # Everything but the run-time table, whose figures are measurements.
 DETERMINISTIC_TABLES = ("table1_native.csv", "table1_similarity.csv", "table2_error_types.csv",
@@ -45,6 +45,22 @@ def finished(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("bench") / "full"
     subprocess.run(_command(out), check=True, env=_env(), timeout=1800)
     return out
+
+
+def test_every_interval_in_results_json_has_its_value(finished):
+    """A cell or an average that carries a metric's interval carries the metric itself."""
+    from ualpr.evaluation.bootstrap import INTERVAL_METRICS
+
+    results = json.loads((finished / "results.json").read_text())
+    entries = [cell for methods in results["cells"].values() for sets in methods.values()
+               for cell in sets.values()]
+    entries += [avg for methods in results["averages"].values() for groups in methods.values()
+                for avg in groups.values()]
+    keys = [k + s for k in INTERVAL_METRICS for s in ("", "_similarity")]
+    missing = {k for e in entries for k in keys if f"{k}_ci" in e and k not in e}
+    assert not missing, missing
+    verified = results["cells"]["smoke_town"]["standard+verify"]["smoke_town_01"]
+    assert 0.0 <= verified["recall@100%precision"] <= 100.0
 
 
 def test_report_tables_and_figures_hold_finite_numbers(finished):

@@ -47,7 +47,7 @@ CELL_METRICS = ("recall@1", "recall@5", "recall@1%", "auroc", "auer", "auer_rele
                 "auroc_no_match", "auer_no_match", "num_queries", "num_correct",
                 "num_incorrect_match", "num_no_match", "recall@1_same_direction",
                 "recall@1_reverse", "auroc_same_direction", "auroc_reverse",
-                "num_same_direction", "num_reverse")
+                "num_same_direction", "num_reverse", "recall@100%precision")
 
 
 def _plain(value: Any) -> Any:
