@@ -22,19 +22,13 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "src"))  # this checkout's display names, whatever is installed
+from ualpr.methods import display_name  # noqa: E402 - after the path it comes from
+
 RESULTS = REPO / "docs" / "results" / "demo.json"
 FILES = [REPO / "README.md", REPO / "docs" / "methods.md", REPO / "docs" / "benchmark.md",
          REPO / "docs" / "worlds.md", REPO / "docs" / "localization.md"]
 
-# How the README names methods (presentation only; results.json keys are the method names).
-DISPLAY = {
-    "standard": "Standard", "ppe": "PPE", "stun": "STUN", "dropout": "MC Dropout ×5",
-    "ensemble": "Ensemble ×5", "distilled": "Distilled (5 heads)",
-    "packed": "Packed ×4 (1.5× wide)", "standard+spread": "Standard + spread",
-    "standard+margin": "Standard + margin", "standard+ratio": "Standard + ratio",
-    "standard+zscore": "Standard + z-score", "standard+learned": "Standard + learned",
-    "ensemble+learned": "Ensemble ×5 + learned", "scancontext": "Scan Context",
-}
 ABLATION = REPO / "docs" / "results" / "learned_ablation.json"
 PAPER = ("standard", "ppe", "stun", "dropout", "ensemble")
 METRICS = (("recall@1", "R@1", +1), ("auroc", "AuROC", +1), ("auer", "AuER", -1))
@@ -59,7 +53,7 @@ def _sets(doc: dict) -> list[str]:
 
 
 def _name(method: str) -> str:
-    return DISPLAY.get(method, method)
+    return display_name(method)  # the one name tables, figures and the console use
 
 
 def demo_table(doc: dict) -> str:

@@ -85,8 +85,8 @@ def test_headline_lists_every_method_over_all_and_novel_sets() -> None:
     }}}
     lines = headline(doc).splitlines()
     assert lines[0].startswith("trained on town")
-    assert lines[2].split() == ["standard", "50.0", "(40.0)", "70.2", "(65.0)", "30.0", "(–)"]
-    assert lines[3].split()[:3] == ["ensemble", "55.0", "(–)"]
+    assert lines[2].split() == ["Standard", "50.0", "(40.0)", "70.2", "(65.0)", "30.0", "(–)"]
+    assert lines[3].split()[:3] == ["Ensemble", "55.0", "(–)"]  # the display names
 
 
 def test_tensorboard_asked_for_without_it_installed_is_an_error(tmp_path: Path,

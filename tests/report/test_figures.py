@@ -10,13 +10,15 @@ from matplotlib.colors import to_hex
 from matplotlib.text import Text
 
 from ualpr import plotstyle
+from ualpr.methods import display_name
 from ualpr.report import figures
 
 METHODS = ["standard", "standard+margin", "standard+ratio", "ensemble", "ppe"]
+SHOWN = [display_name(m) for m in METHODS]  # legends name methods as every table does
 
 
 def _methods_lines(ax) -> list:
-    return [line for line in ax.get_lines() if line.get_label() in METHODS]
+    return [line for line in ax.get_lines() if line.get_label() in SHOWN]
 
 
 def _outside(inner, outer) -> bool:
@@ -48,7 +50,7 @@ def test_identical_recall_curves_stay_visible_with_distinct_styles(tmp_path, kep
     (fig,) = kept_figures
     ax = fig.axes[0]
     lines = _methods_lines(ax)
-    assert [line.get_label() for line in lines] == METHODS
+    assert [line.get_label() for line in lines] == SHOWN
     combos = {(to_hex(line.get_color()), str(line.get_linestyle()), line.get_marker())
               for line in lines}
     assert len(combos) == len(METHODS)
@@ -57,7 +59,7 @@ def test_identical_recall_curves_stay_visible_with_distinct_styles(tmp_path, kep
     assert lines[0].get_linestyle() == "-" and all(line.get_linestyle() != "-"
                                                    for line in lines[1:])
     _assert_legend_outside(fig)
-    assert [t.get_text() for t in _legend(fig).get_texts()] == METHODS
+    assert [t.get_text() for t in _legend(fig).get_texts()] == SHOWN
 
 
 def test_a_method_keeps_its_style_across_figures(tmp_path, kept_figures):
@@ -74,7 +76,7 @@ def test_a_method_keeps_its_style_across_figures(tmp_path, kept_figures):
                 for line in fig.axes[0].get_lines()}
 
     assert colours(first) == colours(second)
-    assert colours(first)["ppe"] == (to_hex(plotstyle.method_style("ppe").color),
+    assert colours(first)["PPE"] == (to_hex(plotstyle.method_style("ppe").color),
                                      plotstyle.method_style("ppe").marker)
 
 
@@ -131,7 +133,7 @@ def test_error_rejection_references_name_their_method_when_rates_differ(tmp_path
     figures.error_rejection_curves({"a": {"standard": (r, 20 - 20 * r), "ppe": (r, 40 - 40 * r)}},
                                    tmp_path / "er.png")
     labels = {line.get_label() for line in kept_figures[0].axes[0].get_lines()}
-    assert {"oracle: errors rejected first (standard)", "random rejection (standard)"} <= labels
+    assert {"oracle: errors rejected first (Standard)", "random rejection (Standard)"} <= labels
 
 
 def test_oracle_error():
@@ -175,8 +177,9 @@ def test_pareto_figure_draws_the_front_and_labels_do_not_overlap(tmp_path, kept_
     expected = figures.pareto_front(pts)
     assert expected == ["standard+spread", "standard+margin", "ppe", "packed", "ensemble"]
     assert [tuple(p) for p in front.get_xydata()] == [pts[m] for m in expected]
-    texts = [t for t in ax.texts if t.get_text() in pts]
-    assert sorted(t.get_text() for t in texts) == sorted(pts)
+    shown = {display_name(m) for m in pts}
+    texts = [t for t in ax.texts if t.get_text() in shown]
+    assert sorted(t.get_text() for t in texts) == sorted(shown)
     boxes = [Text.get_window_extent(t) for t in texts]  # the text, not its leader line
     for i, a in enumerate(boxes):
         for b in boxes[i + 1:]:

@@ -188,7 +188,7 @@ def test_runtime_table_shows_the_interquartile_range_where_the_rows_have_it():
             {"method": "ensemble5", "queries_per_s": 12.5, "ms_per_query": 80.0}]  # format 2
     table = runtime_table(rows, "GPU")
     text = to_markdown(table)
-    assert "| standard | 50.0 | 20.0 [19.5, 21.2] |" in text  # median [p25, p75]
+    assert "| Standard | 50.0 | 20.0 [19.5, 21.2] |" in text  # median [p25, p75]
     assert "| ensemble5 | 12.5 | 80.0 |" in text
     assert "interquartile range" in table.note
     assert to_csv(table).splitlines()[1] == "standard,50.0000,20.0000,19.5000,21.2500"
@@ -320,7 +320,7 @@ def test_cost_benefit_share_is_na_where_the_reference_gain_is_near_zero():
     assert set(table.footnotes) == {(r, 4) for r in range(3)}
     md = to_markdown(table)
     assert "| n/a‡ |" in md and "%" not in md.split("\n\n")[1].split("|", 1)[1]
-    assert "n/a‡: ensemble's own gain over standard is within ±0.5 AuROC points of zero" in md
+    assert "n/a‡: Ensemble's own gain over Standard is within ±0.5 AuROC points of zero" in md
     assert "trained on a (-0.2)" in table.note
     assert "n/a$^\\ddagger$" in to_latex(table) and "n/a‡" in to_html(table)
     assert to_csv(table).splitlines()[3].split(",")[4] == "nan"  # the CSV stays numeric
@@ -347,8 +347,8 @@ def test_error_type_table_bolds_only_a_real_best_improvement():
     # a difference that shows as +0.0 (float noise, or 0.04) is no best improvement
     t = error_type_table(_error_type_cells({"ppe": 1e-12, "stun": 0.04}), ["loop"], "standard")
     md = to_markdown(t)
-    assert "| a | Δppe | +0.0 | +0.0 | +0.0 | +0.0 |" in md and not t.bold  # no "-0.0" either
-    assert "| a | Δstun | +0.0 | +0.0 | +0.0 | +0.0 |" in md and "**" not in md.split("\n\n")[1]
+    assert "| a | ΔPPE | +0.0 | +0.0 | +0.0 | +0.0 |" in md and not t.bold  # no "-0.0" either
+    assert "| a | ΔSTUN | +0.0 | +0.0 | +0.0 | +0.0 |" in md and "**" not in md.split("\n\n")[1]
     # every method worse: nothing bold either (the least bad is no improvement)
     t = error_type_table(_error_type_cells({"ppe": -3.0, "stun": -1.0}), ["loop"], "standard")
     assert not t.bold
@@ -388,9 +388,9 @@ def test_a_native_uncertainty_equal_to_the_similarity_is_pointed_out():
     table = main_table(cells, ["x", "y"], "standard")
     assert table.footnotes == {(0, 1): " (= similarity)"}  # not Ensembles, not equal on one set
     md = to_markdown(table)
-    assert "| a | standard (= similarity) |" in md and "| a | ensemble |" in md
+    assert "| a | Standard (= similarity) |" in md and "| a | Ensemble |" in md
     assert "(= similarity): the method's native AuROC and AuER equal its similarity-based" in md
-    assert "standard (= similarity)" in to_latex(table) and "standard (= similarity)" in \
+    assert "Standard (= similarity)" in to_latex(table) and "Standard (= similarity)" in \
         to_html(table)
     assert to_csv(table).splitlines()[1].startswith("a,standard,")  # the CSV keeps the name
     # the similarity table is the similarity for every method: nothing to point out
@@ -427,3 +427,21 @@ def test_direction_table_shows_each_groups_numbers_the_counts_and_the_best():
     assert direction_table(_direction_cells(), ["cross"]) is None
     assert sum(span for _, span in t.groups) == len(t.header)
     assert "\\cmidrule(lr){3-6}" in to_latex(t) and "\\cmidrule(lr){7-10}" in to_latex(t)
+
+
+def test_a_method_has_one_display_name_and_the_csv_keeps_its_key():
+    """Markdown, HTML and LaTeX show `Ensemble`; the CSV, which scripts read, `ensemble`."""
+    t = difference_table(_replicated_cells(5.0), ["x", "y"], "standard")
+    assert t.title.startswith("Differences to Standard")
+    assert "| a | Ensemble |" in to_markdown(t) and "<td>Ensemble</td>" in to_html(t)
+    assert "Ensemble &" in to_latex(t)
+    assert to_csv(t).splitlines()[1].startswith("a,ensemble,")
+    runtime = [{"method": "ensemble5", "name": "ensemble", "queries_per_s": 14.0,
+                "ms_per_query": 70.0},
+               {"method": "ensemble5+verify", "name": "ensemble+verify", "queries_per_s": 9.0,
+                "ms_per_query": 110.0}]
+    table = runtime_table(runtime, "cpu")
+    assert "| Ensemble | 14.0 |" in to_markdown(table)
+    assert "| Ensemble + verification | 9.0 |" in to_markdown(table)
+    assert [r.split(",")[0] for r in to_csv(table).splitlines()[1:]] == ["ensemble5",
+                                                                         "ensemble5+verify"]

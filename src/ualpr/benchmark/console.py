@@ -14,6 +14,8 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any, TextIO
 
+from ualpr.methods import display_name
+
 
 class _Log:
     """The log file, opened once its folder exists: a run refused before any work (a bad config)
@@ -103,5 +105,5 @@ def headline(doc: Mapping[str, Any]) -> str:
                 values = [groups.get(g, {}).get(key) for g in ("all", "novel")]
                 text = [("–" if v is None else f"{v:.1f}") for v in values]
                 cells.append(f"{text[0]:>6s} {'(' + text[1] + ')':>6s}")
-            lines.append(f"  {method:24s} " + " ".join(cells))
+            lines.append(f"  {display_name(method):24s} " + " ".join(cells))
     return "\n".join(lines)

@@ -21,13 +21,12 @@ from ualpr.data.sets import CrossRunSet, InSessionSet
 from ualpr.evaluation.metrics import error_rejection_curve
 from ualpr.evaluation.reliability import reliability_diagrams
 from ualpr.evaluation.table import QueryTable
-from ualpr.methods import method_class
+from ualpr.methods import VERIFIED, display_name, method_class
 from ualpr.provenance import code_hash, environment_info, machine_name
 from ualpr.report import figures
 from ualpr.report.document import Report, write_report
 from ualpr.report.tables import (
     TABLE1_METRICS,
-    VERIFIED,
     CellIndex,
     CellResult,
     calibration_table,
@@ -159,7 +158,8 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict)
             out.append((f"Reliability of P(correct) = 1 - U, trained on {train_set}",
                         reliability_diagrams(
                             reliability, fig_dir / f"reliability_{train_set}.png",
-                            title=f"Reliability of P(correct) (trained on {train_set})")))
+                            title=f"Reliability of P(correct) (trained on {train_set})",
+                            name=display_name)))
         if train_set in ablation and ablation[train_set]:
             sizes = sorted(ablation[train_set])
             base = by_method[runner.baseline]
@@ -168,7 +168,8 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict)
                         for ts in names}
                 for key, label in (("recall@1", "R@1"), ("auroc", "AuROC"))
             }
-            out.append((f"{runner.reference} size ablation (gain over {runner.baseline}), "
+            out.append((f"{display_name(runner.reference)} size ablation (gain over "
+                        f"{display_name(runner.baseline)}), "
                         f"trained on {train_set}",
                         figures.ensemble_size_ablation(gains, sizes,
                                                        fig_dir / f"ablation_{train_set}.png")))
@@ -182,12 +183,12 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict)
             rows = np.array([index[p] for p in t.query_path])
             is_query[rows] = True
             order = np.argsort(rows)  # rejection_map wants queries in scan order
-            out.append((f"{s.name}: {method} trained on {train_set}, 50% most uncertain "
-                        "rejected",
+            out.append((f"{s.name}: {display_name(method)} trained on {train_set}, 50% most "
+                        "uncertain rejected",
                         figures.rejection_map(s.positions, t.correct[order],
                                               t.uncertainty[order], is_query,
                                               fig_dir / f"map_{train_set}_{s.name}.png",
-                                              title=f"{s.name} ({method})")))
+                                              title=f"{s.name} ({display_name(method)})")))
     return out
 
 
@@ -217,15 +218,16 @@ def _architectures(runner: BenchmarkRunner, results: dict, architectures: dict,
                    names: list[str]) -> tuple[list, list]:
     """Figure 4 and its table: the reference ensemble minus the baseline per network, test set
     and metric."""
-    from ualpr.report.tables import Table
+    from ualpr.report.tables import Label, Table
     from ualpr.training import load_config
 
     main = load_config(runner.cfg.path(runner.cfg.network)).model.name
     figs, rows = [], []
+    base, ref = runner.baseline, str(runner.reference)
+    shown = {m: display_name(m) for m in (base, ref)}
     for train_set, by_network in architectures.items():
         networks = {main: results.get(train_set, {}), **by_network}
         gains: dict[str, dict[str, dict[str, float]]] = {"R@1": {}, "AuROC": {}}
-        base, ref = runner.baseline, runner.reference
         for network, by_method in networks.items():
             if base not in by_method or ref not in by_method:
                 continue
@@ -240,13 +242,14 @@ def _architectures(runner: BenchmarkRunner, results: dict, architectures: dict,
                       value(ref, ts, "recall@1"), value(base, ts, "auroc"),
                       value(ref, ts, "auroc")] for ts in names]
         path = runner.out / "figures" / f"architectures_{train_set}.png"
-        figs.append((f"{runner.reference} minus {runner.baseline} per network (the paper's "
-                     f"Figure 4), trained on {train_set}",
-                     figures.architecture_ablation(gains, path)))
-    table = Table(f"Architectures: {runner.baseline} vs {runner.reference} per network",
-                  ["trained on", "network", "test set", f"{runner.baseline} R@1",
-                   f"{runner.reference} R@1", f"{runner.baseline} AuROC",
-                   f"{runner.reference} AuROC"], rows)
+        figs.append((f"{shown[ref]} minus {shown[base]} per network (the paper's Figure 4), "
+                     f"trained on {train_set}",
+                     figures.architecture_ablation(gains, path, title=f"{shown[ref]} minus "
+                                                   f"{shown[base]}, per network")))
+    table = Table(f"Architectures: {shown[base]} vs {shown[ref]} per network",
+                  ["trained on", "network", "test set",
+                   *(Label(f"{m} {metric}", f"{shown[m]} {metric}")
+                     for metric in ("R@1", "AuROC") for m in (base, ref))], rows)
     return figs, [("architectures", table)] if rows else []
 
 
@@ -338,7 +341,8 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
         "Every cell carries a 95% paired-bootstrap interval over queries "
         f"({runner.cfg.intervals.resamples} resamples; cross-run: query submaps with all their "
         f"database runs; in-session: blocks of {runner.cfg.intervals.block_s:g} s of scans), and "
-        f"▲ / ▼ where the interval of the difference to {runner.baseline} excludes 0. "
+        f"▲ / ▼ where the interval of the difference to {display_name(runner.baseline)} "
+        "excludes 0. "
         f"Results: results.json (code {code_hash()})."
     )
     verdicts = _verdicts(cells, names, level, base, ref)

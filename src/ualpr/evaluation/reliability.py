@@ -6,7 +6,7 @@ recording), so a calibration reads the same everywhere. Styled by `ualpr.plotsty
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import matplotlib
@@ -26,12 +26,13 @@ from ualpr.fileio import atomic_path  # noqa: E402
 
 def reliability_diagrams(
     data: Mapping[str, Mapping[str, tuple[np.ndarray, np.ndarray]]], path: Path,
-    title: str = "Reliability of P(correct)", bins: int = 15,
+    title: str = "Reliability of P(correct)", bins: int = 15, name: Callable[[str], str] = str,
 ) -> Path:
     """`data[panel][method]` = (correct, predicted P(correct)): per panel (a test set, a
     recording) the observed share correct against the mean prediction in equal-mass bins, the
     diagonal of perfect calibration, and each method's ECE with the band a calibrated model
-    with the same predictions scores (`metrics.calibrated_ece_band`) in its legend entry."""
+    with the same predictions scores (`metrics.calibrated_ece_band`) in its legend entry.
+    `name(method)`: how the legend names a method (the report passes its display names)."""
     cols = min(len(data), 3)
     rows = (len(data) + cols - 1) // cols
     fig, grid = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.4 * rows), squeeze=False)
@@ -47,7 +48,7 @@ def reliability_diagrams(
                 continue
             ece = expected_calibration_error(correct, p, bins)
             _, hi = calibrated_ece_band(p, bins)
-            ax.plot(100 * mean_p, 100 * share, label=f"{method}: ECE {ece:.1f} "
+            ax.plot(100 * mean_p, 100 * share, label=f"{name(method)}: ECE {ece:.1f} "
                     f"(calibrated ≤ {hi:.1f})", **plotstyle.method_style(method).line(rank))
         ax.set(title=panel, xlabel="predicted P(correct) (%)", ylabel="observed correct (%)",
                xlim=(0, 100), ylim=(0, 100.5))

@@ -21,10 +21,18 @@ from typing import Any
 
 from ualpr.configfile import read_yaml
 from ualpr.errors import ConfigError
-from ualpr.methods.base import Method, TrainRequest, method_class, method_names, parse_options
+from ualpr.methods.base import (
+    VERIFIED,
+    Method,
+    TrainRequest,
+    display_name,
+    method_class,
+    method_names,
+    parse_options,
+)
 
-__all__ = ["Method", "MethodConfig", "TrainRequest", "load_method_config", "method_class",
-           "method_names", "method_with_role"]
+__all__ = ["VERIFIED", "Method", "MethodConfig", "TrainRequest", "display_name",
+           "load_method_config", "method_class", "method_names", "method_with_role"]
 
 
 @dataclass

@@ -134,6 +134,9 @@ class Method(ABC):
     """
 
     name: ClassVar[str] = ""
+    # How people read the method's name: every table, figure, the console and the README show
+    # this (`display_name`); files and configs keep `name`. Empty: `name` itself.
+    title: ClassVar[str] = ""
     Options: ClassVar[type]  # dataclass of the test-time options (config `options:`)
     TrainOptions: ClassVar[type]  # dataclass of the training options (config `train:`)
     # Everything other parts ask of a method is declared here, not discovered:
@@ -318,6 +321,19 @@ def method_class(name: str) -> type[Method]:
         raise ConfigError(
             f"unknown method {name!r} (known: {', '.join(sorted(_REGISTRY))})"
         ) from None
+
+
+VERIFIED = "+verify"  # a method's row with its candidates verified geometrically
+
+
+def display_name(name: str) -> str:
+    """The one name a reader sees for method `name` (a registered name, `<name>+verify`, or
+    anything else, shown as it is): `ensemble` is "Ensemble" in tables, figures and text alike."""
+    if name.endswith(VERIFIED):
+        return display_name(name.removesuffix(VERIFIED)) + " + verification"
+    _discover()
+    cls = _REGISTRY.get(name)
+    return (cls.title or cls.name) if cls is not None else name
 
 
 def method_names() -> list[str]:

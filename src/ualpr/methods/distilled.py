@@ -178,6 +178,7 @@ class DistilledEnsemble(Method):
     """One network with M heads, matched as the ensemble it learned."""
 
     name = "distilled"
+    title = "Distilled"
     block_safe = True  # U reads the query and its top-1 alone
     Options = DistilledOptions
     TrainOptions = DistilledTrainOptions

@@ -55,6 +55,7 @@ class MCDropout(Method):
     """M stochastic passes of one dropout network."""
 
     name = "dropout"
+    title = "MC Dropout"
     block_safe = True  # U reads the query and its top-1 alone
     Options = DropoutOptions
     TrainOptions = DropoutTrainOptions

@@ -73,6 +73,7 @@ class Ensemble(Method):
     """M networks, one pass each."""
 
     name = "ensemble"
+    title = "Ensemble"
     block_safe = True  # U reads the query and its top-1 alone
     Options = EnsembleOptions
     TrainOptions = EnsembleTrainOptions

@@ -98,6 +98,7 @@ class LearnedError(Method):
     """A base method's ranking, U = the error model's P(top-1 wrong | retrieval evidence)."""
 
     name = "standard+learned"
+    title = "Standard + learned"
     base_method: ClassVar[str] = "standard"
     teacher_method = "standard"
     Options = LearnedOptions
@@ -230,6 +231,7 @@ class EnsembleLearned(LearnedError):
     """Deep Ensembles' ranking, U = P(top-1 wrong) from its evidence and member variance."""
 
     name = "ensemble+learned"
+    title = "Ensemble + learned"
     base_method = "ensemble"
     teacher_method = "ensemble"
     base_options: ClassVar[dict[str, Any]] = {"uncertainty": "variance"}

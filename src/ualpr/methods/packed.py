@@ -54,6 +54,7 @@ class PackedEnsemble(Method):
     """One packed network; its M member descriptors matched as an ensemble's."""
 
     name = "packed"
+    title = "Packed"
     block_safe = True  # U reads the query and its top-1 alone
     Options = PackedOptions
     TrainOptions = PackedTrainOptions

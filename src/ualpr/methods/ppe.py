@@ -194,6 +194,7 @@ class PPE(Method):
     """MLS ranking over Gaussian embeddings from a frozen network and a variance head."""
 
     name = "ppe"
+    title = "PPE"
     block_safe = True  # U reads the query and its top-1 alone
     Options = PPEOptions
     TrainOptions = PPETrainOptions

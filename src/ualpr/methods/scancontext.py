@@ -139,6 +139,7 @@ class ScanContext(Method):
     shown, so a larger database can change a query's top-1."""
 
     name = "scancontext"
+    title = "Scan Context"
     Options = ScanContextOptions
     TrainOptions = NoTrainOptions
     needs_runs = False

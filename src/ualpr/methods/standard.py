@@ -28,6 +28,7 @@ class Standard(Method):
     """A single place-recognition network ranked by cosine similarity."""
 
     name = "standard"
+    title = "Standard"
     block_safe = True  # U reads the query and its top-1 alone
     Options = StandardOptions
     TrainOptions = NoTrainOptions

@@ -137,6 +137,7 @@ class STUN(Method):
     """Cosine ranking of the student's descriptor; U = mean query variance."""
 
     name = "stun"
+    title = "STUN"
     block_safe = True  # U reads the query and its top-1 alone
     Options = STUNOptions
     TrainOptions = STUNTrainOptions

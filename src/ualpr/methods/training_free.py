@@ -99,19 +99,23 @@ class TrainingFreeScore(Method):
 
 class StandardSpread(TrainingFreeScore):
     name = "standard+spread"
+    title = "Standard + spread"
     score = "spread"
 
 
 class StandardMargin(TrainingFreeScore):
     name = "standard+margin"
+    title = "Standard + margin"
     score = "margin"
 
 
 class StandardRatio(TrainingFreeScore):
     name = "standard+ratio"
+    title = "Standard + ratio"
     score = "ratio"
 
 
 class StandardZScore(TrainingFreeScore):
     name = "standard+zscore"
+    title = "Standard + z-score"
     score = "zscore"

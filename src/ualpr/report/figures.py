@@ -18,6 +18,7 @@ import numpy as np  # noqa: E402
 
 from ualpr import plotstyle  # noqa: E402
 from ualpr.fileio import atomic_path  # noqa: E402
+from ualpr.methods import display_name  # noqa: E402
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:
@@ -55,7 +56,7 @@ def recall_curves(curves: Mapping[str, Mapping[str, Sequence[float]]], path: Pat
         for rank, (method, values) in enumerate(by_method.items()):
             k = np.arange(1, len(values) + 1)
             every = (rank % 4, 4) if len(values) > 12 else None
-            ax.plot(k, values, label=method, markevery=every,
+            ax.plot(k, values, label=display_name(method), markevery=every,
                     **plotstyle.method_style(method).line(rank))
         ax.set(title=test_set, xlabel="K (candidates)", ylabel="Recall@K (%)", ylim=(0, 100.5))
         ax.grid(alpha=0.3)
@@ -77,7 +78,7 @@ def precision_recall_curves(
             total = max(int(hits[-1]) if len(hits) else 0, 1)
             precision = hits / np.arange(1, len(hits) + 1)
             style = plotstyle.method_style(method).line(rank)
-            ax.plot(100 * hits / total, 100 * precision, label=method,
+            ax.plot(100 * hits / total, 100 * precision, label=display_name(method),
                     markevery=[min(len(hits) // 2 + rank * len(hits) // 50, len(hits) - 1)]
                     if len(hits) else None,
                     **style)
@@ -113,7 +114,7 @@ def error_rejection_curves(
         rates = []
         for rank, (method, (rejection, error)) in enumerate(by_method.items()):
             rejection, error = np.asarray(rejection, float), np.asarray(error, float)
-            ax.plot(100 * rejection, error, label=method,
+            ax.plot(100 * rejection, error, label=display_name(method),
                     markevery=[(len(error) * (rank + 1)) // (len(by_method) + 1)]
                     if len(error) else None,
                     **plotstyle.method_style(method).line(rank))
@@ -122,7 +123,7 @@ def error_rejection_curves(
                 first = first or (method, float(error[0]))
         if first is not None:
             method, rate = first
-            whose = "" if np.allclose(rates, rate) else f" ({method})"
+            whose = "" if np.allclose(rates, rate) else f" ({display_name(method)})"
             r = np.union1d(grid, [rate / 100])
             ref = {"color": plotstyle.REFERENCE, "linewidth": 0.8, "zorder": 1}
             ax.plot(100 * r, 100 * oracle_error(rate / 100, r), linestyle=":",
@@ -294,7 +295,8 @@ def _place_labels(fig: plt.Figure, ax: plt.Axes,
     y = spread_labels(pos[:, 1], gap, low=gap / 2, high=1 - gap / 2)
     for (method, (ms, value)), (x, _), yl in zip(shown.items(), pos, y):
         moved = abs(yl - to_axes.transform([(ms, value)])[0, 1]) > gap / 4
-        ax.annotate(method, (ms, value), xytext=(x + 0.025, yl), textcoords="axes fraction",
-                    fontsize=8, va="center", ha="left", annotation_clip=False,
+        ax.annotate(display_name(method), (ms, value), xytext=(x + 0.025, yl),
+                    textcoords="axes fraction", fontsize=8, va="center", ha="left",
+                    annotation_clip=False,
                     arrowprops={"arrowstyle": "-", "color": "0.5", "lw": 0.5,
                                 "shrinkA": 0, "shrinkB": 3} if moved else None)

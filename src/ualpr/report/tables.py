@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ualpr.evaluation.bootstrap import difference_interval, mean_over_sets, percentile_interval
+from ualpr.methods import VERIFIED, display_name
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,27 @@ def _std(values: np.ndarray | None) -> float:
     return float(np.std(finite, ddof=1)) if finite.size >= 2 else math.nan
 
 
+class Label(str):
+    """A label cell or column name: `key` (the string itself) in the CSV, which scripts and
+    `ualpr.benchmark.combine` read, and `shown` wherever a person reads the table."""
+
+    shown: str
+
+    def __new__(cls, key: str, shown: str) -> Label:
+        self = super().__new__(cls, key)
+        self.shown = shown
+        return self
+
+
+def method_label(name: str, prefix: str = "") -> Label:
+    """A method's row label: its registered name in the CSV, its display name elsewhere."""
+    return Label(prefix + name, prefix + display_name(name))
+
+
+def _shown(text: object) -> str:
+    return text.shown if isinstance(text, Label) else str(text)
+
+
 def _value(cell: object) -> object:
     return cell.value if isinstance(cell, Estimate) else cell
 
@@ -137,8 +159,8 @@ def _fmt(value: object, digits: int = 1) -> str:
             shown = f"{value.value:+.{digits}f}"
             return "+" + shown[1:] if float(shown) == 0 else shown  # no "-0.0"
         value = value.value
-    if isinstance(value, NotApplicable):
-        return str(value)
+    if isinstance(value, (NotApplicable, Label)):
+        return _shown(value)
     if isinstance(value, float):
         return "–" if math.isnan(value) else f"{value:.{digits}f}"
     return str(value)
@@ -269,7 +291,7 @@ def main_table(
         for method in index.methods:
             if not suffix and _native_is_similarity(index, env, method, test_sets):
                 table.footnotes[(len(table.rows), 1)] = SAME_AS_SIMILARITY
-            row: list[object] = [env, method]
+            row: list[object] = [env, method_label(method)]
             for ts in test_sets:
                 cell = index.get(env, method, ts)
                 for key, _, direction in TABLE1_METRICS:
@@ -288,7 +310,7 @@ def main_table(
     table.note = ("† marks a novel environment (trained elsewhere). Bold: best per column within a "
                   "training environment. Uncertainty: "
                   + ("similarity-based (−cosine)." if suffix else "each method's native one.")
-                  + (" " + VERDICT_NOTE.format(baseline=baseline) + UNITS_NOTE
+                  + (" " + VERDICT_NOTE.format(baseline=display_name(baseline)) + UNITS_NOTE
                      if _has_intervals(table) else ""))
     if table.footnotes:
         table.note += (f" {SAME_AS_SIMILARITY.strip()}: the method's native AuROC and AuER "
@@ -347,20 +369,20 @@ def error_type_table(
     the paired interval of that difference and its verdict."""
     index = CellIndex(cells)
     header = ["trained on", "method"] + [label for _, label, _ in ERROR_TYPE_METRICS]
-    table = Table("Table II: uncertainty by error type, relative to " + baseline, header, [],
-                  groups=_metric_groups(["incorrect match", "no match"], per=2),
+    table = Table("Table II: uncertainty by error type, relative to " + display_name(baseline),
+                  header, [], groups=_metric_groups(["incorrect match", "no match"], per=2),
                   subheader=["trained on", "method", "AuROC", "AuER", "AuROC", "AuER"])
     for env in index.train_envs:
         if baseline not in index.methods:
             continue
         start = len(table.rows)
-        table.rows.append([env, baseline] + [
+        table.rows.append([env, method_label(baseline)] + [
             index.average_cell(env, baseline, test_sets, key + suffix, d, None, level)
             for key, _, d in ERROR_TYPE_METRICS])
         for method in index.methods:
             if method == baseline:
                 continue
-            row: list[object] = [env, f"Δ{method}"]
+            row: list[object] = [env, method_label(method, "Δ")]
             for key, _, direction in ERROR_TYPE_METRICS:
                 value = (index.average(env, method, test_sets, key + suffix)
                          - index.average(env, baseline, test_sets, key + suffix))
@@ -373,12 +395,12 @@ def error_type_table(
         for col, (_, _, direction) in enumerate(ERROR_TYPE_METRICS, start=2):
             _bold_best(table, block, col, direction, better_than=0.0)
     table.note = (f"Averaged over {', '.join(map(index.set_label, test_sets))}. Δ rows: method "
-                  f"minus {baseline} "
+                  f"minus {display_name(baseline)} "
                   "(higher AuROC and lower AuER are better); bold: the best improvement, where "
                   "a method improves on the baseline at all.")
     if _has_intervals(table):
         table.note += (" [lo, hi]: 95% paired-bootstrap interval (of the difference in Δ rows);"
-                       f" ▲ / ▼: significantly better / worse than {baseline}.")
+                       f" ▲ / ▼: significantly better / worse than {display_name(baseline)}.")
     return table
 
 
@@ -416,7 +438,7 @@ def direction_table(cells: Sequence[CellResult], test_sets: Sequence[str],
     for env in index.train_envs:
         start = len(table.rows)
         for method in index.methods:
-            row: list[object] = [env, method]
+            row: list[object] = [env, method_label(method)]
             for ts in sets:
                 cell = index.get(env, method, ts)
                 for key, _, _ in DIRECTION_METRICS:
@@ -460,7 +482,8 @@ def difference_table(
     groups = (("all", "all sets"), ("novel", "novel sets"))
     for _, group in groups:
         header += [f"Δ{label} ({group})" for _, label, _ in TABLE1_METRICS]
-    table = Table(f"Differences to {baseline} (mean over test sets, native uncertainty)",
+    base_name = display_name(baseline)
+    table = Table(f"Differences to {base_name} (mean over test sets, native uncertainty)",
                   header, [], groups=_metric_groups([group for _, group in groups]),
                   subheader=["trained on", "method"]
                   + [f"Δ{label}" for _ in groups for _, label, _ in TABLE1_METRICS])
@@ -471,7 +494,7 @@ def difference_table(
         for method in index.methods:
             if method == baseline:
                 continue
-            row: list[object] = [env, method]
+            row: list[object] = [env, method_label(method)]
             for which, _ in groups:
                 sets = list(test_sets) if which == "all" else novel
                 for key, _, direction in TABLE1_METRICS:
@@ -482,16 +505,15 @@ def difference_table(
                                            direction, level, index.units(sets)) if sets
                                else Estimate(math.nan, signed=True))
             table.rows.append(row)
-    table.note = (f"Each cell: method minus {baseline}, [lo, hi] the 95% paired-bootstrap "
+    table.note = (f"Each cell: method minus {base_name}, [lo, hi] the 95% paired-bootstrap "
                   f"interval of the difference; ▲ / ▼: significantly better / worse (higher R@1 "
                   "and AuROC, lower AuER, are better); no mark: this benchmark cannot separate "
-                  f"the method from {baseline} on that metric, or the sets hold fewer than "
+                  f"the method from {base_name} on that metric, or the sets hold fewer than "
                   f"{MIN_UNITS} resampling units in all. Sets [resampling units]: "
                   + ", ".join(map(index.set_label, test_sets)) + ".")
     return table
 
 
-VERIFIED = "+verify"  # the suffix of a method's verified row (`ualpr.evaluation.verified`)
 CLOSURE_METRICS = (("recall@1", "R@1", +1), ("recall@100%precision", "R@100%P", +1),
                    ("auroc", "AuROC", +1))
 
@@ -520,7 +542,7 @@ def loop_closure_table(cells: Sequence[CellResult], test_sets: Sequence[str], ba
     for env in index.train_envs:
         start = len(table.rows)
         for method in index.methods:
-            row: list[object] = [env, method]
+            row: list[object] = [env, method_label(method)]
             for ts in test_sets:
                 for metric, _, direction in CLOSURE_METRICS:
                     row.append(index.cell(env, method, ts, metric, direction, compare, level))
@@ -542,7 +564,7 @@ def loop_closure_table(cells: Sequence[CellResult], test_sets: Sequence[str], ba
                   "map lives by. `+verify`: the method's candidates registered to the query "
                   "geometrically (docs/localization.md). The last column: a verified row minus "
                   "its unverified method, averaged over the sets, with the paired interval. "
-                  + VERDICT_NOTE.format(baseline=baseline) + UNITS_NOTE)
+                  + VERDICT_NOTE.format(baseline=display_name(baseline)) + UNITS_NOTE)
     return table
 
 
@@ -554,7 +576,7 @@ def calibration_table(cells: Sequence[CellResult], test_sets: Sequence[str]) -> 
     rows: list[list[object]] = []
     for env in index.train_envs:
         for method in index.methods:
-            row: list[object] = [env, method]
+            row: list[object] = [env, method_label(method)]
             for ts in test_sets:
                 cell = index.get(env, method, ts)
                 ece = cell.metrics.get("ece", math.nan) if cell else math.nan
@@ -589,7 +611,7 @@ def degeneracy_table(checks: Mapping[tuple[str, str, str], Mapping[str, object]]
         results = [checks.get((env, method, ts)) for ts in test_sets]
         if not any(r and r.get("checked") for r in results):
             continue
-        row: list[object] = [env, method]
+        row: list[object] = [env, method_label(method)]
         for r in results:
             if not r or not r.get("checked"):
                 row.append("–")
@@ -608,6 +630,12 @@ def degeneracy_table(checks: Mapping[tuple[str, str, str], Mapping[str, object]]
                       "uncertainty is their similarity are not checked.")
 
 
+def _runtime_label(row: Mapping[str, object]) -> Label:
+    """A run-time row's label: its own (`ensemble5`, members counted) in the CSV, the method's
+    display name elsewhere."""
+    return Label(str(row["method"]), display_name(str(row.get("name", row["method"]))))
+
+
 def runtime_table(runtimes: Sequence[dict], machine: str) -> Table:
     """Table III: queries per second and milliseconds per query at batch 1: the median, and
     where the rows have it (`ms_per_query_p25` / `_p75`) the interquartile range in brackets."""
@@ -615,7 +643,7 @@ def runtime_table(runtimes: Sequence[dict], machine: str) -> Table:
         return Estimate(float(r["ms_per_query"]), float(r.get("ms_per_query_p25", math.nan)),
                         float(r.get("ms_per_query_p75", math.nan)))
 
-    rows: list[list[object]] = [[r["method"], float(r["queries_per_s"]), ms(r)]
+    rows: list[list[object]] = [[_runtime_label(r), float(r["queries_per_s"]), ms(r)]
                                 for r in runtimes]
     note = "Embedding one query and retrieving it against the database."
     if any(isinstance(r[2], Estimate) and r[2].has_interval for r in rows):
@@ -637,10 +665,12 @@ def cost_benefit_table(
     and left out ('–') where it is not significant, since a share of a gain that may be zero
     means nothing."""
     ms = {r.get("name", r["method"]): float(r["ms_per_query"]) for r in runtimes}
-    labels = {r.get("name", r["method"]): r["method"] for r in runtimes}
+    labels = {r.get("name", r["method"]): _runtime_label(r) for r in runtimes}
     index = CellIndex(cells)
-    header = ["trained on", "method", "mean AuROC", "gain", f"share of {reference}'s gain",
-              "ms/query", f"cost vs {baseline}"]
+    base_name, ref_name = display_name(baseline), display_name(str(reference))
+    header = ["trained on", "method", "mean AuROC", "gain",
+              Label(f"share of {reference}'s gain", f"share of {ref_name}'s gain"),
+              "ms/query", Label(f"cost vs {baseline}", f"cost vs {base_name}")]
     table = Table("Uncertainty gain per cost", header, [])
     near_zero: list[str] = []  # the training environments where the share is n/a
     for env in index.train_envs:
@@ -672,17 +702,17 @@ def cost_benefit_table(
                     share_cell = estimate(share, ratio, level=level)
             cost = ms.get(method, math.nan)
             ratio_cost = cost / ms[baseline] if baseline in ms else math.nan
-            table.rows.append([env, labels.get(method, method), auroc, gain_cell, share_cell,
-                               cost, ratio_cost])
+            table.rows.append([env, labels.get(method, method_label(method)), auroc, gain_cell,
+                               share_cell, cost, ratio_cost])
     table.note = (f"Mean over the test sets of each method's native AuROC; gain and share relative "
-                  f"to {baseline} and {reference} (share '–' where {reference}'s gain is not "
+                  f"to {base_name} and {ref_name} (share '–' where {ref_name}'s gain is not "
                   "significant); cost from Table III.")
     if _has_intervals(table):
         table.note += (" [lo, hi]: 95% paired-bootstrap intervals; ▲ / ▼: gain significantly "
                        "above / below 0.")
     if near_zero:
-        table.note += (f" {NOT_APPLICABLE}{NEAR_ZERO_MARK}: {reference}'s own gain over "
-                       f"{baseline} is within ±{NEAR_ZERO_GAIN} AuROC points of zero (trained on "
+        table.note += (f" {NOT_APPLICABLE}{NEAR_ZERO_MARK}: {ref_name}'s own gain over "
+                       f"{base_name} is within ±{NEAR_ZERO_GAIN} AuROC points of zero (trained on "
                        f"{', '.join(dict.fromkeys(near_zero))}), so a share of it would not be "
                        "meaningful: dividing by so small a gain turns a fraction of a point into "
                        "hundreds of percent, of either sign.")
@@ -748,7 +778,7 @@ def to_markdown(table: Table) -> str:
             text += _interval_text(v) + MARKS[v.verdict]
         return text
 
-    lines = [f"**{table.title}**", "", "| " + " | ".join(table.header) + " |",
+    lines = [f"**{table.title}**", "", "| " + " | ".join(map(_shown, table.header)) + " |",
              "|" + "|".join("---" if i < 2 else "---:" for i in range(len(table.header))) + "|"]
     for r, row in enumerate(table.rows):
         lines.append("| " + " | ".join(cell(r, c, v) for c, v in enumerate(row)) + " |")
@@ -794,7 +824,7 @@ def _latex_header(table: Table) -> list[str]:
     n = len(table.header)
     if not (table.groups and sum(span for _, span in table.groups) == n
             and len(table.subheader) == n):
-        return [" & ".join(_latex_escape(h) for h in table.header) + r" \\"]
+        return [" & ".join(_latex_escape(_shown(h)) for h in table.header) + r" \\"]
     top, rules, col = [], [], 1
     for name, span in table.groups:
         if name:
@@ -804,7 +834,7 @@ def _latex_header(table: Table) -> list[str]:
             top += [""] * span
         col += span
     return [" & ".join(top) + r" \\", " ".join(rules),
-            " & ".join(_latex_escape(h) for h in table.subheader) + r" \\"]
+            " & ".join(_latex_escape(_shown(h)) for h in table.subheader) + r" \\"]
 
 
 def to_latex(table: Table, label: str = "") -> str:
@@ -882,7 +912,7 @@ def to_html(table: Table) -> str:
         align = ' class="num"' if c >= 2 else ""
         return f"<td{align}>{text}</td>"
 
-    head = "".join(f"<th>{html.escape(h)}</th>" for h in table.header)
+    head = "".join(f"<th>{html.escape(_shown(h))}</th>" for h in table.header)
     body = "\n".join(
         "<tr>" + "".join(cell(r, c, v) for c, v in enumerate(row)) + "</tr>"
         for r, row in enumerate(table.rows)
