@@ -1,5 +1,6 @@
 """Render an HTML report in a real headless browser and report what a reader would see broken:
-images that do not decode, and tables wider than their container with no scroll wrapper.
+images that do not decode, tables wider than their container with no scroll wrapper, and
+where the summary's table (`#summary table`) lies on the first screen.
 
 Chromium's own headless mode runs a probe script injected before `</body>` and prints the DOM
 (`--dump-dom`), so no driver library is needed; tests skip where no browser is installed.
@@ -27,10 +28,14 @@ window.addEventListener('load', () => {
     const box = (wrap || t).parentElement;
     if (t.scrollWidth > box.clientWidth + 1 && !scrolls) overflowing.push(n);
   });
+  const first = document.querySelector('#summary table');
+  const box = first && first.getBoundingClientRect();
+  const summary = first && {top: box.top, bottom: box.bottom, left: box.left, right: box.right,
+    text: first.innerText};
   const out = document.createElement('pre');
   out.id = 'ualpr-probe';
   out.textContent = JSON.stringify({images: document.images.length, broken,
-    tables: document.querySelectorAll('table').length, overflowing});
+    tables: document.querySelectorAll('table').length, overflowing, summary});
   document.body.appendChild(out);
 });
 </script>"""
@@ -45,16 +50,19 @@ def browser() -> str:
     return found
 
 
+SCREEN = (1400, 900)  # the first screen a reader sees, in CSS pixels
+
+
 def probe(html: Path, work: Path) -> dict:
-    """{images, broken: [alt...], tables, overflowing: [table index...]} of `html` as rendered
-    at 1280 x 900."""
+    """{images, broken: [alt...], tables, overflowing: [table index...], summary: {top, bottom,
+    left, right, text} of the summary's table or None} of `html` as rendered at `SCREEN`."""
     page = work / "probed.html"
     page.write_text(html.read_text(encoding="utf-8").replace("</body>", PROBE + "</body>"),
                     encoding="utf-8")
     run = subprocess.run(
         [browser(), "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=10000",
-         "--window-size=1280,900", f"--user-data-dir={work / 'profile'}", "--dump-dom",
-         page.as_uri()], capture_output=True, text=True, timeout=180)
+         f"--window-size={SCREEN[0]},{SCREEN[1]}", f"--user-data-dir={work / 'profile'}",
+         "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=180)
     found = re.search(r'<pre id="ualpr-probe">(.*?)</pre>', run.stdout, re.S)
     assert found, f"the browser did not run the probe (exit {run.returncode}): {run.stderr[-500:]}"
     return json.loads(found.group(1))

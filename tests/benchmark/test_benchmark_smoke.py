@@ -67,15 +67,29 @@ def test_report_tables_and_figures_hold_finite_numbers(finished):
     assert (finished / "figures" / "architectures_smoke_town.png").stat().st_size > 1000
     html = (finished / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 6
+    assert html.index("id='summary'") < html.index("<nav>") < html.index("Table I:")
+    assert (finished / "figures" / "forest_smoke_town.png").stat().st_size > 1000
+    tidy = (finished / "tables" / "tidy.csv").read_text()
+    assert "nan" not in tidy.lower() and len(tidy.splitlines()) > 100
 
 
 def test_the_html_report_renders_in_a_real_browser(finished, tmp_path):
     """Every figure decodes and no table is wider than the page without its scroll wrapper."""
-    from browser_probe import probe
+    from browser_probe import SCREEN, probe
 
     seen = probe(finished / "report.html", tmp_path)
     assert seen["images"] >= 6 and seen["broken"] == []
     assert seen["tables"] >= 5 and seen["overflowing"] == []
+    # the verdict on the first screen: the summary's table whole, averages with intervals
+    box = seen["summary"]
+    assert box is not None and box["bottom"] <= SCREEN[1] and box["right"] <= SCREEN[0], box
+    assert "all sets" in box["text"] and box["text"].count("[") >= len(METHODS)
+
+
+def test_the_latex_tables_compile_in_an_ieee_paper(finished, tmp_path):
+    from latex_probe import compile_tables
+
+    assert compile_tables(sorted((finished / "tables").glob("*.tex")), tmp_path) == []
 
 
 def test_killed_run_resumes_to_the_same_tables(finished, tmp_path):

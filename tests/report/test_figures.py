@@ -192,3 +192,19 @@ def test_spread_labels_keeps_the_gap_and_the_bounds():
     s = np.sort(y)
     assert (np.diff(s) >= 0.05 - 1e-12).all() and s.max() <= 1.0 and s.min() >= 0.0
     assert y[4] == pytest.approx(0.2)  # a label with room stays at its point
+
+
+def test_forest_plot_draws_every_difference_with_its_interval_on_shared_rows(tmp_path,
+                                                                             kept_figures):
+    data = {metric: {"all sets": {"ppe": (1.0, -0.5, 2.5), "ensemble": (6.5, 5.4, 7.7)},
+                     "novel sets": {"ppe": (0.5, -1.0, 2.0), "ensemble": (6.0, 4.0, 8.0)}}
+            for metric in ("R@1", "AuROC", "AuER")}
+    figures.forest(data, tmp_path / "f.png")
+    fig = kept_figures[0]
+    axes = [ax for ax in fig.axes if ax.get_visible()]
+    assert len(axes) == 3 and axes[0].get_shared_y_axes().joined(axes[0], axes[2])
+    assert [t.get_text() for t in axes[0].get_yticklabels()] == ["PPE", "Ensemble"]
+    assert "lower is better" in axes[2].get_title()
+    spans = {tuple(np.round(line.get_xdata(), 1)) for line in axes[0].get_lines()}
+    assert {(5.4, 7.7), (-0.5, 2.5), (4.0, 8.0), (-1.0, 2.0)} <= spans  # every interval
+    assert any(tuple(line.get_xdata()) == (0, 0) for line in axes[0].get_lines())  # the zero

@@ -1,14 +1,16 @@
+import csv
+import io
 import math
 import re
-import shutil
-import subprocess
 
 import numpy as np
 import pytest
 
-from ualpr.report.document import Report, write_report
+from ualpr.report.document import Report, Section, write_report
 from ualpr.report.figures import error_rejection_curves, rejection_map
+from ualpr.report.latex import latex_caption, to_latex
 from ualpr.report.tables import (
+    CellIndex,
     CellResult,
     Table,
     cost_benefit_table,
@@ -16,12 +18,10 @@ from ualpr.report.tables import (
     difference_table,
     direction_table,
     error_type_table,
-    latex_caption,
     main_table,
     runtime_table,
     to_csv,
     to_html,
-    to_latex,
     to_markdown,
 )
 
@@ -98,15 +98,21 @@ def test_write_report_embeds_figures(tmp_path):
     pos = np.c_[np.linspace(0, 100, 20), np.zeros(20)]
     is_q = np.arange(20) >= 5
     m = rejection_map(pos, np.arange(15) % 2 == 0, np.arange(15.0), is_q, tmp_path / "map.png")
-    rep = Report("t", tables=[("table1", main_table(cells, ["a", "b"], "standard")),
-                              ("table3", runtime_table([{"method": "standard", "queries_per_s": 5.0,
-                                                         "ms_per_query": 200.0}], "cpu"))],
-                 figures=[("er", fig), ("map", m)], provenance={"seed": 0})
+    runtime = runtime_table([{"method": "standard", "queries_per_s": 5.0, "ms_per_query": 200.0}],
+                            "cpu")
+    rep = Report("t", sections=[
+        Section("Per test set", tables=[("table1", main_table(cells, ["a", "b"], "standard"))]),
+        Section("Cost", tables=[("table3", runtime)], figures=[("er", fig), ("map", m)])],
+        facts=[("seed", "0")], links=[("results.json", "results.json")])
     out = write_report(rep, tmp_path)
     html = out["html"].read_text()
     assert html.count("data:image/png;base64,") == 2
     assert (tmp_path / "tables" / "table1.tex").exists()
     assert "figures/er.png" in out["markdown"].read_text()
+    # a table of contents, every section under its anchor, a link to results.json, no dump
+    assert "<li><a href='#per-test-set'>Per test set</a></li>" in html
+    assert "<section id='cost'>" in html and "<a href='results.json'>" in html
+    assert "<pre" not in html and "{" not in html.split("<body>", 1)[1].split("<section")[0]
 
 
 def _replicated_cells(shift: float):
@@ -218,23 +224,25 @@ def test_latex_is_booktabs_with_grouped_headers_a_label_and_escaped_names():
     lines = tex.splitlines()
     assert "\\hline" not in tex
     assert [lines.count(rule) for rule in ("\\toprule", "\\midrule", "\\bottomrule")] == [1, 1, 1]
-    # the caption is the title without "Table I:", and a label is there without being asked
+    # the caption is the title without "Table I:", capitalised; one training set: no column for
+    # it, the caption names it; a label is there without being asked
     caption = next(line for line in lines if line.startswith("\\caption{"))
-    assert caption == "\\caption{place recognition and uncertainty per test set}"
+    assert caption == ("\\caption{Place recognition and uncertainty per test set, trained on "
+                       "home\\_env}")
     assert "\\label{tab:place-recognition-and-uncertainty-per-test-set}" in lines
     assert "\\label{tab:table1_native}" in to_latex(table, label="table1_native")
     # two header rows: each set's name over its R@1 / AuROC / AuER, with a rule under it
     top = lines.index("\\toprule")
     groups, rules, labels = lines[top + 1:top + 4]
-    assert groups == (" &  & \\multicolumn{3}{c}{night\\_50\\%} & \\multicolumn{3}{c}{loop\\#1} "
+    assert groups == (" & \\multicolumn{3}{c}{night\\_50\\%} & \\multicolumn{3}{c}{loop\\#1} "
                       "& \\multicolumn{3}{c}{average} \\\\")
-    assert rules == "\\cmidrule(lr){3-5} \\cmidrule(lr){6-8} \\cmidrule(lr){9-11}"
-    assert labels == "trained on & method" + " & R@1 & AuROC & AuER" * 3 + " \\\\"
+    assert rules == "\\cmidrule(lr){2-4} \\cmidrule(lr){5-7} \\cmidrule(lr){8-10}"
+    assert labels == "method" + " & R@1 & AuROC & AuER" * 3 + " \\\\"
     assert lines[top + 4] == "\\midrule"
     # every body row has as many columns as the header: `&` in a name is escaped
     body = lines[top + 5:lines.index("\\bottomrule")]
-    assert len(body) == 2 and all(_columns(row) == 11 for row in body)
-    assert body[1].startswith("home\\_env & ens\\_5 \\& co & ")
+    assert len(body) == 2 and all(_columns(row) == 10 for row in body)
+    assert body[1].startswith("ens\\_5 \\& co & ")
     assert "night_50" not in tex.replace("night\\_50", "")  # no bare underscore left
 
 
@@ -258,43 +266,120 @@ def test_every_grouped_table_spans_its_columns():
 
 def test_latex_captions_drop_only_the_table_number():
     assert latex_caption("Table I bis: similarity-based uncertainty") == \
-        "similarity-based uncertainty"
+        "Similarity-based uncertainty"
     assert latex_caption("Table III: run time per query at batch 1 on cpu") == \
-        "run time per query at batch 1 on cpu"
+        "Run time per query at batch 1 on cpu"
     assert latex_caption("Table of contents: not a number") == "Table of contents: not a number"
     assert latex_caption("Uncertainty gain per cost") == "Uncertainty gain per cost"
 
 
-LATEX_ENGINE = shutil.which("pdflatex") or shutil.which("lualatex")
+def test_table_one_is_split_for_an_ieee_page_with_the_averages_on_their_own():
+    """Seven sets of R@1 / AuROC / AuER with intervals are too wide for any page: Table I is
+    cut by groups of sets, each part a `table*` within the text width, the averages a table of
+    their own; one training set is named in the captions, not in a column."""
+    from report_cells import SETS, wide_cells
+
+    from ualpr.report import latex
+
+    tex = to_latex(main_table(wide_cells(), SETS, "standard"), label="table1_native")
+    parts = tex.split("\\begin{table")[1:]
+    assert len(parts) >= 3
+    captions = re.findall(r"\\caption\{(.*)\}", tex)
+    assert all(c.startswith("Place recognition") and c.endswith("trained on oldtown")
+               for c in captions)
+    assert "(average over the test sets)" in captions[-1]
+    assert re.findall(r"\\label\{(.*)\}", tex)[:2] == ["tab:table1_native", "tab:table1_native-2"]
+    shown = [name.replace("\\_", "_") for c in captions[:-1]
+             for name in re.findall(r"(\w+\\?_?\w*) \[170\]", c)]
+    assert sorted(set(shown)) == sorted(SETS)  # every set in exactly one part
+    assert "trained on &" not in tex and "oldtown & " not in tex
+    for part in parts:
+        header = part.split("\\toprule\n", 1)[1].split("\n", 1)[0]
+        assert _columns(header) <= 1 + 3 * 3  # the method and at most three sets
+    assert latex.TEXT_WIDTH == 516.0  # IEEEtran's \textwidth
+
+
+def test_tidy_csv_has_one_row_per_number_and_no_nan(tmp_path):
+    from report_cells import METHODS, SETS, runtime_rows, wide_cells
+
+    from ualpr.report.tidy import COLUMNS, tidy_csv
+
+    cells = wide_cells()
+    cells.append(CellResult("oldtown", "ensemble", "campus_loop", True, {"auroc": float("nan")}))
+    rows = list(csv.DictReader(io.StringIO(tidy_csv(cells, [*SETS, "campus_loop"], "standard",
+                                                     runtime_rows()))))
+    assert tuple(rows[0]) == COLUMNS
+    r1 = [r for r in rows if r["metric"] == "recall@1" and r["test_set"] in SETS]
+    assert len(r1) == len(METHODS) * len(SETS)
+    cell = next(r for r in r1 if r["method"] == "ensemble" and r["test_set"] == "suburb")
+    assert cell["method_name"] == "Ensemble" and cell["novel"] == "True" and cell["unit"] == "%"
+    assert float(cell["lo"]) < float(cell["value"]) < float(cell["hi"])
+    assert cell["verdict"] in ("-1", "0", "1") and cell["resampling_units"] == "170"
+    base = next(r for r in r1 if r["method"] == "standard")
+    assert base["diff_lo"] == base["verdict"] == ""  # the baseline is not compared with itself
+    means = {r["test_set"] for r in rows if r["metric"] == "auroc" and r["method"] == "ppe"}
+    assert {"mean of all sets", "mean of novel sets"} <= means
+    undefined = next(r for r in rows if r["test_set"] == "campus_loop")
+    assert undefined["value"] == "" and undefined["lo"] == ""
+    assert "nan" not in tidy_csv(cells, [*SETS, "campus_loop"], "standard").lower()
+    ms = [r for r in rows if r["metric"] == "ms_per_query"]
+    assert len(ms) == len(METHODS) and ms[0]["unit"] == "ms" and ms[0]["test_set"] == ""
+
+
+def test_summary_table_is_the_verdict_in_one_compact_table():
+    from report_cells import METHODS, SETS, runtime_rows, wide_cells
+
+    from ualpr.report.tables import summary_table
+
+    t = summary_table(wide_cells(), SETS, "standard", runtime_rows())
+    assert [str(r[0]) for r in t.rows] == list(METHODS)  # one training set: no column for it
+    assert t.header[1:4] == ["R@1 (all sets)", "AuROC (all sets)", "AuER (all sets)"]
+    assert t.header[4:7] == ["R@1 (novel sets)", "AuROC (novel sets)", "AuER (novel sets)"]
+    assert t.header[7:] == ["ms/query", "cost vs standard"]
+    ens = t.rows[METHODS.index("ensemble")]
+    index = CellIndex(wide_cells())
+    assert ens[1].value == pytest.approx(index.average("oldtown", "ensemble", SETS, "recall@1"))
+    novel = [s for s in SETS if s not in ("oldtown", "oldtown_02")]
+    assert ens[5].value == pytest.approx(index.average("oldtown", "ensemble", novel, "auroc"))
+    assert all(e.has_interval for e in ens[1:7]) and ens[8] == pytest.approx(14.0 / 10.0)
+    assert t.rows[0][1].verdict == 0 and any(r[2].verdict for r in t.rows[1:])
+    assert "<th colspan='3'>all sets</th>" in to_html(t)
+
+
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(LATEX_ENGINE is None,
-                    reason="no LaTeX engine (pdflatex or lualatex) on PATH to compile the tables")
-def test_latex_tables_compile(tmp_path):
+def test_latex_tables_compile_in_an_ieee_two_column_paper(tmp_path):
+    """Every table the report writes, at the demo's width (and with LaTeX's special characters
+    in the names), compiles in IEEEtran without an overfull box or a float too large."""
+    from latex_probe import compile_tables
+    from report_cells import SETS, runtime_rows, wide_cells
+
+    from ualpr.report.tables import summary_table
+
     cells = _replicated_cells(5.0)
     runtime = [{"method": "standard", "name": "standard", "queries_per_s": 50.0,
                 "ms_per_query": 20.0},
                {"method": "ensemble5", "name": "ensemble", "queries_per_s": 14.0,
                 "ms_per_query": 70.0}]
-    tables = [main_table(cells, ["x", "y"], "standard"),
+    wide = wide_cells()
+    tables = [summary_table(wide, SETS, "standard", runtime_rows()),
+              main_table(wide, SETS, "standard"),
+              main_table(wide, SETS, "standard", suffix="_similarity"),
+              difference_table(wide, SETS, "standard"),
+              cost_benefit_table(wide, runtime_rows(), "standard", "ensemble"),
+              runtime_table(runtime_rows(), "AMD EPYC 7B13 (2 CPUs)"),
+              main_table(cells, ["x", "y"], "standard"),
               main_table(_awkward_cells(), ["night_50%", "loop#1"], "standard"),
               error_type_table(_cells(), ["c_loop"], "standard"),
-              difference_table(cells, ["x", "y"], "standard"),
-              runtime_table(runtime, "cpu"),
-              cost_benefit_table(cells, runtime, "standard", "ensemble"),
               cost_benefit_table(_replicated_cells(0.0), runtime, "standard", "ensemble"),
-              degeneracy_table({("a", "stun", "x"): {"checked": True, "spearman_l1": 0.95,
-                                                     "degenerate": True}}, ["x", "y"])]
-    body = "\n".join(to_latex(t, label=f"t{i}") for i, t in enumerate(tables))
-    (tmp_path / "doc.tex").write_text(
-        "\\documentclass{article}\n\\usepackage[margin=1cm,landscape]{geometry}\n"
-        "\\usepackage{booktabs,amssymb}\n\\begin{document}\n" + body + "\n\\end{document}\n",
-        encoding="utf-8")
-    done = subprocess.run([LATEX_ENGINE, "-interaction=nonstopmode", "-halt-on-error", "doc.tex"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stdout[-3000:]
-    assert (tmp_path / "doc.pdf").stat().st_size > 0
+              degeneracy_table({("a", m, ts): {"checked": True, "spearman_l1": 0.95,
+                                               "degenerate": True}
+                                for m in ("stun", "ppe") for ts in SETS}, list(SETS))]
+    rep = Report("t", sections=[Section("All", tables=[(f"t{i}", t)
+                                                      for i, t in enumerate(tables)])])
+    write_report(rep, tmp_path / "out")
+    assert compile_tables(sorted((tmp_path / "out" / "tables").glob("*.tex")), tmp_path) == []
 
 
 def _gain_cells(ensemble_gain: float):
@@ -370,7 +455,8 @@ def test_html_tables_scroll_and_the_report_wraps_every_one(tmp_path):
         html = to_html(table)
         assert html.count(wrapper) == 1 and html.count("<table") == 1
         assert "</table></div>" in html
-    rep = Report("t", tables=[(f"t{i}", t) for i, t in enumerate(tables)])
+    rep = Report("t", sections=[Section("All", tables=[(f"t{i}", t)
+                                                    for i, t in enumerate(tables)])])
     page = write_report(rep, tmp_path)["html"].read_text()
     assert page.count("<table") == page.count(wrapper) == 3
     assert ".table-scroll{overflow-x:auto" in page
@@ -426,7 +512,7 @@ def test_direction_table_shows_each_groups_numbers_the_counts_and_the_best():
     assert sim.rows[0][2:6] == [80.0, 20.0, 1.0, 2.0] and "similarity-based" in sim.note
     assert direction_table(_direction_cells(), ["cross"]) is None
     assert sum(span for _, span in t.groups) == len(t.header)
-    assert "\\cmidrule(lr){3-6}" in to_latex(t) and "\\cmidrule(lr){7-10}" in to_latex(t)
+    assert "\\cmidrule(lr){2-5}" in to_latex(t) and "\\cmidrule(lr){6-9}" in to_latex(t)
 
 
 def test_a_method_has_one_display_name_and_the_csv_keeps_its_key():

@@ -32,6 +32,7 @@ from ualpr.configfile import read_yaml
 from ualpr.errors import UalprError
 from ualpr.evaluation.bootstrap import BootstrapOptions, pool_seeds
 from ualpr.fileio import read_csv_rows, write_text_atomic
+from ualpr.report.latex import to_latex
 from ualpr.report.tables import (
     CellResult,
     Table,
@@ -40,7 +41,6 @@ from ualpr.report.tables import (
     error_type_table,
     main_table,
     to_csv,
-    to_latex,
     to_markdown,
 )
 

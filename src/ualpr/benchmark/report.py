@@ -21,14 +21,17 @@ from ualpr.data.sets import CrossRunSet, InSessionSet
 from ualpr.evaluation.metrics import error_rejection_curve
 from ualpr.evaluation.reliability import reliability_diagrams
 from ualpr.evaluation.table import QueryTable
+from ualpr.fileio import write_text_atomic
 from ualpr.methods import VERIFIED, display_name, method_class
 from ualpr.provenance import code_hash, environment_info, machine_name
 from ualpr.report import figures
-from ualpr.report.document import Report, write_report
+from ualpr.report.document import Report, Section, write_report
 from ualpr.report.tables import (
     TABLE1_METRICS,
     CellIndex,
     CellResult,
+    Estimate,
+    Table,
     calibration_table,
     cost_benefit_table,
     degeneracy_table,
@@ -38,7 +41,9 @@ from ualpr.report.tables import (
     loop_closure_table,
     main_table,
     runtime_table,
+    summary_table,
 )
+from ualpr.report.tidy import tidy_csv
 
 if TYPE_CHECKING:
     import torch
@@ -117,9 +122,9 @@ def _verdicts(cells: list[CellResult], names: list[str], level: float, baseline:
             verdict = {1: "better", -1: "worse", 0: "not separated"}[diff.verdict]
             parts.append(f"{label} {value:+.1f} [{diff.diff_lo:+.1f}, {diff.diff_hi:+.1f}]: "
                          f"{verdict}")
-        lines.append(f"Trained on {env}, {reference} minus {baseline} on the average over the "
-                     f"test sets (95% paired-bootstrap interval of the difference): "
-                     + "; ".join(parts) + ".")
+        lines.append(f"Trained on {env}, {display_name(reference)} minus "
+                     f"{display_name(baseline)} on the mean over the test sets (95% "
+                     "paired-bootstrap interval of the difference): " + "; ".join(parts) + ".")
     return lines
 
 
@@ -127,9 +132,14 @@ def _table(runner: BenchmarkRunner, train_set: str, method: str, test_set: str) 
     return read_query_table(runner.out, train_set, method, test_set)
 
 
-def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict) -> list:
+def _figures(runner: BenchmarkRunner, sets: list, results: dict,
+             ablation: dict) -> dict[str, list[tuple[str, Path]]]:
+    """The figures by the report section they belong to: curves, calibration, ablation,
+    route."""
     fig_dir = runner.out / "figures"
-    out: list[tuple[str, Path]] = []
+    by_kind: dict[str, list[tuple[str, Path]]] = {
+        "curves": [], "calibration": [], "ablation": [], "route": []}
+    out = by_kind["curves"]
     names = [s.name for s in sets]
     for train_set, by_method in results.items():
         recall = {ts: {m: [by_method[m][ts].get(f"recall@{k}", math.nan) for k in RECALL_KS]
@@ -155,7 +165,8 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict)
         if probabilistic:
             reliability = {ts: {m: (pr[ts][m][0], 1.0 - pr[ts][m][1]) for m in probabilistic}
                            for ts in names}
-            out.append((f"Reliability of P(correct) = 1 - U, trained on {train_set}",
+            by_kind["calibration"].append((f"Reliability of P(correct) = 1 - U, trained on "
+                                           f"{train_set}",
                         reliability_diagrams(
                             reliability, fig_dir / f"reliability_{train_set}.png",
                             title=f"Reliability of P(correct) (trained on {train_set})",
@@ -168,11 +179,11 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict)
                         for ts in names}
                 for key, label in (("recall@1", "R@1"), ("auroc", "AuROC"))
             }
-            out.append((f"{display_name(runner.reference)} size ablation (gain over "
-                        f"{display_name(runner.baseline)}), "
-                        f"trained on {train_set}",
-                        figures.ensemble_size_ablation(gains, sizes,
-                                                       fig_dir / f"ablation_{train_set}.png")))
+            path = fig_dir / f"ablation_{train_set}.png"
+            by_kind["ablation"].append((
+                f"{display_name(str(runner.reference))} size ablation (gain over "
+                f"{display_name(runner.baseline)}), trained on {train_set}",
+                figures.ensemble_size_ablation(gains, sizes, path)))
         insession = [s for s in sets if isinstance(s, InSessionSet)]
         if insession:
             s = insession[0]
@@ -183,13 +194,13 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict, ablation: dict)
             rows = np.array([index[p] for p in t.query_path])
             is_query[rows] = True
             order = np.argsort(rows)  # rejection_map wants queries in scan order
-            out.append((f"{s.name}: {display_name(method)} trained on {train_set}, 50% most "
-                        "uncertain rejected",
-                        figures.rejection_map(s.positions, t.correct[order],
-                                              t.uncertainty[order], is_query,
-                                              fig_dir / f"map_{train_set}_{s.name}.png",
-                                              title=f"{s.name} ({display_name(method)})")))
-    return out
+            path = fig_dir / f"map_{train_set}_{s.name}.png"
+            by_kind["route"].append((
+                f"{s.name}: {display_name(method)} trained on {train_set}, 50% most uncertain "
+                "rejected",
+                figures.rejection_map(s.positions, t.correct[order], t.uncertainty[order],
+                                      is_query, path, title=f"{s.name} ({display_name(method)})")))
+    return by_kind
 
 
 def _pareto(runner: BenchmarkRunner, cells: list[CellResult], runtime: list[dict]) -> list:
@@ -218,7 +229,7 @@ def _architectures(runner: BenchmarkRunner, results: dict, architectures: dict,
                    names: list[str]) -> tuple[list, list]:
     """Figure 4 and its table: the reference ensemble minus the baseline per network, test set
     and metric."""
-    from ualpr.report.tables import Label, Table
+    from ualpr.report.tables import Label
     from ualpr.training import load_config
 
     main = load_config(runner.cfg.path(runner.cfg.network)).model.name
@@ -256,60 +267,65 @@ def _architectures(runner: BenchmarkRunner, results: dict, architectures: dict,
 def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet],
                  results: dict, ablation: dict, runtime: list[dict],
                  architectures: dict | None = None) -> Path:
+    """Every table and figure from the files on disk, results.json, and the report: the
+    verdict first (`summary_table`, the forest plot), then headed sections."""
     cells, checks = _cells(runner, results, sets)
     level = runner.cfg.intervals.level
     names = [s.name for s in sets]
     insession = [s.name for s in sets if isinstance(s, InSessionSet)]
     base, ref = runner.baseline, runner.reference
-    tables = [("table1_native", main_table(cells, names, base, level=level)),
-              ("table1_similarity", main_table(
-                  cells, names, base, suffix="_similarity", level=level,
-                  title="Table I bis: similarity-based uncertainty, as the released code scores "
-                        "every method")),
-              ("differences", difference_table(cells, names, base, level=level))]
+    figs = _figures(runner, sets, results, ablation)
+    differences = difference_table(cells, names, base, level=level)
+    summary = Section(
+        "What this run shows", "\n\n".join(_verdicts(cells, names, level, base, ref)),
+        [("summary", summary_table(cells, names, base, runtime, level=level))],
+        _forest(runner, differences))
+    per_set = Section("Per test set", _method_text(runner), [
+        ("table1_native", main_table(cells, names, base, level=level)),
+        ("table1_similarity", main_table(
+            cells, names, base, suffix="_similarity", level=level,
+            title="Table I bis: similarity-based uncertainty, as the released code scores "
+                  "every method")),
+        ("differences", differences)])
+    sections = [per_set, Section("Curves", "", [], figs["curves"])]
     if insession:
-        tables.append(("table2_error_types", error_type_table(cells, insession, base,
-                                                              level=level)))
+        loop = Section("In-session sets", "", [("table2_error_types", error_type_table(
+            cells, insession, base, level=level))], figs["route"])
         directions = direction_table(cells, insession)
         if directions is not None:
-            tables.append(("directions", directions))
+            loop.tables.append(("directions", directions))
         closures = loop_closure_table(cells, insession, base, level=level)
         if closures is not None:
-            tables.append(("loop_closure", closures))
+            loop.tables.append(("loop_closure", closures))
+        sections.append(loop)
     calibration = calibration_table(cells, names)
-    if calibration is not None:
-        tables.append(("calibration", calibration))
-    tables.append(("degeneracy", degeneracy_table(checks, names)))
+    if calibration is not None or figs["calibration"]:
+        sections.append(Section("Calibration", "", [("calibration", calibration)]
+                                if calibration is not None else [], figs["calibration"]))
     if runtime:
-        tables.append(("table3_runtime", runtime_table(runtime, machine_name(str(runner.device)))))
-        tables.append(("cost_benefit", cost_benefit_table(cells, runtime, base, ref,
-                                                          level=level)))
+        sections.append(Section("Cost", "", [
+            ("table3_runtime", runtime_table(runtime, machine_name(str(runner.device)))),
+            ("cost_benefit", cost_benefit_table(cells, runtime, base, ref, level=level))],
+            _pareto(runner, cells, runtime)))
+    ablations = Section("Ablations", "", [], figs["ablation"])
     if ablation:
-        from ualpr.report.tables import Table
-
-        rows = []
-        for train_set, by_m in ablation.items():
-            for m, by_set in sorted(by_m.items()):
-                for ts, metrics in by_set.items():
-                    rows.append([train_set, f"M={m}", ts,
-                                 float(metrics["recall@1"]), float(metrics["auroc"]),
-                                 float(metrics["auer"])])
-        tables.append(("ensemble_sizes", Table("Ensemble size ablation",
-                                               ["trained on", "members", "test set", "R@1",
-                                                "AuROC", "AuER"], rows)))
-    figs = _figures(runner, sets, results, ablation)
+        ablations.tables.append(("ensemble_sizes", _ensemble_sizes(ablation)))
     if architectures:
         arch_figs, arch_tables = _architectures(runner, results, architectures, names)
-        figs += arch_figs
-        tables += arch_tables
-    if runtime:
-        figs += _pareto(runner, cells, runtime)
-    gen = runner.steps.record("generate")
-    if gen is not None:
-        for p in gen.info.get("previews", [])[:2]:
-            path = runner.data_dir / p  # relative to the data folder (absolute stays absolute)
-            if path.exists():
-                figs.append((f"Generated world: {path.stem}", path))
+        ablations.figures += arch_figs
+        ablations.tables += arch_tables
+    if ablations.tables or ablations.figures:
+        sections.append(ablations)
+    flagged = [f"{display_name(m)} on {ts} ({c['reason']})" for (_, m, ts), c in checks.items()
+               if c.get("degenerate")]
+    sections.append(Section(
+        "Checks", "Degeneracy check of the native uncertainties (constant, or a near-monotone "
+        "function of the descriptor's norm): " + (
+            "flagged " + "; ".join(flagged) + "." if flagged else "no method flagged."),
+        [("degeneracy", degeneracy_table(checks, names))]))
+    previews = _previews(runner)
+    if previews:
+        sections.append(Section("Data", "", [], previews))
     runtime_ms = {row.get("name", row["method"]): float(row["ms_per_query"])
                   for row in runtime}
     doc = results_document(cells, names, code=code_hash(), name=runner.cfg.name,
@@ -319,19 +335,24 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
                            machine=machine_name(str(runner.device)),
                            step_seconds=_step_seconds(runner))
     write_results(runner.out / "results.json", doc)
-    flagged = [f"{m} on {ts} ({c['reason']})" for (_, m, ts), c in checks.items()
-               if c.get("degenerate")]
-    provenance = {
-        "code": code_hash(),
-        "environment": environment_info(),
-        "config": runner.cfg.model_dump(mode="json"),
-        "seed": runner.cfg.seed,
-        "data": str(runner.data_dir),
-        "steps": {r.name: round(r.seconds, 2) for r in runner.steps.all_records()},
-        "wall_time_this_invocation_s": round(time.time() - runner.started, 1),
-    }
-    intro = (
-        f"Benchmark `{runner.cfg.name}`. {runner.cfg.description}\n\n"
+    write_text_atomic(runner.out / "tables" / "tidy.csv",
+                      tidy_csv(cells, names, base, runtime, level=level))
+    report = Report(f"ualpr benchmark: {runner.cfg.name}",
+                    f"Benchmark `{runner.cfg.name}`. {runner.cfg.description}",
+                    summary, sections, _facts(runner), LINKS)
+    return write_report(report, runner.out)["markdown"]
+
+
+LINKS = [("results.json: every number of this report, machine-readable", "results.json"),
+         ("benchmark_config.yaml: the resolved configuration", "benchmark_config.yaml"),
+         ("tables/: every table as CSV, LaTeX and Markdown; tables/tidy.csv one row per "
+          "number", "tables/"),
+         ("benchmark.log: the console's log", "benchmark.log")]
+
+
+def _method_text(runner: BenchmarkRunner) -> str:
+    """How the tables were measured, for the section that holds them."""
+    return (
         "Each method is trained on the training set named in the row and tested on every test "
         "set. Uncertainty metrics use each method's native uncertainty (Table I) and, for "
         "comparison, the similarity-based score the released code used for every method. "
@@ -342,14 +363,62 @@ def build_report(runner: BenchmarkRunner, sets: list[CrossRunSet | InSessionSet]
         f"({runner.cfg.intervals.resamples} resamples; cross-run: query submaps with all their "
         f"database runs; in-session: blocks of {runner.cfg.intervals.block_s:g} s of scans), and "
         f"▲ / ▼ where the interval of the difference to {display_name(runner.baseline)} "
-        "excludes 0. "
-        f"Results: results.json (code {code_hash()})."
-    )
-    verdicts = _verdicts(cells, names, level, base, ref)
-    if verdicts:
-        intro += "\n\n" + "\n\n".join(verdicts)
-    intro += ("\n\nDegeneracy check of the native uncertainties (constant, or a near-monotone "
-              "function of the descriptor's norm): " + (
-                  "flagged " + "; ".join(flagged) + "." if flagged else "no method flagged."))
-    report = Report(f"ualpr benchmark: {runner.cfg.name}", intro, tables, figs, provenance)
-    return write_report(report, runner.out)["markdown"]
+        "excludes 0.")
+
+
+def _facts(runner: BenchmarkRunner) -> list[tuple[str, str]]:
+    env = environment_info()
+    versions = ", ".join(f"{k} {env[k]}" for k in ("ualpr", "python", "torch", "numpy")
+                         if k in env)
+    steps = runner.steps.all_records()
+    return [("code", f"`{code_hash()}`"), ("seed", str(runner.cfg.seed)),
+            ("data", f"`{runner.data_dir}`"), ("machine", str(env.get("machine", ""))),
+            ("versions", versions),
+            ("time", f"{sum(r.seconds for r in steps) / 60:.1f} min over {len(steps)} steps; "
+                     f"this invocation {time.time() - runner.started:.0f} s")]
+
+
+def _ensemble_sizes(ablation: dict) -> Table:
+    rows = []
+    for train_set, by_m in ablation.items():
+        for m, by_set in sorted(by_m.items()):
+            for ts, metrics in by_set.items():
+                rows.append([train_set, f"M={m}", ts, float(metrics["recall@1"]),
+                             float(metrics["auroc"]), float(metrics["auer"])])
+    return Table("Ensemble size ablation",
+                 ["trained on", "members", "test set", "R@1", "AuROC", "AuER"], rows)
+
+
+def _previews(runner: BenchmarkRunner) -> list[tuple[str, Path]]:
+    gen = runner.steps.record("generate")
+    out = []
+    for p in (gen.info.get("previews", [])[:2] if gen is not None else []):
+        path = runner.data_dir / p  # relative to the data folder (absolute stays absolute)
+        if path.exists():
+            out.append((f"Generated world: {path.stem}", path))
+    return out
+
+
+def _forest(runner: BenchmarkRunner, differences: Table) -> list[tuple[str, Path]]:
+    """Per training set, every method's difference to the baseline (mean over all and over
+    the novel sets) with its paired interval: the forest plot of the summary."""
+    out = []
+    envs = list(dict.fromkeys(str(row[0]) for row in differences.rows))
+    for env in envs:
+        rows = [row for row in differences.rows if row[0] == env]
+        data: dict[str, dict[str, dict[str, tuple[float, float, float]]]] = {}
+        for g, group in enumerate(("all sets", "novel sets")):
+            for k, (_, label, _) in enumerate(TABLE1_METRICS):
+                for row in rows:
+                    e = row[2 + 3 * g + k]
+                    if isinstance(e, Estimate) and math.isfinite(e.value):
+                        data.setdefault(label, {}).setdefault(group, {})[str(row[1])] = (
+                            e.value, e.diff_lo, e.diff_hi)
+        if data:
+            base = display_name(runner.baseline)
+            path = runner.out / "figures" / f"forest_{env}.png"
+            out.append((f"Every method minus {base} (mean over the test sets, trained on {env}), "
+                        "with the 95% paired-bootstrap interval of the difference",
+                        figures.forest(data, path, reference=base,
+                                       title=f"Difference to {base} (trained on {env})")))
+    return out

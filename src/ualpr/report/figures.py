@@ -300,3 +300,51 @@ def _place_labels(fig: plt.Figure, ax: plt.Axes,
                     annotation_clip=False,
                     arrowprops={"arrowstyle": "-", "color": "0.5", "lw": 0.5,
                                 "shrinkA": 0, "shrinkB": 3} if moved else None)
+
+
+def forest(data: Mapping[str, Mapping[str, Mapping[str, tuple[float, float, float]]]],
+           path: Path, reference: str = "Standard", title: str = "Difference to Standard",
+           lower_is_better: Sequence[str] = ("AuER",)) -> Path:
+    """`data[metric][group][method]` = (difference to `reference`, paired interval lo, hi), in
+    points; groups are "all sets" (filled) and "novel sets" (hollow, just below). One panel
+    per metric, the methods down a shared y-axis, a line at 0: an interval that does not cross
+    it is a difference this benchmark can tell from noise."""
+    metrics = list(data)
+    methods = list(dict.fromkeys(m for by_group in data.values() for by_method in
+                                 by_group.values() for m in by_method))
+    groups = list(dict.fromkeys(g for by_group in data.values() for g in by_group))
+    fig, axes = plt.subplots(1, len(metrics), sharey=True, squeeze=False,
+                             figsize=(8.0, 1.2 + 0.3 * max(len(methods), 1)))
+    axes = list(axes.flat)
+    for ax, metric in zip(axes, metrics):
+        for g, group in enumerate(groups):
+            for y, method in enumerate(methods):
+                if method not in data[metric].get(group, {}):
+                    continue
+                value, lo, hi = data[metric][group][method]
+                color = plotstyle.method_style(method).color
+                yy = y + 0.28 * g
+                if np.isfinite(lo) and np.isfinite(hi):
+                    ax.plot([lo, hi], [yy, yy], color=color, linewidth=1.6, zorder=2)
+                ax.plot([value], [yy], marker="o" if g == 0 else "D", markersize=5,
+                        color=color, markerfacecolor=color if g == 0 else "white",
+                        linestyle="none", zorder=3)
+        ax.axvline(0, color=plotstyle.REFERENCE, linewidth=0.8, zorder=1)
+        better = "lower" if metric in lower_is_better else "higher"
+        ax.set_title(f"Δ{metric} ({better} is better)", fontsize=9)
+        ax.set_xlabel("points", fontsize=9)
+        ax.tick_params(labelsize=8)
+        ax.grid(alpha=0.3, axis="x")
+    axes[0].set_yticks(range(len(methods)), [display_name(m) for m in methods])
+    axes[0].set_ylim(len(methods) - 0.4, -0.6)
+    fig.suptitle(f"{title}: mean over the test sets, 95% paired intervals", fontsize=10)
+    handles = [plt.Line2D([], [], marker="o" if g == 0 else "D", color="0.2",
+                          markerfacecolor="0.2" if g == 0 else "white", linestyle="none",
+                          label=group) for g, group in enumerate(groups)]
+    fig.legend(handles=handles, loc="lower center", ncol=len(groups), fontsize=8,
+               frameon=False, bbox_to_anchor=(0.5, -0.02))
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return path

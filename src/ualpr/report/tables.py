@@ -9,7 +9,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -514,6 +513,60 @@ def difference_table(
     return table
 
 
+def summary_table(cells: Sequence[CellResult], test_sets: Sequence[str], baseline: str,
+                  runtimes: Sequence[dict] = (), level: float = 0.95) -> Table:
+    """The verdict in one table: each method's mean R@1, AuROC and AuER over all test sets and
+    over the novel ones, with intervals and ▲ / ▼ against `baseline`, and its cost per query.
+    Small enough for the report's first screen: no column that is the same in every row (the
+    training set when there is one, the novel group when no set is novel)."""
+    index = CellIndex(cells)
+    ms = {r.get("name", r["method"]): float(r["ms_per_query"]) for r in runtimes}
+    compare = baseline if baseline in index.methods else None
+    novel = {env: [ts for ts in test_sets if any(
+        (c := index.get(env, m, ts)) is not None and c.novel for m in index.methods)]
+        for env in index.train_envs}
+    groups = [("all", "all sets")] + ([("novel", "novel sets")] if any(novel.values()) else [])
+    by_env = len(index.train_envs) > 1
+    labels = (["trained on"] if by_env else []) + ["method"]
+    header = list(labels)
+    for _, name in groups:
+        header += [f"{label} ({name})" for _, label, _ in TABLE1_METRICS]
+    cost = [] if not ms else ["ms/query", Label(f"cost vs {baseline}",
+                                                f"× {display_name(baseline)}")]
+    header += cost
+    table = Table("Mean over the test sets, native uncertainty", header, [],
+                  groups=[("", len(labels))] + [(name, len(TABLE1_METRICS)) for _, name in groups]
+                  + ([("cost per query", len(cost))] if cost else []),
+                  subheader=labels + [label for _ in groups for _, label, _ in TABLE1_METRICS]
+                  + (["ms", Label(f"vs {baseline}", f"× {display_name(baseline)}")]
+                     if cost else []))
+    for env in index.train_envs:
+        start = len(table.rows)
+        for method in index.methods:
+            row: list[object] = ([env] if by_env else []) + [method_label(method)]
+            for which, _ in groups:
+                sets = list(test_sets) if which == "all" else novel[env]
+                for key, _, direction in TABLE1_METRICS:
+                    row.append(index.average_cell(env, method, sets, key, direction, compare,
+                                                  level) if sets else math.nan)
+            if cost:
+                row += [ms.get(method, math.nan),
+                        ms.get(method, math.nan) / ms[baseline] if baseline in ms else math.nan]
+            table.rows.append(row)
+        for col in range(len(labels), len(labels) + len(groups) * len(TABLE1_METRICS)):
+            direction = TABLE1_METRICS[(col - len(labels)) % len(TABLE1_METRICS)][2]
+            _bold_best(table, range(start, len(table.rows)), col, direction)
+    shown = display_name(baseline)
+    table.note = (f"Bold: best per column. [lo, hi]: 95% paired-bootstrap interval; ▲ / ▼: "
+                  f"better / worse than {shown} (the paired interval of the difference excludes "
+                  "0). Novel sets: environments the method was not trained on."
+                  + (f" Cost: median ms per query at batch 1 and its multiple of {shown}'s."
+                     if cost else "")
+                  + ("" if by_env else f" Trained on {index.train_envs[0]}."
+                     if index.train_envs else ""))
+    return table
+
+
 CLOSURE_METRICS = (("recall@1", "R@1", +1), ("recall@100%precision", "R@100%P", +1),
                    ("auroc", "AuROC", +1))
 
@@ -787,82 +840,6 @@ def to_markdown(table: Table) -> str:
     return "\n".join(lines) + "\n"
 
 
-# One pass over the characters, so an escape's own braces and backslashes are never re-escaped.
-_LATEX = {
-    "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "_": r"\_", "#": r"\#", "$": r"\$",
-    "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",
-    "Δ": r"$\Delta$", "ρ": r"$\rho$", "†": r"$^\dagger$", "‡": r"$^\ddagger$",
-    "▲": r"$^{\blacktriangle}$", "▼": r"$^{\blacktriangledown}$", "±": r"$\pm$", "–": "--",
-    "−": "$-$", "×": r"$\times$", "✗": r"$\times$", "≤": r"$\leq$", "≥": r"$\geq$",
-}
-
-
-def _latex_escape(text: str) -> str:
-    return "".join(_LATEX.get(ch, ch) for ch in text)
-
-
-# "Table I: ", "Table I bis: ", "Table III: ": LaTeX numbers its tables itself.
-_TABLE_NUMBER = re.compile(r"^Table\s+[IVXLCDM]+\b[^:]*:\s*")
-
-
-def latex_caption(title: str) -> str:
-    """The title without its "Table I:" prefix (kept when nothing would be left)."""
-    return _TABLE_NUMBER.sub("", title, count=1) or title
-
-
-def latex_label(table: Table, label: str = "") -> str:
-    """`tab:<label>`, by default a slug of the caption, so every table can be referenced."""
-    if label:  # as given (a file stem), only what a label cannot hold replaced
-        return "tab:" + re.sub(r"[^\w:.-]+", "-", label)
-    slug = re.sub(r"[^a-z0-9]+", "-", latex_caption(table.title).lower()).strip("-")
-    return "tab:" + (slug or "table")
-
-
-def _latex_header(table: Table) -> list[str]:
-    r"""The header rows: with `groups`, each group's name centred over its columns (a
-    `\multicolumn` with a `\cmidrule` under it), then the short labels; else the flat header."""
-    n = len(table.header)
-    if not (table.groups and sum(span for _, span in table.groups) == n
-            and len(table.subheader) == n):
-        return [" & ".join(_latex_escape(_shown(h)) for h in table.header) + r" \\"]
-    top, rules, col = [], [], 1
-    for name, span in table.groups:
-        if name:
-            top.append(rf"\multicolumn{{{span}}}{{c}}{{{_latex_escape(name)}}}")
-            rules.append(rf"\cmidrule(lr){{{col}-{col + span - 1}}}")
-        else:
-            top += [""] * span
-        col += span
-    return [" & ".join(top) + r" \\", " ".join(rules),
-            " & ".join(_latex_escape(_shown(h)) for h in table.subheader) + r" \\"]
-
-
-def to_latex(table: Table, label: str = "") -> str:
-    """A booktabs table (needs `\\usepackage{booktabs,amssymb}`), intervals in small type, with
-    a `\\label` (`latex_label`) and a caption LaTeX numbers itself."""
-    def cell(r: int, c: int, v: object) -> str:
-        text = _latex_escape(_fmt(v) + _marks(table, r, c))
-        text = rf"\textbf{{{text}}}" if (r, c) in table.bold else text
-        if isinstance(v, Estimate) and not math.isnan(v.value):
-            if _interval_text(v):
-                text += rf"\,{{\scriptsize{_latex_escape(_interval_text(v))}}}"
-            text += _latex_escape(MARKS[v.verdict])
-        return text
-
-    cols = "ll" + "r" * (len(table.header) - 2)
-    lines = ["% needs \\usepackage{booktabs,amssymb}", r"\begin{table}[t]", r"\centering",
-             rf"\caption{{{_latex_escape(latex_caption(table.title))}}}",
-             rf"\label{{{latex_label(table, label)}}}",
-             rf"\begin{{tabular}}{{{cols}}}", r"\toprule", *_latex_header(table), r"\midrule"]
-    for r, row in enumerate(table.rows):
-        lines.append(" & ".join(cell(r, c, v) for c, v in enumerate(row)) + r" \\")
-    lines += [r"\bottomrule", r"\end{tabular}"]
-    if table.note:
-        lines.append(rf"\par\smallskip{{\footnotesize {_latex_escape(table.note)}}}")
-    lines.append(r"\end{table}")
-    return "\n".join(lines) + "\n"
-
-
 def to_csv(table: Table) -> str:
     """Values, and for cells with intervals `<column>_lo` / `_hi` (and `_diff_lo` / `_diff_hi`
     for the paired difference to the baseline, `_std` over seeds) right after the column."""
@@ -894,6 +871,33 @@ def to_csv(table: Table) -> str:
     return buf.getvalue()
 
 
+def _has_groups(table: Table) -> bool:
+    n = len(table.header)
+    return bool(table.groups) and sum(span for _, span in table.groups) == n \
+        and len(table.subheader) == n
+
+
+def _html_header(table: Table) -> str:
+    """The header rows: with `groups`, each group's name over its columns and the short labels
+    under it (an ungrouped column spans both rows); else the flat header."""
+    import html
+
+    def th(text: object, attrs: str = "") -> str:
+        return f"<th{attrs}>{html.escape(_shown(text))}</th>"
+
+    if not _has_groups(table):
+        return "<tr>" + "".join(th(h) for h in table.header) + "</tr>"
+    top, below, col = [], [], 0
+    for name, span in table.groups:
+        if name:
+            top.append(th(name, f" colspan='{span}'"))
+            below += [th(h) for h in table.subheader[col:col + span]]
+        else:
+            top += [th(h, " rowspan='2'") for h in table.subheader[col:col + span]]
+        col += span
+    return f"<tr>{''.join(top)}</tr><tr>{''.join(below)}</tr>"
+
+
 def to_html(table: Table) -> str:
     """The table inside a horizontal scroll container (its style inline, so it holds without
     the report's stylesheet): a wide table scrolls instead of overflowing the page."""
@@ -909,10 +913,10 @@ def to_html(table: Table) -> str:
             if v.verdict:
                 kind = "better" if v.verdict > 0 else "worse"
                 text += f"<span class='{kind}'>{MARKS[v.verdict]}</span>"
-        align = ' class="num"' if c >= 2 else ""
+        align = ' class="num"' if isinstance(v, (float, Estimate)) else ""
         return f"<td{align}>{text}</td>"
 
-    head = "".join(f"<th>{html.escape(_shown(h))}</th>" for h in table.header)
+    head = _html_header(table)
     body = "\n".join(
         "<tr>" + "".join(cell(r, c, v) for c, v in enumerate(row)) + "</tr>"
         for r, row in enumerate(table.rows)
@@ -920,5 +924,5 @@ def to_html(table: Table) -> str:
     note = f"<p class='note'>{html.escape(table.note)}</p>" if table.note else ""
     return (f"<h3>{html.escape(table.title)}</h3>\n"
             '<div class="table-scroll" style="overflow-x:auto"><table>\n'
-            f"<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n</tbody></table></div>\n"
+            f"<thead>{head}</thead>\n<tbody>\n{body}\n</tbody></table></div>\n"
             f"{note}\n")
