@@ -10,6 +10,7 @@ from matplotlib.colors import to_hex
 from matplotlib.text import Text
 
 from ualpr import plotstyle
+from ualpr.evaluation.reliability import reliability_diagrams
 from ualpr.methods import display_name
 from ualpr.report import figures
 
@@ -40,26 +41,59 @@ def _assert_legend_outside(fig) -> None:
             assert _outside(box, ax.get_window_extent()), ax.get_title()
 
 
-def test_identical_recall_curves_stay_visible_with_distinct_styles(tmp_path, kept_figures):
-    """Three methods share Standard's Recall@K (the training-free scores): each keeps its own
-    (colour, line style, marker), the later ones are thinner, and the legend is outside."""
+def test_coinciding_curves_are_drawn_once_with_one_legend_entry_naming_them_all(
+        tmp_path, kept_figures):
+    """Three methods share Standard's Recall@K (the training-free scores): one curve, in
+    Standard's style, whose one legend entry names all three; the others keep their own."""
     same = list(np.linspace(60, 90, 25))
-    curves = {ts: {m: same if m.startswith("standard") else list(np.linspace(65, 95, 25))
-                   for m in METHODS} for ts in ("a", "b")}
+    curves = {ts: {m: same if m.startswith("standard") else list(np.linspace(65, 95, 25) + i)
+                   for i, m in enumerate(METHODS)} for ts in ("a", "b")}
     figures.recall_curves(curves, tmp_path / "r.png")
     (fig,) = kept_figures
     ax = fig.axes[0]
-    lines = _methods_lines(ax)
-    assert [line.get_label() for line in lines] == SHOWN
-    combos = {(to_hex(line.get_color()), str(line.get_linestyle()), line.get_marker())
-              for line in lines}
-    assert len(combos) == len(METHODS)
-    widths = [line.get_linewidth() for line in lines]
-    assert widths == sorted(widths, reverse=True) and widths[0] > widths[-1]
-    assert lines[0].get_linestyle() == "-" and all(line.get_linestyle() != "-"
-                                                   for line in lines[1:])
+    labels = [line.get_label().replace("\n", " ") for line in ax.get_lines()]
+    assert labels == ["Standard = Standard + margin = Standard + ratio", "Ensemble", "PPE"]
+    (line,) = [x for x in ax.get_lines() if x.get_label().startswith("Standard")]
+    assert to_hex(line.get_color()) == to_hex(plotstyle.method_style("standard").color)
+    assert [t.get_text().replace("\n", " ") for t in _legend(fig).get_texts()] == labels
     _assert_legend_outside(fig)
-    assert [t.get_text() for t in _legend(fig).get_texts()] == SHOWN
+
+
+def _panel_colours(fig) -> list[list[str]]:
+    return [[to_hex(line.get_color()) for line in ax.get_lines()
+             if to_hex(line.get_color()) != to_hex(plotstyle.REFERENCE)]
+            for ax in fig.axes if ax.get_visible()]
+
+
+def test_no_two_curves_in_a_panel_share_a_colour(tmp_path, kept_figures):
+    """Sixteen methods, all different: every curve of a panel has its own colour, in each of
+    the three kinds of curve figure."""
+    rng = np.random.default_rng(0)
+    methods = [f"method_{i}" for i in range(16)]
+    recall = {"a": {m: list(np.sort(rng.uniform(0, 100, 25))) for m in methods}}
+    pr = {"a": {m: (rng.random(40) < 0.7, rng.random(40)) for m in methods}}
+    er = {"a": {m: (np.linspace(0, 1, 11), np.sort(rng.uniform(0, 30, 11))[::-1])
+                for m in methods}}
+    figures.recall_curves(recall, tmp_path / "r.png")
+    figures.precision_recall_curves(pr, tmp_path / "p.png")
+    figures.error_rejection_curves(er, tmp_path / "e.png")
+    for fig in kept_figures:
+        for colours in _panel_colours(fig):
+            assert len(colours) == len(methods) and len(set(colours)) == len(colours)
+
+
+def test_the_report_draws_at_most_six_methods_a_panel_the_papers_first():
+    from ualpr.benchmark.report import curve_groups
+
+    methods = ["standard", "ppe", "stun", "dropout", "ensemble", "distilled", "packed",
+               "standard+spread", "standard+margin", "standard+ratio", "standard+zscore",
+               "standard+learned", "scancontext", "standard+verify"]
+    score = dict.fromkeys(methods, 50.0) | {"packed": 70.0, "scancontext": 60.0}
+    groups = curve_groups(methods, score, "standard")
+    assert groups[0] == ["standard", "ppe", "stun", "dropout", "ensemble", "packed"]
+    assert all(len(g) <= plotstyle.MAX_CURVES and g[0] == "standard" for g in groups)
+    drawn = [m for g in groups for m in g]
+    assert sorted(set(drawn)) == sorted(methods) and len(drawn) == len(methods) + len(groups) - 1
 
 
 def test_a_method_keeps_its_style_across_figures(tmp_path, kept_figures):
@@ -67,7 +101,7 @@ def test_a_method_keeps_its_style_across_figures(tmp_path, kept_figures):
     correct, u = rng.random(50) < 0.7, rng.random(50)
     figures.recall_curves({"a": {"ppe": [50.0, 60.0], "standard": [40.0, 50.0]}},
                           tmp_path / "r.png")
-    figures.precision_recall_curves({"a": {"standard": (correct, u), "ppe": (correct, u)}},
+    figures.precision_recall_curves({"a": {"standard": (correct, u), "ppe": (correct, -u)}},
                                     tmp_path / "pr.png")
     first, second = kept_figures
 
@@ -81,11 +115,12 @@ def test_a_method_keeps_its_style_across_figures(tmp_path, kept_figures):
 
 
 def test_styles_differ_for_many_methods():
-    combos = {(s.color, s.marker) for s in map(plotstyle.style_of_slot, range(56))}
-    assert len(combos) == 56
+    combos = {(s.color, s.marker) for s in map(plotstyle.style_of_slot, range(144))}
+    assert len(combos) == 144
+    assert len({plotstyle.style_of_slot(i).color for i in range(16)}) == 16
     assert plotstyle.style_of_slot(0).linestyle == "-"
     assert all(plotstyle.style_of_slot(i).color in plotstyle.OKABE_ITO.values()
-               for i in range(20))
+               for i in range(7))  # the first seven: Okabe-Ito, colour-blind safe
 
 
 def test_precision_recall_axes_are_both_percent(tmp_path, kept_figures):
@@ -109,7 +144,8 @@ def test_error_rejection_has_oracle_and_random_references(tmp_path, kept_figures
     rejection = np.linspace(0, 1, 11)
     error = np.clip(30 - 25 * rejection, 0, None)
     figures.error_rejection_curves({"a": {"standard": (rejection, error),
-                                          "ppe": (rejection, error)}}, tmp_path / "er.png")
+                                          "ppe": (rejection, np.r_[error[:1], error[1:] * 0.9])}},
+                                   tmp_path / "er.png")
     fig = kept_figures[0]
     ax = fig.axes[0]
     by_label = {line.get_label(): line for line in ax.get_lines()}
@@ -141,18 +177,74 @@ def test_oracle_error():
         [0.25, 0.15 / 0.9, 0, 0])
 
 
-def test_rejection_map_has_no_axis_offset_on_utm_coordinates(tmp_path, kept_figures):
+def test_precision_map_accepts_what_a_threshold_keeps_at_each_target(tmp_path, kept_figures):
     pos = np.c_[5_735_000.0 + np.linspace(0, 300, 40), 620_000.0 + 50 * np.sin(np.arange(40))]
     is_q = np.arange(40) >= 10
-    figures.rejection_map(pos, np.arange(30) % 3 > 0, np.arange(30.0), is_q, tmp_path / "m.png")
+    # 30 queries, U rising: the 22 most certain hold one error (95%), then errors follow
+    correct = np.ones(30, bool)
+    correct[[5, 22, 25, 28]] = False
+    u = np.arange(30.0)
+    assert figures.accepted_at_precision(correct, u, 95.0).sum() == 22  # 21 / 22 right
+    assert figures.accepted_at_precision(correct, u, 99.0).sum() == 5
+    assert not figures.accepted_at_precision(~correct, u, 99.0).any()
+    figures.precision_map(pos, correct, u, is_q, np.ones(30, bool), tmp_path / "m.png")
     fig = kept_figures[0]
-    ax = fig.axes[0]
-    assert ax.xaxis.get_offset_text().get_text() == ""
-    assert ax.yaxis.get_offset_text().get_text() == ""
-    route = ax.get_lines()[0]
+    first, second = [ax for ax in fig.axes if ax.get_visible()]
+    assert first.get_title().startswith("precision ≥ 95%: recall 70%")  # 21 of 30 matches
+    assert second.get_title().startswith("precision ≥ 99%: recall 17%")  # 5 of 30
+    assert first.xaxis.get_offset_text().get_text() == ""
+    assert first.yaxis.get_offset_text().get_text() == ""
+    route = first.get_lines()[0]
     assert route.get_xydata()[0] == pytest.approx([0.0, 0.0])  # metres from the first scan
-    assert ax.get_ylim()[1] < 1000 and "first scan (m)" in ax.get_xlabel()
+    assert first.get_ylim()[1] < 1000 and "first scan (m)" in first.get_xlabel()
     _assert_legend_outside(fig)
+
+
+def _smallest_text_at_800_px(fig, png) -> float:
+    """The smallest text of a saved figure in points, the PNG shown 800 CSS px (96/in) wide."""
+    from matplotlib.image import imread
+
+    width_in = imread(png).shape[1] / 120  # the report saves at 120 dpi
+    sizes = [t.get_fontsize() for t in fig.findobj(Text) if t.get_visible() and t.get_text()]
+    return min(sizes) * min(1.0, 800 / (96 * width_in))
+
+
+def test_no_text_under_8_pt_on_a_page_800_px_wide(tmp_path, kept_figures):
+    rng = np.random.default_rng(0)
+    sets = [f"set_{i}" for i in range(7)]
+    methods = ["standard", "ppe", "stun", "dropout", "ensemble", "distilled"]
+    pngs = [
+        figures.recall_curves({ts: {m: list(np.sort(rng.uniform(0, 100, 25))) for m in methods}
+                               for ts in sets}, tmp_path / "r.png"),
+        figures.precision_recall_curves({ts: {m: (rng.random(40) < 0.7, rng.random(40))
+                                              for m in methods} for ts in sets},
+                                        tmp_path / "p.png"),
+        figures.error_rejection_curves({ts: {m: (np.linspace(0, 1, 11), np.linspace(30, 0, 11))
+                                             for m in methods} for ts in sets},
+                                       tmp_path / "e.png"),
+        figures.forest({k: {"all sets": {m: (1.0, 0.0, 2.0) for m in methods}}
+                        for k in ("R@1", "AuER")}, tmp_path / "f.png"),
+        figures.pareto({m: (10.0 + i, 70.0 + i) for i, m in enumerate(methods)},
+                       tmp_path / "pa.png"),
+        figures.ensemble_size_ablation({"R@1": {ts: [1.0, 2.0] for ts in sets},
+                                        "AuROC": {ts: [0.5, 1.0] for ts in sets}},
+                                       [2, 3], tmp_path / "a.png"),
+        reliability_diagrams({ts: {"standard+learned": (rng.random(60) < 0.7, rng.random(60))}
+                              for ts in sets}, tmp_path / "rel.png"),
+        figures.precision_map(np.c_[np.arange(20.0), np.zeros(20)], np.arange(10) % 3 > 0,
+                              np.arange(10.0), np.arange(20) >= 10, np.ones(10, bool),
+                              tmp_path / "m.png"),
+    ]
+    for fig, png in zip(kept_figures, pngs, strict=True):
+        assert _smallest_text_at_800_px(fig, png) >= 8.0 - 1e-9, png.name
+
+
+def test_compared_panels_share_their_y_axis(tmp_path, kept_figures):
+    data = {ts: {"standard": (np.linspace(0, 1, 11), np.linspace(k, 0, 11))}
+            for k, ts in ((30, "a"), (60, "b"))}
+    figures.error_rejection_curves(data, tmp_path / "e.png")
+    a, b = [ax for ax in kept_figures[0].axes if ax.get_visible()]
+    assert a.get_ylim() == b.get_ylim() and a.get_ylim()[1] >= 60
 
 
 def test_pareto_front_is_the_non_dominated_methods():

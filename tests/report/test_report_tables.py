@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from ualpr.report.document import Report, Section, write_report
-from ualpr.report.figures import error_rejection_curves, rejection_map
+from ualpr.report.figures import error_rejection_curves, precision_map
 from ualpr.report.latex import latex_caption, to_latex
 from ualpr.report.tables import (
     CellIndex,
@@ -97,7 +97,8 @@ def test_write_report_embeds_figures(tmp_path):
                                  tmp_path / "figures" / "er.png")
     pos = np.c_[np.linspace(0, 100, 20), np.zeros(20)]
     is_q = np.arange(20) >= 5
-    m = rejection_map(pos, np.arange(15) % 2 == 0, np.arange(15.0), is_q, tmp_path / "map.png")
+    m = precision_map(pos, np.arange(15) % 2 == 0, np.arange(15.0), is_q, np.ones(15, bool),
+                      tmp_path / "map.png")
     runtime = runtime_table([{"method": "standard", "queries_per_s": 5.0, "ms_per_query": 200.0}],
                             "cpu")
     rep = Report("t", sections=[

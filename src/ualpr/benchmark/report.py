@@ -6,13 +6,16 @@ and `queries.csv`), so a report can be rebuilt without re-running any network.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from ualpr import plotstyle
 from ualpr.benchmark.cells import load_cells, read_metrics, read_query_table, set_summaries
 from ualpr.benchmark.config import BenchmarkConfig
 from ualpr.benchmark.results import results_document, write_results
@@ -22,7 +25,7 @@ from ualpr.evaluation.metrics import error_rejection_curve
 from ualpr.evaluation.reliability import reliability_diagrams
 from ualpr.evaluation.table import QueryTable
 from ualpr.fileio import write_text_atomic
-from ualpr.methods import VERIFIED, display_name, method_class
+from ualpr.methods import VERIFIED, display_name, method_class, method_names
 from ualpr.provenance import code_hash, environment_info, machine_name
 from ualpr.report import figures
 from ualpr.report.document import Report, Section, write_report
@@ -142,11 +145,26 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict,
     out = by_kind["curves"]
     names = [s.name for s in sets]
     for train_set, by_method in results.items():
+        def curves(kind: str, caption: str, draw: Callable[[dict, Path], Path], data: dict,
+                   key: str, sign: int = +1, by_method: dict = by_method,
+                   train: str = train_set) -> None:
+            """One figure per group of `curve_groups`: the best beyond the paper by the mean
+            of `key` over the sets (`sign` -1: lower is better)."""
+            score = {m: sign * _mean(by_method[m][ts].get(key) for ts in names)
+                     for m in by_method}
+            groups = curve_groups(list(by_method), score, runner.baseline)
+            for i, group in enumerate(groups):
+                what = ("the paper's methods and the best beyond them" if i == 0 else
+                        f"the other methods, {i + 1} of {len(groups)}")
+                path = fig_dir / f"{kind}_{train}{'' if i == 0 else f'_{i + 1}'}.png"
+                out.append((f"{caption}, trained on {train}: {what}",
+                            draw({ts: {m: data[ts][m] for m in group} for ts in data}, path)))
+
         recall = {ts: {m: [by_method[m][ts].get(f"recall@{k}", math.nan) for k in RECALL_KS]
                        for m in by_method} for ts in names}
-        out.append((f"Recall@K, trained on {train_set}",
-                    figures.recall_curves(recall, fig_dir / f"recall_{train_set}.png",
-                                          title=f"Recall@K (trained on {train_set})")))
+        curves("recall", "Recall@K", functools.partial(
+            figures.recall_curves, title=f"Recall@K (trained on {train_set})"), recall,
+            "recall@1")
         pr, er = {}, {}
         for ts in names:
             pr[ts], er[ts] = {}, {}
@@ -156,21 +174,20 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict,
                 curve = error_rejection_curve(t.correct, t.uncertainty,
                                               rejection=np.linspace(0, 1, 101))
                 er[ts][m] = (curve.rejection, 100 * curve.error_rate)
-        out.append((f"Precision-recall of accepted predictions, trained on {train_set}",
-                    figures.precision_recall_curves(pr, fig_dir / f"pr_{train_set}.png")))
-        out.append((f"Error vs rejection (native uncertainty), trained on {train_set}",
-                    figures.error_rejection_curves(er, fig_dir / f"er_{train_set}.png")))
+        curves("pr", "Precision-recall of accepted predictions",
+               figures.precision_recall_curves, pr, "auroc")
+        curves("er", "Error vs rejection (native uncertainty)", figures.error_rejection_curves,
+               er, "auer", -1)
         probabilistic = [m for m in by_method if not m.endswith(VERIFIED)
                          and method_class(m).uncertainty_is_error_probability]
         if probabilistic:
             reliability = {ts: {m: (pr[ts][m][0], 1.0 - pr[ts][m][1]) for m in probabilistic}
                            for ts in names}
-            by_kind["calibration"].append((f"Reliability of P(correct) = 1 - U, trained on "
-                                           f"{train_set}",
-                        reliability_diagrams(
-                            reliability, fig_dir / f"reliability_{train_set}.png",
-                            title=f"Reliability of P(correct) (trained on {train_set})",
-                            name=display_name)))
+            by_kind["calibration"].append((
+                f"Reliability of P(correct) = 1 - U, trained on {train_set}",
+                reliability_diagrams(reliability, fig_dir / f"reliability_{train_set}.png",
+                                     title=f"Reliability of P(correct) (trained on {train_set})",
+                                     name=display_name)))
         if train_set in ablation and ablation[train_set]:
             sizes = sorted(ablation[train_set])
             base = by_method[runner.baseline]
@@ -193,14 +210,41 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict,
             is_query = np.zeros(len(s.scans), bool)
             rows = np.array([index[p] for p in t.query_path])
             is_query[rows] = True
-            order = np.argsort(rows)  # rejection_map wants queries in scan order
+            order = np.argsort(rows)  # precision_map wants queries in scan order
             path = fig_dir / f"map_{train_set}_{s.name}.png"
             by_kind["route"].append((
-                f"{s.name}: {display_name(method)} trained on {train_set}, 50% most uncertain "
-                "rejected",
-                figures.rejection_map(s.positions, t.correct[order], t.uncertainty[order],
-                                      is_query, path, title=f"{s.name} ({display_name(method)})")))
+                f"{s.name}: {display_name(method)} trained on {train_set}, the queries a "
+                "threshold on its uncertainty accepts at 95% and at 99% precision",
+                figures.precision_map(s.positions, t.correct[order], t.uncertainty[order],
+                                      is_query, t.has_true_match[order], path,
+                                      title=f"{s.name} ({display_name(method)})")))
     return by_kind
+
+
+def _mean(values: Iterable[float | None]) -> float:
+    """The mean of the finite values; -inf without one (ranked last)."""
+    finite = [float(v) for v in values if v is not None and math.isfinite(v)]
+    return sum(finite) / len(finite) if finite else -math.inf
+
+
+def curve_groups(methods: Sequence[str], score: Mapping[str, float],
+                 baseline: str) -> list[list[str]]:
+    """The methods of a figure of curves, at most `plotstyle.MAX_CURVES` to a panel: the paper's
+    (`Method.paper`) and the best other by `score`; then the rest, in the config's order, in
+    figures of their own, each with `baseline` to compare against."""
+    def in_paper(m: str) -> bool:
+        return not m.endswith(VERIFIED) and m in method_names() and method_class(m).paper
+
+    room = plotstyle.MAX_CURVES
+    paper = [m for m in methods if in_paper(m)][:room - 1]
+    others = [m for m in methods if m not in paper]
+    best = max(others, key=lambda m: score.get(m, -math.inf), default=None)
+    first = [m for m in methods if m in paper or m == best]
+    rest = [m for m in others if m != best]
+    step = room - (1 if baseline in methods else 0)
+    groups = [first] + [([baseline] if baseline in methods else []) + rest[i:i + step]
+                        for i in range(0, len(rest), step)]
+    return [g for g in groups if g]
 
 
 def _pareto(runner: BenchmarkRunner, cells: list[CellResult], runtime: list[dict]) -> list:

@@ -33,9 +33,19 @@ def reliability_diagrams(
     diagonal of perfect calibration, and each method's ECE with the band a calibrated model
     with the same predictions scores (`metrics.calibrated_ece_band`) in its legend entry.
     `name(method)`: how the legend names a method (the report passes its display names)."""
+    with matplotlib.rc_context(plotstyle.TEXT):  # legible on a page 800 px wide
+        return _draw(data, path, title, bins, name)
+
+
+def _draw(data: Mapping[str, Mapping[str, tuple[np.ndarray, np.ndarray]]], path: Path,
+          title: str, bins: int, name: Callable[[str], str]) -> Path:
     cols = min(len(data), 3)
     rows = (len(data) + cols - 1) // cols
-    fig, grid = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.4 * rows), squeeze=False)
+    side = min(3.6, (plotstyle.MAX_WIDTH_IN - 0.6) / cols)
+    methods = max((len(by_method) for by_method in data.values()), default=1)
+    legend_in = 0.45 * (methods + 1)  # each panel's own legend (its ECEs) under it
+    fig, grid = plt.subplots(rows, cols, figsize=(side * cols, (side + legend_in) * rows),
+                             squeeze=False)
     axes = list(grid.flat)
     for ax in axes[len(data):]:
         ax.set_visible(False)
@@ -48,13 +58,13 @@ def reliability_diagrams(
                 continue
             ece = expected_calibration_error(correct, p, bins)
             _, hi = calibrated_ece_band(p, bins)
-            ax.plot(100 * mean_p, 100 * share, label=f"{name(method)}: ECE {ece:.1f} "
+            ax.plot(100 * mean_p, 100 * share, label=f"{name(method)}\nECE {ece:.1f} "
                     f"(calibrated ≤ {hi:.1f})", **plotstyle.method_style(method).line(rank))
         ax.set(title=panel, xlabel="predicted P(correct) (%)", ylabel="observed correct (%)",
                xlim=(0, 100), ylim=(0, 100.5))
         ax.set_aspect("equal")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="upper left", frameon=False)  # ECEs differ per panel
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.25), frameon=False)  # its ECEs
     fig.suptitle(title)
     fig.tight_layout()
     with atomic_path(path) as tmp:

@@ -137,6 +137,9 @@ class Method(ABC):
     # How people read the method's name: every table, figure, the console and the README show
     # this (`display_name`); files and configs keep `name`. Empty: `name` itself.
     title: ClassVar[str] = ""
+    # One of the paper's five methods (Standard, PPE, STUN, MC Dropout, Ensembles): the report's
+    # figures draw these first, with the best method beyond them.
+    paper: ClassVar[bool] = False
     Options: ClassVar[type]  # dataclass of the test-time options (config `options:`)
     TrainOptions: ClassVar[type]  # dataclass of the training options (config `train:`)
     # Everything other parts ask of a method is declared here, not discovered:

@@ -56,6 +56,7 @@ class MCDropout(Method):
 
     name = "dropout"
     title = "MC Dropout"
+    paper = True
     block_safe = True  # U reads the query and its top-1 alone
     Options = DropoutOptions
     TrainOptions = DropoutTrainOptions

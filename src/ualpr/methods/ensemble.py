@@ -74,6 +74,7 @@ class Ensemble(Method):
 
     name = "ensemble"
     title = "Ensemble"
+    paper = True
     block_safe = True  # U reads the query and its top-1 alone
     Options = EnsembleOptions
     TrainOptions = EnsembleTrainOptions

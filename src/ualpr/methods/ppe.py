@@ -195,6 +195,7 @@ class PPE(Method):
 
     name = "ppe"
     title = "PPE"
+    paper = True
     block_safe = True  # U reads the query and its top-1 alone
     Options = PPEOptions
     TrainOptions = PPETrainOptions

@@ -29,6 +29,7 @@ class Standard(Method):
 
     name = "standard"
     title = "Standard"
+    paper = True
     block_safe = True  # U reads the query and its top-1 alone
     Options = StandardOptions
     TrainOptions = NoTrainOptions

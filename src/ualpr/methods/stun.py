@@ -138,6 +138,7 @@ class STUN(Method):
 
     name = "stun"
     title = "STUN"
+    paper = True
     block_safe = True  # U reads the query and its top-1 alone
     Options = STUNOptions
     TrainOptions = STUNTrainOptions
