@@ -823,6 +823,10 @@ def _marks(table: Table, r: int, c: int) -> str:
     return ("†" if (r, c) in table.marked else "") + table.footnotes.get((r, c), "")
 
 
+def _numeric(table: Table, col: int) -> bool:
+    return any(isinstance(row[col], (float, Estimate)) for row in table.rows)
+
+
 def to_markdown(table: Table) -> str:
     def cell(r: int, c: int, v: object) -> str:
         text = _fmt(v) + _marks(table, r, c)
@@ -832,7 +836,8 @@ def to_markdown(table: Table) -> str:
         return text
 
     lines = [f"**{table.title}**", "", "| " + " | ".join(map(_shown, table.header)) + " |",
-             "|" + "|".join("---" if i < 2 else "---:" for i in range(len(table.header))) + "|"]
+             "|" + "|".join("---:" if _numeric(table, i) else "---"
+                            for i in range(len(table.header))) + "|"]
     for r, row in enumerate(table.rows):
         lines.append("| " + " | ".join(cell(r, c, v) for c, v in enumerate(row)) + " |")
     if table.note:
@@ -913,7 +918,7 @@ def to_html(table: Table) -> str:
             if v.verdict:
                 kind = "better" if v.verdict > 0 else "worse"
                 text += f"<span class='{kind}'>{MARKS[v.verdict]}</span>"
-        align = ' class="num"' if isinstance(v, (float, Estimate)) else ""
+        align = ' class="num"' if _numeric(table, c) else ""
         return f"<td{align}>{text}</td>"
 
     head = _html_header(table)
