@@ -9,7 +9,7 @@ from __future__ import annotations
 import functools
 import math
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
@@ -145,26 +145,12 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict,
     out = by_kind["curves"]
     names = [s.name for s in sets]
     for train_set, by_method in results.items():
-        def curves(kind: str, caption: str, draw: Callable[[dict, Path], Path], data: dict,
-                   key: str, sign: int = +1, by_method: dict = by_method,
-                   train: str = train_set) -> None:
-            """One figure per group of `curve_groups`: the best beyond the paper by the mean
-            of `key` over the sets (`sign` -1: lower is better)."""
-            score = {m: sign * _mean(by_method[m][ts].get(key) for ts in names)
-                     for m in by_method}
-            groups = curve_groups(list(by_method), score, runner.baseline)
-            for i, group in enumerate(groups):
-                what = ("the paper's methods and the best beyond them" if i == 0 else
-                        f"the other methods, {i + 1} of {len(groups)}")
-                path = fig_dir / f"{kind}_{train}{'' if i == 0 else f'_{i + 1}'}.png"
-                out.append((f"{caption}, trained on {train}: {what}",
-                            draw({ts: {m: data[ts][m] for m in group} for ts in data}, path)))
-
         recall = {ts: {m: [by_method[m][ts].get(f"recall@{k}", math.nan) for k in RECALL_KS]
                        for m in by_method} for ts in names}
-        curves("recall", "Recall@K", functools.partial(
-            figures.recall_curves, title=f"Recall@K (trained on {train_set})"), recall,
-            "recall@1")
+        draw = functools.partial(figures.recall_curves,
+                                 title=f"Recall@K (trained on {train_set})")
+        out += _curve_figures(runner, fig_dir / f"recall_{train_set}", "Recall@K", draw, recall,
+                              _scores(by_method, names, "recall@1", +1), train_set)
         pr, er = {}, {}
         for ts in names:
             pr[ts], er[ts] = {}, {}
@@ -174,10 +160,14 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict,
                 curve = error_rejection_curve(t.correct, t.uncertainty,
                                               rejection=np.linspace(0, 1, 101))
                 er[ts][m] = (curve.rejection, 100 * curve.error_rate)
-        curves("pr", "Precision-recall of accepted predictions",
-               figures.precision_recall_curves, pr, "auroc")
-        curves("er", "Error vs rejection (native uncertainty)", figures.error_rejection_curves,
-               er, "auer", -1)
+        out += _curve_figures(runner, fig_dir / f"pr_{train_set}",
+                              "Precision-recall of accepted predictions",
+                              figures.precision_recall_curves, pr,
+                              _scores(by_method, names, "auroc", +1), train_set)
+        out += _curve_figures(runner, fig_dir / f"er_{train_set}",
+                              "Error vs rejection (native uncertainty)",
+                              figures.error_rejection_curves, er,
+                              _scores(by_method, names, "auer", -1), train_set)
         probabilistic = [m for m in by_method if not m.endswith(VERIFIED)
                          and method_class(m).uncertainty_is_error_probability]
         if probabilistic:
@@ -221,10 +211,31 @@ def _figures(runner: BenchmarkRunner, sets: list, results: dict,
     return by_kind
 
 
-def _mean(values: Iterable[float | None]) -> float:
-    """The mean of the finite values; -inf without one (ranked last)."""
-    finite = [float(v) for v in values if v is not None and math.isfinite(v)]
-    return sum(finite) / len(finite) if finite else -math.inf
+def _scores(by_method: dict, sets: Sequence[str], key: str, sign: int) -> dict[str, float]:
+    """Each method's mean `key` over `sets`, times `sign` (-1 where lower is better): higher
+    ranks first; -inf without a finite value (ranked last)."""
+    out = {}
+    for method, by_set in by_method.items():
+        values = [by_set[ts].get(key) for ts in sets]
+        finite = [float(v) for v in values if v is not None and math.isfinite(v)]
+        out[method] = sign * sum(finite) / len(finite) if finite else -math.inf
+    return out
+
+
+def _curve_figures(runner: BenchmarkRunner, stem: Path, caption: str,
+                   draw: Callable[[dict, Path], Path], data: dict, score: Mapping[str, float],
+                   train: str) -> list[tuple[str, Path]]:
+    """One figure per group of `curve_groups` (`stem.png`, `stem_2.png`, ...)."""
+    methods = list(next(iter(data.values()), {}))
+    groups = curve_groups(methods, score, runner.baseline)
+    out = []
+    for i, group in enumerate(groups):
+        what = ("the paper's methods and the best beyond them" if i == 0 else
+                f"the other methods, {i + 1} of {len(groups)}")
+        path = stem.with_name(stem.name + ("" if i == 0 else f"_{i + 1}") + ".png")
+        out.append((f"{caption}, trained on {train}: {what}",
+                    draw({ts: {m: data[ts][m] for m in group} for ts in data}, path)))
+    return out
 
 
 def curve_groups(methods: Sequence[str], score: Mapping[str, float],
