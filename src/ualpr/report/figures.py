@@ -416,7 +416,7 @@ def forest(data: Mapping[str, Mapping[str, Mapping[str, tuple[float, float, floa
                         linestyle="none", zorder=3)
         ax.axvline(0, color=plotstyle.REFERENCE, linewidth=0.8, zorder=1)
         better = "lower" if metric in lower_is_better else "higher"
-        ax.set_title(f"Δ{metric} ({better} is better)")
+        ax.set_title(f"Δ{metric}\n({better} is better)")
         ax.set_xlabel("points")
         ax.grid(alpha=0.3, axis="x")
     axes[0].set_yticks(range(len(methods)), [display_name(m) for m in methods])
