@@ -399,7 +399,7 @@ def forest(data: Mapping[str, Mapping[str, Mapping[str, tuple[float, float, floa
                                  by_group.values() for m in by_method))
     groups = list(dict.fromkeys(g for by_group in data.values() for g in by_group))
     fig, axes = plt.subplots(1, len(metrics), sharey=True, squeeze=False,
-                             figsize=(7.2, 1.3 + 0.32 * max(len(methods), 1)))
+                             figsize=(7.2, 2.1 + 0.32 * max(len(methods), 1)))
     axes = list(axes.flat)
     for ax, metric in zip(axes, metrics):
         for g, group in enumerate(groups):
