@@ -55,6 +55,8 @@ class MCDropout(Method):
     """M stochastic passes of one dropout network."""
 
     name = "dropout"
+    title = "MC Dropout"
+    paper = True
     block_safe = True  # U reads the query and its top-1 alone
     Options = DropoutOptions
     TrainOptions = DropoutTrainOptions

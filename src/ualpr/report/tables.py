@@ -9,13 +9,13 @@ from __future__ import annotations
 import csv
 import io
 import math
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ualpr.evaluation.bootstrap import difference_interval, mean_over_sets, percentile_interval
+from ualpr.methods import VERIFIED, display_name
 
 
 @dataclass(frozen=True)
@@ -99,6 +99,27 @@ def _std(values: np.ndarray | None) -> float:
     return float(np.std(finite, ddof=1)) if finite.size >= 2 else math.nan
 
 
+class Label(str):
+    """A label cell or column name: `key` (the string itself) in the CSV, which scripts and
+    `ualpr.benchmark.combine` read, and `shown` wherever a person reads the table."""
+
+    shown: str
+
+    def __new__(cls, key: str, shown: str) -> Label:
+        self = super().__new__(cls, key)
+        self.shown = shown
+        return self
+
+
+def method_label(name: str, prefix: str = "") -> Label:
+    """A method's row label: its registered name in the CSV, its display name elsewhere."""
+    return Label(prefix + name, prefix + display_name(name))
+
+
+def _shown(text: object) -> str:
+    return text.shown if isinstance(text, Label) else str(text)
+
+
 def _value(cell: object) -> object:
     return cell.value if isinstance(cell, Estimate) else cell
 
@@ -137,8 +158,8 @@ def _fmt(value: object, digits: int = 1) -> str:
             shown = f"{value.value:+.{digits}f}"
             return "+" + shown[1:] if float(shown) == 0 else shown  # no "-0.0"
         value = value.value
-    if isinstance(value, NotApplicable):
-        return str(value)
+    if isinstance(value, (NotApplicable, Label)):
+        return _shown(value)
     if isinstance(value, float):
         return "–" if math.isnan(value) else f"{value:.{digits}f}"
     return str(value)
@@ -269,7 +290,7 @@ def main_table(
         for method in index.methods:
             if not suffix and _native_is_similarity(index, env, method, test_sets):
                 table.footnotes[(len(table.rows), 1)] = SAME_AS_SIMILARITY
-            row: list[object] = [env, method]
+            row: list[object] = [env, method_label(method)]
             for ts in test_sets:
                 cell = index.get(env, method, ts)
                 for key, _, direction in TABLE1_METRICS:
@@ -288,7 +309,7 @@ def main_table(
     table.note = ("† marks a novel environment (trained elsewhere). Bold: best per column within a "
                   "training environment. Uncertainty: "
                   + ("similarity-based (−cosine)." if suffix else "each method's native one.")
-                  + (" " + VERDICT_NOTE.format(baseline=baseline) + UNITS_NOTE
+                  + (" " + VERDICT_NOTE.format(baseline=display_name(baseline)) + UNITS_NOTE
                      if _has_intervals(table) else ""))
     if table.footnotes:
         table.note += (f" {SAME_AS_SIMILARITY.strip()}: the method's native AuROC and AuER "
@@ -347,20 +368,20 @@ def error_type_table(
     the paired interval of that difference and its verdict."""
     index = CellIndex(cells)
     header = ["trained on", "method"] + [label for _, label, _ in ERROR_TYPE_METRICS]
-    table = Table("Table II: uncertainty by error type, relative to " + baseline, header, [],
-                  groups=_metric_groups(["incorrect match", "no match"], per=2),
+    table = Table("Table II: uncertainty by error type, relative to " + display_name(baseline),
+                  header, [], groups=_metric_groups(["incorrect match", "no match"], per=2),
                   subheader=["trained on", "method", "AuROC", "AuER", "AuROC", "AuER"])
     for env in index.train_envs:
         if baseline not in index.methods:
             continue
         start = len(table.rows)
-        table.rows.append([env, baseline] + [
+        table.rows.append([env, method_label(baseline)] + [
             index.average_cell(env, baseline, test_sets, key + suffix, d, None, level)
             for key, _, d in ERROR_TYPE_METRICS])
         for method in index.methods:
             if method == baseline:
                 continue
-            row: list[object] = [env, f"Δ{method}"]
+            row: list[object] = [env, method_label(method, "Δ")]
             for key, _, direction in ERROR_TYPE_METRICS:
                 value = (index.average(env, method, test_sets, key + suffix)
                          - index.average(env, baseline, test_sets, key + suffix))
@@ -373,12 +394,12 @@ def error_type_table(
         for col, (_, _, direction) in enumerate(ERROR_TYPE_METRICS, start=2):
             _bold_best(table, block, col, direction, better_than=0.0)
     table.note = (f"Averaged over {', '.join(map(index.set_label, test_sets))}. Δ rows: method "
-                  f"minus {baseline} "
+                  f"minus {display_name(baseline)} "
                   "(higher AuROC and lower AuER are better); bold: the best improvement, where "
                   "a method improves on the baseline at all.")
     if _has_intervals(table):
         table.note += (" [lo, hi]: 95% paired-bootstrap interval (of the difference in Δ rows);"
-                       f" ▲ / ▼: significantly better / worse than {baseline}.")
+                       f" ▲ / ▼: significantly better / worse than {display_name(baseline)}.")
     return table
 
 
@@ -416,7 +437,7 @@ def direction_table(cells: Sequence[CellResult], test_sets: Sequence[str],
     for env in index.train_envs:
         start = len(table.rows)
         for method in index.methods:
-            row: list[object] = [env, method]
+            row: list[object] = [env, method_label(method)]
             for ts in sets:
                 cell = index.get(env, method, ts)
                 for key, _, _ in DIRECTION_METRICS:
@@ -460,7 +481,8 @@ def difference_table(
     groups = (("all", "all sets"), ("novel", "novel sets"))
     for _, group in groups:
         header += [f"Δ{label} ({group})" for _, label, _ in TABLE1_METRICS]
-    table = Table(f"Differences to {baseline} (mean over test sets, native uncertainty)",
+    base_name = display_name(baseline)
+    table = Table(f"Differences to {base_name} (mean over test sets, native uncertainty)",
                   header, [], groups=_metric_groups([group for _, group in groups]),
                   subheader=["trained on", "method"]
                   + [f"Δ{label}" for _ in groups for _, label, _ in TABLE1_METRICS])
@@ -471,7 +493,7 @@ def difference_table(
         for method in index.methods:
             if method == baseline:
                 continue
-            row: list[object] = [env, method]
+            row: list[object] = [env, method_label(method)]
             for which, _ in groups:
                 sets = list(test_sets) if which == "all" else novel
                 for key, _, direction in TABLE1_METRICS:
@@ -482,16 +504,69 @@ def difference_table(
                                            direction, level, index.units(sets)) if sets
                                else Estimate(math.nan, signed=True))
             table.rows.append(row)
-    table.note = (f"Each cell: method minus {baseline}, [lo, hi] the 95% paired-bootstrap "
+    table.note = (f"Each cell: method minus {base_name}, [lo, hi] the 95% paired-bootstrap "
                   f"interval of the difference; ▲ / ▼: significantly better / worse (higher R@1 "
                   "and AuROC, lower AuER, are better); no mark: this benchmark cannot separate "
-                  f"the method from {baseline} on that metric, or the sets hold fewer than "
+                  f"the method from {base_name} on that metric, or the sets hold fewer than "
                   f"{MIN_UNITS} resampling units in all. Sets [resampling units]: "
                   + ", ".join(map(index.set_label, test_sets)) + ".")
     return table
 
 
-VERIFIED = "+verify"  # the suffix of a method's verified row (`ualpr.evaluation.verified`)
+def summary_table(cells: Sequence[CellResult], test_sets: Sequence[str], baseline: str,
+                  runtimes: Sequence[dict] = (), level: float = 0.95) -> Table:
+    """The verdict in one table: each method's mean R@1, AuROC and AuER over all test sets and
+    over the novel ones, with intervals and ▲ / ▼ against `baseline`, and its cost per query.
+    Small enough for the report's first screen: no column that is the same in every row (the
+    training set when there is one, the novel group when no set is novel)."""
+    index = CellIndex(cells)
+    ms = {r.get("name", r["method"]): float(r["ms_per_query"]) for r in runtimes}
+    compare = baseline if baseline in index.methods else None
+    novel = {env: [ts for ts in test_sets if any(
+        (c := index.get(env, m, ts)) is not None and c.novel for m in index.methods)]
+        for env in index.train_envs}
+    groups = [("all", "all sets")] + ([("novel", "novel sets")] if any(novel.values()) else [])
+    by_env = len(index.train_envs) > 1
+    labels = (["trained on"] if by_env else []) + ["method"]
+    header = list(labels)
+    for _, name in groups:
+        header += [f"{label} ({name})" for _, label, _ in TABLE1_METRICS]
+    cost = [] if not ms else ["ms/query", Label(f"cost vs {baseline}",
+                                                f"× {display_name(baseline)}")]
+    header += cost
+    table = Table("Mean over the test sets, native uncertainty", header, [],
+                  groups=[("", len(labels))] + [(name, len(TABLE1_METRICS)) for _, name in groups]
+                  + ([("cost per query", len(cost))] if cost else []),
+                  subheader=labels + [label for _ in groups for _, label, _ in TABLE1_METRICS]
+                  + (["ms", Label(f"vs {baseline}", f"× {display_name(baseline)}")]
+                     if cost else []))
+    for env in index.train_envs:
+        start = len(table.rows)
+        for method in index.methods:
+            row: list[object] = ([env] if by_env else []) + [method_label(method)]
+            for which, _ in groups:
+                sets = list(test_sets) if which == "all" else novel[env]
+                for key, _, direction in TABLE1_METRICS:
+                    row.append(index.average_cell(env, method, sets, key, direction, compare,
+                                                  level) if sets else math.nan)
+            if cost:
+                row += [ms.get(method, math.nan),
+                        ms.get(method, math.nan) / ms[baseline] if baseline in ms else math.nan]
+            table.rows.append(row)
+        for col in range(len(labels), len(labels) + len(groups) * len(TABLE1_METRICS)):
+            direction = TABLE1_METRICS[(col - len(labels)) % len(TABLE1_METRICS)][2]
+            _bold_best(table, range(start, len(table.rows)), col, direction)
+    shown = display_name(baseline)
+    table.note = (f"Bold: best per column. [lo, hi]: 95% paired-bootstrap interval; ▲ / ▼: "
+                  f"better / worse than {shown} (the paired interval of the difference excludes "
+                  "0). Novel sets: environments the method was not trained on."
+                  + (f" Cost: median ms per query at batch 1 and its multiple of {shown}'s."
+                     if cost else "")
+                  + ("" if by_env else f" Trained on {index.train_envs[0]}."
+                     if index.train_envs else ""))
+    return table
+
+
 CLOSURE_METRICS = (("recall@1", "R@1", +1), ("recall@100%precision", "R@100%P", +1),
                    ("auroc", "AuROC", +1))
 
@@ -520,7 +595,7 @@ def loop_closure_table(cells: Sequence[CellResult], test_sets: Sequence[str], ba
     for env in index.train_envs:
         start = len(table.rows)
         for method in index.methods:
-            row: list[object] = [env, method]
+            row: list[object] = [env, method_label(method)]
             for ts in test_sets:
                 for metric, _, direction in CLOSURE_METRICS:
                     row.append(index.cell(env, method, ts, metric, direction, compare, level))
@@ -542,7 +617,7 @@ def loop_closure_table(cells: Sequence[CellResult], test_sets: Sequence[str], ba
                   "map lives by. `+verify`: the method's candidates registered to the query "
                   "geometrically (docs/localization.md). The last column: a verified row minus "
                   "its unverified method, averaged over the sets, with the paired interval. "
-                  + VERDICT_NOTE.format(baseline=baseline) + UNITS_NOTE)
+                  + VERDICT_NOTE.format(baseline=display_name(baseline)) + UNITS_NOTE)
     return table
 
 
@@ -554,7 +629,7 @@ def calibration_table(cells: Sequence[CellResult], test_sets: Sequence[str]) -> 
     rows: list[list[object]] = []
     for env in index.train_envs:
         for method in index.methods:
-            row: list[object] = [env, method]
+            row: list[object] = [env, method_label(method)]
             for ts in test_sets:
                 cell = index.get(env, method, ts)
                 ece = cell.metrics.get("ece", math.nan) if cell else math.nan
@@ -589,7 +664,7 @@ def degeneracy_table(checks: Mapping[tuple[str, str, str], Mapping[str, object]]
         results = [checks.get((env, method, ts)) for ts in test_sets]
         if not any(r and r.get("checked") for r in results):
             continue
-        row: list[object] = [env, method]
+        row: list[object] = [env, method_label(method)]
         for r in results:
             if not r or not r.get("checked"):
                 row.append("–")
@@ -608,6 +683,12 @@ def degeneracy_table(checks: Mapping[tuple[str, str, str], Mapping[str, object]]
                       "uncertainty is their similarity are not checked.")
 
 
+def _runtime_label(row: Mapping[str, object]) -> Label:
+    """A run-time row's label: its own (`ensemble5`, members counted) in the CSV, the method's
+    display name elsewhere."""
+    return Label(str(row["method"]), display_name(str(row.get("name", row["method"]))))
+
+
 def runtime_table(runtimes: Sequence[dict], machine: str) -> Table:
     """Table III: queries per second and milliseconds per query at batch 1: the median, and
     where the rows have it (`ms_per_query_p25` / `_p75`) the interquartile range in brackets."""
@@ -615,7 +696,7 @@ def runtime_table(runtimes: Sequence[dict], machine: str) -> Table:
         return Estimate(float(r["ms_per_query"]), float(r.get("ms_per_query_p25", math.nan)),
                         float(r.get("ms_per_query_p75", math.nan)))
 
-    rows: list[list[object]] = [[r["method"], float(r["queries_per_s"]), ms(r)]
+    rows: list[list[object]] = [[_runtime_label(r), float(r["queries_per_s"]), ms(r)]
                                 for r in runtimes]
     note = "Embedding one query and retrieving it against the database."
     if any(isinstance(r[2], Estimate) and r[2].has_interval for r in rows):
@@ -637,10 +718,12 @@ def cost_benefit_table(
     and left out ('–') where it is not significant, since a share of a gain that may be zero
     means nothing."""
     ms = {r.get("name", r["method"]): float(r["ms_per_query"]) for r in runtimes}
-    labels = {r.get("name", r["method"]): r["method"] for r in runtimes}
+    labels = {r.get("name", r["method"]): _runtime_label(r) for r in runtimes}
     index = CellIndex(cells)
-    header = ["trained on", "method", "mean AuROC", "gain", f"share of {reference}'s gain",
-              "ms/query", f"cost vs {baseline}"]
+    base_name, ref_name = display_name(baseline), display_name(str(reference))
+    header = ["trained on", "method", "mean AuROC", "gain",
+              Label(f"share of {reference}'s gain", f"share of {ref_name}'s gain"),
+              "ms/query", Label(f"cost vs {baseline}", f"cost vs {base_name}")]
     table = Table("Uncertainty gain per cost", header, [])
     near_zero: list[str] = []  # the training environments where the share is n/a
     for env in index.train_envs:
@@ -672,17 +755,17 @@ def cost_benefit_table(
                     share_cell = estimate(share, ratio, level=level)
             cost = ms.get(method, math.nan)
             ratio_cost = cost / ms[baseline] if baseline in ms else math.nan
-            table.rows.append([env, labels.get(method, method), auroc, gain_cell, share_cell,
-                               cost, ratio_cost])
+            table.rows.append([env, labels.get(method, method_label(method)), auroc, gain_cell,
+                               share_cell, cost, ratio_cost])
     table.note = (f"Mean over the test sets of each method's native AuROC; gain and share relative "
-                  f"to {baseline} and {reference} (share '–' where {reference}'s gain is not "
+                  f"to {base_name} and {ref_name} (share '–' where {ref_name}'s gain is not "
                   "significant); cost from Table III.")
     if _has_intervals(table):
         table.note += (" [lo, hi]: 95% paired-bootstrap intervals; ▲ / ▼: gain significantly "
                        "above / below 0.")
     if near_zero:
-        table.note += (f" {NOT_APPLICABLE}{NEAR_ZERO_MARK}: {reference}'s own gain over "
-                       f"{baseline} is within ±{NEAR_ZERO_GAIN} AuROC points of zero (trained on "
+        table.note += (f" {NOT_APPLICABLE}{NEAR_ZERO_MARK}: {ref_name}'s own gain over "
+                       f"{base_name} is within ±{NEAR_ZERO_GAIN} AuROC points of zero (trained on "
                        f"{', '.join(dict.fromkeys(near_zero))}), so a share of it would not be "
                        "meaningful: dividing by so small a gain turns a fraction of a point into "
                        "hundreds of percent, of either sign.")
@@ -740,6 +823,10 @@ def _marks(table: Table, r: int, c: int) -> str:
     return ("†" if (r, c) in table.marked else "") + table.footnotes.get((r, c), "")
 
 
+def _numeric(table: Table, col: int) -> bool:
+    return any(isinstance(row[col], (float, Estimate)) for row in table.rows)
+
+
 def to_markdown(table: Table) -> str:
     def cell(r: int, c: int, v: object) -> str:
         text = _fmt(v) + _marks(table, r, c)
@@ -748,88 +835,13 @@ def to_markdown(table: Table) -> str:
             text += _interval_text(v) + MARKS[v.verdict]
         return text
 
-    lines = [f"**{table.title}**", "", "| " + " | ".join(table.header) + " |",
-             "|" + "|".join("---" if i < 2 else "---:" for i in range(len(table.header))) + "|"]
+    lines = [f"**{table.title}**", "", "| " + " | ".join(map(_shown, table.header)) + " |",
+             "|" + "|".join("---:" if _numeric(table, i) else "---"
+                            for i in range(len(table.header))) + "|"]
     for r, row in enumerate(table.rows):
         lines.append("| " + " | ".join(cell(r, c, v) for c, v in enumerate(row)) + " |")
     if table.note:
         lines += ["", table.note]
-    return "\n".join(lines) + "\n"
-
-
-# One pass over the characters, so an escape's own braces and backslashes are never re-escaped.
-_LATEX = {
-    "\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "_": r"\_", "#": r"\#", "$": r"\$",
-    "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",
-    "Δ": r"$\Delta$", "ρ": r"$\rho$", "†": r"$^\dagger$", "‡": r"$^\ddagger$",
-    "▲": r"$^{\blacktriangle}$", "▼": r"$^{\blacktriangledown}$", "±": r"$\pm$", "–": "--",
-    "−": "$-$", "×": r"$\times$", "✗": r"$\times$", "≤": r"$\leq$", "≥": r"$\geq$",
-}
-
-
-def _latex_escape(text: str) -> str:
-    return "".join(_LATEX.get(ch, ch) for ch in text)
-
-
-# "Table I: ", "Table I bis: ", "Table III: ": LaTeX numbers its tables itself.
-_TABLE_NUMBER = re.compile(r"^Table\s+[IVXLCDM]+\b[^:]*:\s*")
-
-
-def latex_caption(title: str) -> str:
-    """The title without its "Table I:" prefix (kept when nothing would be left)."""
-    return _TABLE_NUMBER.sub("", title, count=1) or title
-
-
-def latex_label(table: Table, label: str = "") -> str:
-    """`tab:<label>`, by default a slug of the caption, so every table can be referenced."""
-    if label:  # as given (a file stem), only what a label cannot hold replaced
-        return "tab:" + re.sub(r"[^\w:.-]+", "-", label)
-    slug = re.sub(r"[^a-z0-9]+", "-", latex_caption(table.title).lower()).strip("-")
-    return "tab:" + (slug or "table")
-
-
-def _latex_header(table: Table) -> list[str]:
-    r"""The header rows: with `groups`, each group's name centred over its columns (a
-    `\multicolumn` with a `\cmidrule` under it), then the short labels; else the flat header."""
-    n = len(table.header)
-    if not (table.groups and sum(span for _, span in table.groups) == n
-            and len(table.subheader) == n):
-        return [" & ".join(_latex_escape(h) for h in table.header) + r" \\"]
-    top, rules, col = [], [], 1
-    for name, span in table.groups:
-        if name:
-            top.append(rf"\multicolumn{{{span}}}{{c}}{{{_latex_escape(name)}}}")
-            rules.append(rf"\cmidrule(lr){{{col}-{col + span - 1}}}")
-        else:
-            top += [""] * span
-        col += span
-    return [" & ".join(top) + r" \\", " ".join(rules),
-            " & ".join(_latex_escape(h) for h in table.subheader) + r" \\"]
-
-
-def to_latex(table: Table, label: str = "") -> str:
-    """A booktabs table (needs `\\usepackage{booktabs,amssymb}`), intervals in small type, with
-    a `\\label` (`latex_label`) and a caption LaTeX numbers itself."""
-    def cell(r: int, c: int, v: object) -> str:
-        text = _latex_escape(_fmt(v) + _marks(table, r, c))
-        text = rf"\textbf{{{text}}}" if (r, c) in table.bold else text
-        if isinstance(v, Estimate) and not math.isnan(v.value):
-            if _interval_text(v):
-                text += rf"\,{{\scriptsize{_latex_escape(_interval_text(v))}}}"
-            text += _latex_escape(MARKS[v.verdict])
-        return text
-
-    cols = "ll" + "r" * (len(table.header) - 2)
-    lines = ["% needs \\usepackage{booktabs,amssymb}", r"\begin{table}[t]", r"\centering",
-             rf"\caption{{{_latex_escape(latex_caption(table.title))}}}",
-             rf"\label{{{latex_label(table, label)}}}",
-             rf"\begin{{tabular}}{{{cols}}}", r"\toprule", *_latex_header(table), r"\midrule"]
-    for r, row in enumerate(table.rows):
-        lines.append(" & ".join(cell(r, c, v) for c, v in enumerate(row)) + r" \\")
-    lines += [r"\bottomrule", r"\end{tabular}"]
-    if table.note:
-        lines.append(rf"\par\smallskip{{\footnotesize {_latex_escape(table.note)}}}")
-    lines.append(r"\end{table}")
     return "\n".join(lines) + "\n"
 
 
@@ -864,6 +876,33 @@ def to_csv(table: Table) -> str:
     return buf.getvalue()
 
 
+def _has_groups(table: Table) -> bool:
+    n = len(table.header)
+    return bool(table.groups) and sum(span for _, span in table.groups) == n \
+        and len(table.subheader) == n
+
+
+def _html_header(table: Table) -> str:
+    """The header rows: with `groups`, each group's name over its columns and the short labels
+    under it (an ungrouped column spans both rows); else the flat header."""
+    import html
+
+    def th(text: object, attrs: str = "") -> str:
+        return f"<th{attrs}>{html.escape(_shown(text))}</th>"
+
+    if not _has_groups(table):
+        return "<tr>" + "".join(th(h) for h in table.header) + "</tr>"
+    top, below, col = [], [], 0
+    for name, span in table.groups:
+        if name:
+            top.append(th(name, f" colspan='{span}'"))
+            below += [th(h) for h in table.subheader[col:col + span]]
+        else:
+            top += [th(h, " rowspan='2'") for h in table.subheader[col:col + span]]
+        col += span
+    return f"<tr>{''.join(top)}</tr><tr>{''.join(below)}</tr>"
+
+
 def to_html(table: Table) -> str:
     """The table inside a horizontal scroll container (its style inline, so it holds without
     the report's stylesheet): a wide table scrolls instead of overflowing the page."""
@@ -879,10 +918,10 @@ def to_html(table: Table) -> str:
             if v.verdict:
                 kind = "better" if v.verdict > 0 else "worse"
                 text += f"<span class='{kind}'>{MARKS[v.verdict]}</span>"
-        align = ' class="num"' if c >= 2 else ""
+        align = ' class="num"' if _numeric(table, c) else ""
         return f"<td{align}>{text}</td>"
 
-    head = "".join(f"<th>{html.escape(h)}</th>" for h in table.header)
+    head = _html_header(table)
     body = "\n".join(
         "<tr>" + "".join(cell(r, c, v) for c, v in enumerate(row)) + "</tr>"
         for r, row in enumerate(table.rows)
@@ -890,5 +929,5 @@ def to_html(table: Table) -> str:
     note = f"<p class='note'>{html.escape(table.note)}</p>" if table.note else ""
     return (f"<h3>{html.escape(table.title)}</h3>\n"
             '<div class="table-scroll" style="overflow-x:auto"><table>\n'
-            f"<thead><tr>{head}</tr></thead>\n<tbody>\n{body}\n</tbody></table></div>\n"
+            f"<thead>{head}</thead>\n<tbody>\n{body}\n</tbody></table></div>\n"
             f"{note}\n")
