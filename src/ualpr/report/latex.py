@@ -180,7 +180,7 @@ def _parts(table: Table) -> list[Table]:
         if names == ["average"]:
             what = "average over the test sets"
         elif names:
-            what = ", ".join(names)
+            what = ", ".join(map(_shown, names))
         else:
             what = f"part {i + 1} of {len(chunks)}"
         cols = list(range(labels)) + [c for _, cs in chunk for c in cs]
@@ -197,7 +197,7 @@ def _header(table: Table) -> list[str]:
     top, rules, col = [], [], 1
     for name, span in table.groups:
         if name:
-            top.append(rf"\multicolumn{{{span}}}{{c}}{{{latex_escape(name)}}}")
+            top.append(rf"\multicolumn{{{span}}}{{c}}{{{latex_escape(_shown(name))}}}")
             rules.append(rf"\cmidrule(lr){{{col}-{col + span - 1}}}")
         else:
             top += [""] * span

@@ -120,6 +120,11 @@ def _shown(text: object) -> str:
     return text.shown if isinstance(text, Label) else str(text)
 
 
+def _column(name: str, metric: str) -> Label:
+    """A column `<set> <metric>`: keyed by the set's name, shown with its label."""
+    return Label(f"{name} {metric}", f"{_shown(name)} {metric}")
+
+
 def _value(cell: object) -> object:
     return cell.value if isinstance(cell, Estimate) else cell
 
@@ -228,10 +233,11 @@ class CellIndex:
             total += int(value)
         return total
 
-    def set_label(self, test_set: str) -> str:
-        """A set's name with its resampling units, `oldtown [170]`, where they are known."""
+    def set_label(self, test_set: str) -> Label:
+        """A set's name with its resampling units, `oldtown [170]`, where they are known: the
+        units are shown to readers, the CSV column keeps the set's name (scripts key on it)."""
         units = self.units([test_set])
-        return test_set if units is None else f"{test_set} [{units}]"
+        return Label(test_set, test_set if units is None else f"{test_set} [{units}]")
 
     def cell(self, env: str, method: str, test_set: str, key: str, direction: int,
              baseline: str | None, level: float) -> Estimate:
@@ -280,7 +286,7 @@ def main_table(
     header = ["trained on", "method"]
     labels = [*(index.set_label(ts) for ts in test_sets), "average"]
     for name in labels:
-        header += [f"{name} {label}" for _, label, _ in TABLE1_METRICS]
+        header += [_column(name, label) for _, label, _ in TABLE1_METRICS]
     table = Table(title, header, [], groups=_metric_groups(labels),
                   subheader=["trained on", "method"]
                   + [label for _ in [*test_sets, "average"] for _, label, _ in TABLE1_METRICS])
@@ -393,7 +399,8 @@ def error_type_table(
         block = range(start + 1, len(table.rows))
         for col, (_, _, direction) in enumerate(ERROR_TYPE_METRICS, start=2):
             _bold_best(table, block, col, direction, better_than=0.0)
-    table.note = (f"Averaged over {', '.join(map(index.set_label, test_sets))}. Δ rows: method "
+    shown = ", ".join(_shown(index.set_label(t)) for t in test_sets)
+    table.note = (f"Averaged over {shown}. Δ rows: method "
                   f"minus {display_name(baseline)} "
                   "(higher AuROC and lower AuER are better); bold: the best improvement, where "
                   "a method improves on the baseline at all.")
@@ -428,7 +435,7 @@ def direction_table(cells: Sequence[CellResult], test_sets: Sequence[str],
     if not sets:
         return None
     labels = [index.set_label(ts) for ts in sets]
-    header = ["trained on", "method"] + [f"{ts} {label}" for ts in labels
+    header = ["trained on", "method"] + [_column(ts, label) for ts in labels
                                          for _, label, _ in DIRECTION_METRICS]
     table = Table("In-session revisits by direction: driven the same way or in reverse",
                   header, [], groups=_metric_groups(labels, per=len(DIRECTION_METRICS)),
@@ -509,7 +516,7 @@ def difference_table(
                   "and AuROC, lower AuER, are better); no mark: this benchmark cannot separate "
                   f"the method from {base_name} on that metric, or the sets hold fewer than "
                   f"{MIN_UNITS} resampling units in all. Sets [resampling units]: "
-                  + ", ".join(map(index.set_label, test_sets)) + ".")
+                  + ", ".join(_shown(index.set_label(t)) for t in test_sets) + ".")
     return table
 
 
@@ -582,7 +589,7 @@ def loop_closure_table(cells: Sequence[CellResult], test_sets: Sequence[str], ba
         return None
     index = CellIndex(cells)
     labels = [index.set_label(ts) for ts in test_sets]
-    header = ["trained on", "method"] + [f"{ts} {label}" for ts in labels
+    header = ["trained on", "method"] + [_column(ts, label) for ts in labels
                                          for _, label, _ in CLOSURE_METRICS]
     header.append("ΔR@100%P vs unverified")
     table = Table("Loop closure on the in-session sets", header, [],
