@@ -136,7 +136,7 @@ def test_killed_run_resumes_to_the_same_tables(finished, tmp_path):
     assert "about" in resumed.stdout  # an estimate of the time left once a step has run
     log = (out / "benchmark.log").read_text()
     assert "[run]  train/smoke_town/stun" in log and "report:" in log
-    assert "standard+learned" in resumed.stdout.split("trained on smoke_town")[-1]
+    assert "Standard + learned" in resumed.stdout.split("trained on smoke_town")[-1]  # headline
     for name in DETERMINISTIC_TABLES:
         assert (out / "tables" / name).read_text() == (finished / "tables" / name).read_text()
 

@@ -174,3 +174,20 @@ def test_interval_tables_pool_seeds_then_queries(tmp_path) -> None:
     degeneracy = {r["method"]: r for r in _rows(tmp_path / "out" / "degeneracy.csv")}
     assert degeneracy["ensemble"]["town"].endswith("✗ 3/3")
     assert "✗" not in degeneracy["standard"]["town"]
+
+
+def test_judgement_and_view_tables_are_not_averaged(tmp_path) -> None:
+    """Calibration's cells are judgements ("17.1 [12.9, 28.6] calibrated") and differ between
+    seeds, the summary and tidy tables are views of Table I: none is averaged or refused."""
+    runs = []
+    for s, verdict in enumerate(("17.1 [12.9, 28.6] calibrated", "43.9 [19.6, 34.9] ✗")):
+        run = _run(tmp_path / f"s{s}", s, {"standard": (80.0 + s, 70.0)})
+        (run / "tables" / "calibration.csv").write_text(
+            f'trained on,method,town\ntown,standard+learned,"{verdict}"\n')
+        (run / "tables" / "summary.csv").write_text(
+            "method,R@1" + (",R@1_lo" if s else "") + "\nstandard,80.0" + (",70.0" if s else "")
+            + "\n")
+        runs.append(run)
+    written = combine_runs(runs, tmp_path / "out")
+    assert [p.name for p in written] == ["table1_native.csv"]
+    assert not (tmp_path / "out" / "calibration.csv").exists()

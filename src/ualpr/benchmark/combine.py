@@ -84,6 +84,11 @@ def read_csv_table(path: Path) -> CsvTable:
     return CsvTable(rows[0], rows[1:])
 
 
+# Tables that are views of others (the report's summary of Table I's averages, the tidy
+# long form): combine averages the tables they come from instead.
+NOT_COMBINED = ("summary", "tidy")
+
+
 def mean_std(values: Sequence[float]) -> tuple[float, float]:
     """Mean and sample standard deviation of the finite values (nan where there are too few)."""
     finite = [v for v in values if math.isfinite(v)]
@@ -305,6 +310,8 @@ def combine_runs(runs: Sequence[str | Path], out: str | Path) -> list[Path]:
             continue
         tables = [read_csv_table(r / "tables" / name) for r in runs]
         labels = tables[0].labels
+        if labels == len(tables[0].header) or Path(name).stem in NOT_COMBINED:
+            continue  # judgements (calibration's text), or a view of other tables
         combined = combine_tables(name, tables, runs)
         buf = io.StringIO()
         csv.writer(buf, lineterminator="\n").writerows([combined.header, *combined.rows])
