@@ -45,11 +45,14 @@ class VerifiedSet:
     seconds: float = 0.0  # time spent verifying (geometry and registration)
     checked: int = 0  # queries verified
 
+    def metres(self, row: int) -> np.ndarray:
+        """A submap's points in metres again, through its format's scale."""
+        points = read_submap(self.root / self.paths[row])
+        return points.xyz * (self.crop_m if points.network_scale else MULRAN_TO_M)
+
     def geometry(self, row: int) -> ScanGeometry:
         if row not in self.geometries:
-            points = read_submap(self.root / self.paths[row])
-            scale = self.crop_m if points.network_scale else MULRAN_TO_M
-            self.geometries[row] = self.verifier.geometry(points.xyz * scale)
+            self.geometries[row] = self.verifier.geometry(self.metres(row))
         return self.geometries[row]
 
     def verify(self, query: int, candidates: Sequence[int],
@@ -94,7 +97,8 @@ class VerifiedMatcher:
                                                               for j in local], yaws)
             order = sorted(range(len(local)), key=lambda j: -results[j].score)
             ranked = [local[j] for j in order]
-            rest = [int(j) for j in found.indices[i].tolist() if int(j) not in set(ranked)]
+            verified = set(ranked)
+            rest = [int(j) for j in found.indices[i].tolist() if int(j) not in verified]
             top = (ranked + rest)[:k]
             indices.append(top)
             scores.append([results[order[j]].score if j < len(order) else -math.inf
@@ -141,9 +145,7 @@ def verification_ms(checked: VerifiedSet, queries: int = 10, candidates: int = 1
                             replace=False)
         maps = [checked.geometry(int(c)) for c in others]
         start = time.perf_counter()
-        points = read_submap(checked.root / checked.paths[int(q)])
-        scale = checked.crop_m if points.network_scale else MULRAN_TO_M
-        query = checked.verifier.geometry(points.xyz * scale)
+        query = checked.verifier.geometry(checked.metres(int(q)))
         checked.verifier.verify(query, maps, [[0.0]] * len(maps))
         times.append(time.perf_counter() - start)
     return 1000.0 * float(np.median(times)) if times else math.nan
